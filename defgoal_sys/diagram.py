@@ -1,0 +1,281 @@
+"""Assembles a task's Drake diagram: plant + scene graph, sensors, policy, differential IK.
+
+This is the one place the loop is wired::
+
+    plant (PSM, kidney, FEM tissue) --> cameras --> CloudExtractor --> policy systems
+        ^                                                                  | X_WE_desired
+        |  desired PSM state (SAP implicit PD)                             v
+        +---- StateInterpolator <-- DifferentialInverseKinematicsIntegrator
+
+The policy is either the scripted demonstrator or the learned systems (goal predictor,
+grasp selector, shape servo); both produce ``X_WE_desired`` for the PSM tool tip.
+"""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Rgba, Role, Sphere
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.multibody.inverse_kinematics import (
+    DifferentialInverseKinematicsIntegrator,
+    DifferentialInverseKinematicsParameters,
+    InverseKinematics,
+)
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
+from pydrake.solvers import Solve
+from pydrake.systems.framework import Diagram, DiagramBuilder
+from pydrake.systems.primitives import StateInterpolatorWithDiscreteDerivative
+
+from defgoal_sys.constants import LABEL_CONTEXT_OTHER, LABEL_KIDNEY, LABEL_ROBOT, LABEL_TISSUE
+from defgoal_sys.scenario import Scenario
+from defgoal_sys.scene.builder import (
+    AddBase,
+    AddCamera,
+    AddRigidMeshOrgan,
+    AddTissue,
+    RelabelModelPerception,
+    TissueHandles,
+    compliant_properties,
+)
+from defgoal_sys.scene.mesh_io import write_obj, write_tet_vtk
+from defgoal_sys.scene.psm import AddPsm, MakePsmIkPlant, PsmHandles
+from defgoal_sys.systems.cloud_extractor import CameraModel, CloudExtractor
+from defgoal_sys.systems.scripted_demonstrator import ScriptedDemonstrator
+from defgoal_sys.tasks.retraction import (
+    RetractionLayout,
+    RetractionParams,
+    farthest_point_from_plane,
+    make_retraction_layout,
+    retraction_waypoints,
+    success_percentage,
+    top_surface_vertices,
+)
+
+TISSUE_RGBA = Rgba(0.93, 0.78, 0.45, 1.0)
+KIDNEY_RGBA = Rgba(0.55, 0.12, 0.12, 1.0)
+BASE_SIZE_M = (0.40, 0.40, 0.04)
+
+
+class IkError(RuntimeError):
+    """No PSM configuration reaches the requested tool-tip position."""
+
+
+@dataclasses.dataclass
+class TaskDiagram:
+    """A built episode diagram and the handles an episode runner needs.
+
+    Attributes:
+        diagram: The root diagram (named ``<task>_diagram``).
+        plant: The MultibodyPlant.
+        scene_graph: Its SceneGraph.
+        tissue: Tissue handles (body, geometry, reference vertices).
+        psm: The PSM handles in ``plant``.
+        layout: The task layout (kidney, tissue, plane, hinge).
+        cameras: Camera models in port order.
+        cloud_extractor: The CloudExtractor system.
+        policy: The system writing ``X_WE_desired``.
+        q0: Initial PSM joint positions (7,).
+        grasp_point_W: (3,) the manipulation point the jaw holds.
+        meshcat: The Meshcat instance, if visualised.
+    """
+
+    diagram: Diagram
+    plant: MultibodyPlant
+    scene_graph: object
+    tissue: TissueHandles
+    psm: PsmHandles
+    layout: RetractionLayout
+    cameras: list[CameraModel]
+    cloud_extractor: CloudExtractor
+    policy: object
+    q0: np.ndarray
+    grasp_point_W: np.ndarray
+    meshcat: Meshcat | None = None
+
+
+def solve_psm_configuration(ik_plant: MultibodyPlant, handles: PsmHandles, p_W: np.ndarray,
+                            *, tolerance_m: float = 1e-4) -> np.ndarray:
+    """Joint positions placing the tool tip at ``p_W``, wrist near neutral.
+
+    Args:
+        ik_plant: A finalized plant holding only the PSM.
+        handles: Its handles.
+        p_W: (3,) target tool-tip position, world frame.
+        tolerance_m: Allowed position error.
+
+    Returns:
+        (nq,) joint positions within limits.
+
+    Raises:
+        IkError: If no solution is found.
+    """
+    ik = InverseKinematics(ik_plant)
+    q = ik.q()
+    ik.AddPositionConstraint(handles.tool_tip_frame, np.zeros(3), ik_plant.world_frame(),
+                             np.asarray(p_W) - tolerance_m, np.asarray(p_W) + tolerance_m)
+    nominal = np.zeros(ik_plant.num_positions())
+    lower = ik_plant.GetPositionLowerLimits()
+    upper = ik_plant.GetPositionUpperLimits()
+    nominal = np.clip(nominal, lower, upper)
+    insertion = ik_plant.GetJointByName("outer_insertion", handles.model_instance).position_start()
+    nominal[insertion] = 0.5 * (lower[insertion] + upper[insertion])
+    ik.prog().AddQuadraticErrorCost(np.eye(len(q)), nominal, q)
+    ik.prog().SetInitialGuess(q, nominal)
+    result = Solve(ik.prog())
+    if not result.is_success():
+        raise IkError(f"PSM cannot reach tool-tip position {np.round(p_W, 4).tolist()} m")
+    return result.GetSolution(q)
+
+
+def _write_meshes(layout: RetractionLayout, mesh_dir: Path) -> dict[str, Path]:
+    mesh_dir.mkdir(parents=True, exist_ok=True)
+    kidney = layout.kidney_mesh
+    paths = {
+        "kidney_vtk": write_tet_vtk(mesh_dir / "kidney.vtk", kidney.vertices, kidney.tets),
+        "kidney_obj": write_obj(mesh_dir / "kidney.obj", kidney.vertices, kidney.surface_triangles),
+        "tissue_vtk": write_tet_vtk(mesh_dir / "tissue.vtk", layout.tissue_mesh_W.vertices,
+                                    layout.tissue_mesh_W.tets),
+    }
+    return {key: Path(value) for key, value in paths.items()}
+
+
+def _add_grasp_constraint(plant: MultibodyPlant, tissue: TissueHandles, handles: PsmHandles,
+                          X_W_tip0: RigidTransform, X_W_body0: RigidTransform, radius_m: float) -> None:
+    """Fixes the tissue vertices within ``radius_m`` of the tool tip to the jaw's body.
+
+    The reference tissue mesh is at its world pose, and the jaw body at its initial pose
+    ``X_W_body0`` (the episode starts with the jaw closed on the manipulation point).
+    """
+    body = handles.tool_tip_frame.body()
+    X_B_tip = X_W_body0.inverse() @ X_W_tip0
+    plant.mutable_deformable_model().AddFixedConstraint(
+        tissue.body_id, body, X_W_body0.inverse(), Sphere(radius_m), X_B_tip)
+
+
+def _add_ik(builder: DiagramBuilder, ik_plant: MultibodyPlant, ik_handles: PsmHandles,
+            plant: MultibodyPlant, psm: PsmHandles, time_step_s: float, q0: np.ndarray):
+    parameters = DifferentialInverseKinematicsParameters(ik_plant.num_positions(), ik_plant.num_velocities())
+    parameters.set_joint_position_limits((ik_plant.GetPositionLowerLimits(), ik_plant.GetPositionUpperLimits()))
+    velocity_limit = np.full(ik_plant.num_velocities(), 1.5)
+    parameters.set_joint_velocity_limits((-velocity_limit, velocity_limit))
+    parameters.set_nominal_joint_position(q0)
+    parameters.set_end_effector_translational_velocity_limits([-0.2] * 3, [0.2] * 3)
+    ik = builder.AddNamedSystem("differential_ik", DifferentialInverseKinematicsIntegrator(
+        ik_plant, ik_handles.tool_tip_frame, time_step_s, parameters))
+    interpolator = builder.AddNamedSystem(
+        "desired_state", StateInterpolatorWithDiscreteDerivative(
+            ik_plant.num_positions(), time_step_s, suppress_initial_transient=True))
+    builder.Connect(ik.get_output_port(), interpolator.get_input_port())
+    builder.Connect(interpolator.get_output_port(), plant.get_desired_state_input_port(psm.model_instance))
+    return ik, interpolator
+
+
+def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_dir: Path,
+                          grasp_point_W: np.ndarray | None = None, meshcat: Meshcat | None = None,
+                          policy_builder=None) -> TaskDiagram:
+    """Builds the retraction episode diagram.
+
+    Args:
+        scenario: The scenario.
+        params: The sampled scene.
+        mesh_dir: Directory for this episode's generated meshes.
+        grasp_point_W: (3,) manipulation point; ``None`` = the demonstrator's rule (the
+            tissue point farthest from the target plane).
+        meshcat: Optional Meshcat to visualise in.
+        policy_builder: Optional ``f(builder, handles_dict) -> system`` adding a learned
+            policy whose ``X_WE_desired`` output drives the IK; ``None`` = scripted.
+
+    Returns:
+        The :class:`TaskDiagram`.
+    """
+    layout = make_retraction_layout(scenario, params)
+    paths = _write_meshes(layout, Path(mesh_dir))
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(
+        time_step=scenario.time_step_s,
+        discrete_contact_approximation=scenario.discrete_contact_approximation), builder)
+    plant.mutable_gravity_field().set_gravity_vector(np.asarray(scenario.gravity_m_s2, float))
+    k = scenario.kidney
+    rigid_properties = compliant_properties(
+        hydroelastic_modulus_pa=k.hydroelastic_modulus_pa, dissipation_s_m=k.hunt_crossley_dissipation_s_m,
+        friction=k.friction, margin_m=k.margin_m) if scenario.contact else None
+    AddBase(plant, size_m=BASE_SIZE_M, label=LABEL_CONTEXT_OTHER, properties=rigid_properties)
+    AddRigidMeshOrgan(plant, name="kidney", X_WO=layout.X_WK, contact_mesh_path=paths["kidney_vtk"],
+                      display_mesh_path=paths["kidney_obj"], properties=rigid_properties,
+                      rgba=KIDNEY_RGBA, label=LABEL_KIDNEY)
+    tissue = AddTissue(plant, name="tissue", mesh_path=paths["tissue_vtk"],
+                       vertices_W=layout.tissue_mesh_W.vertices, num_tetrahedra=layout.tissue_mesh_W.num_tets,
+                       tissue=scenario.tissue, label=LABEL_TISSUE, rgba=TISSUE_RGBA, friction=k.friction)
+    plant.mutable_deformable_model().SetWallBoundaryCondition(
+        tissue.body_id, layout.anchor_point_W, layout.anchor_normal_W)
+    X_W_rcm = RigidTransform(RotationMatrix(RollPitchYaw(np.radians(scenario.psm.rcm_rpy_deg))),
+                             np.asarray(scenario.psm.rcm_xyz_m, float))
+    psm = AddPsm(plant, X_W_rcm=X_W_rcm, model_name="psm", kp=scenario.psm.kp or None, kd=scenario.psm.kd or None)
+    ik_plant, ik_handles = MakePsmIkPlant(X_W_rcm)
+    if grasp_point_W is None:
+        top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]
+        grasp_point_W = farthest_point_from_plane(top, layout)
+    grasp_point_W = np.asarray(grasp_point_W, float)
+    q0 = solve_psm_configuration(ik_plant, ik_handles, grasp_point_W)
+    ik_context = ik_plant.CreateDefaultContext()
+    ik_plant.SetPositions(ik_context, q0)
+    X_W_tip0 = ik_handles.tool_tip_frame.CalcPoseInWorld(ik_context)
+    X_W_body0 = ik_handles.tool_tip_frame.body().EvalPoseInWorld(ik_context)
+    _add_grasp_constraint(plant, tissue, psm, X_W_tip0, X_W_body0, scenario.psm.grasp_radius_m)
+    plant.Finalize()
+    RelabelModelPerception(plant, scene_graph, psm.model_instance, LABEL_ROBOT)
+
+    cameras = []
+    sensors = []
+    for camera in scenario.cameras:
+        sensor, model = AddCamera(builder, scene_graph, camera)
+        sensors.append(sensor)
+        cameras.append(model)
+    extractor = builder.AddNamedSystem("cloud_extractor", CloudExtractor(
+        cameras, object_labels=(LABEL_TISSUE,), context_labels=(LABEL_KIDNEY,),
+        max_points=scenario.cloud_max_points))
+    for sensor, model in zip(sensors, cameras):
+        builder.Connect(sensor.depth_image_32F_output_port(), extractor.GetInputPort(f"depth_image_{model.name}"))
+        builder.Connect(sensor.label_image_output_port(), extractor.GetInputPort(f"label_image_{model.name}"))
+
+    ik, _ = _add_ik(builder, ik_plant, ik_handles, plant, psm, scenario.time_step_s, q0)
+    handles = {"plant": plant, "scene_graph": scene_graph, "tissue": tissue, "psm": psm,
+               "layout": layout, "cloud_extractor": extractor, "grasp_point_W": grasp_point_W,
+               "X_W_tip0": X_W_tip0, "scenario": scenario}
+    if policy_builder is None:
+        demo = scenario.demonstrator
+        waypoints = retraction_waypoints(layout, grasp_point_W, step_m=demo.step_m, sweep_deg=demo.sweep_deg,
+                                         radius_scale=demo.radius_scale, max_steps=demo.max_steps)
+        policy = builder.AddNamedSystem("scripted_demonstrator", ScriptedDemonstrator(
+            waypoints_W=waypoints, R_WE=X_W_tip0.rotation(), geometry_id=tissue.geometry_id,
+            success_fn=lambda vertices: success_percentage(vertices, layout),
+            success_threshold_percentage=demo.success_threshold_percentage,
+            control_period_s=demo.control_period_s))
+        builder.Connect(plant.get_deformable_body_configuration_output_port(), policy.get_input_port(0))
+    else:
+        policy = policy_builder(builder, handles)
+    builder.Connect(policy.GetOutputPort("X_WE_desired"), ik.GetInputPort("X_AE_desired"))
+    if meshcat is not None:
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat,
+                                       MeshcatVisualizerParams(role=Role.kIllustration))
+    diagram = builder.Build()
+    diagram.set_name(f"{scenario.task}_diagram")
+    return TaskDiagram(diagram=diagram, plant=plant, scene_graph=scene_graph, tissue=tissue, psm=psm,
+                       layout=layout, cameras=cameras, cloud_extractor=extractor, policy=policy,
+                       q0=q0, grasp_point_W=grasp_point_W, meshcat=meshcat)
+
+
+def InitializeTaskContext(task: TaskDiagram, context) -> None:
+    """Sets the PSM and the IK integrator to the initial configuration ``q0``.
+
+    Args:
+        task: The built task diagram.
+        context: The root context.
+    """
+    plant_context = task.plant.GetMyMutableContextFromRoot(context)
+    task.plant.SetPositions(plant_context, task.psm.model_instance, task.q0)
+    ik = task.diagram.GetSubsystemByName("differential_ik")
+    ik.SetPositions(ik.GetMyMutableContextFromRoot(context), task.q0)
+    interpolator = task.diagram.GetSubsystemByName("desired_state")
+    interpolator.set_initial_position(interpolator.GetMyMutableContextFromRoot(context), task.q0)

@@ -1,0 +1,274 @@
+"""Runs one episode of a task diagram and reports an :class:`EpisodeResult`.
+
+The runner advances the simulator one control period at a time, watches for divergence
+(solver failure, NaN, exploding velocities) and for the policy's termination, then lets
+the scene settle and measures success on the full tissue mesh and on the camera cloud.
+A diverged simulation ends the episode with ``diverged: true`` and a reason; it never
+escapes as a traceback.
+"""
+
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from pydrake.geometry import Meshcat
+from pydrake.systems.analysis import Simulator
+
+from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram, TaskDiagram
+from defgoal_sys.scenario import Scenario
+from defgoal_sys.tasks.retraction import RetractionParams, sample_retraction_params, success_percentage
+
+LOGGER = logging.getLogger(__name__)
+
+# Divergence thresholds.
+MAX_VERTEX_SPEED_M_S = 5.0
+MAX_VERTEX_DISPLACEMENT_M = 1.0
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    """What one episode measured (the CLI's ``--json`` line).
+
+    Attributes:
+        task: Task name.
+        policy: Policy name (``scripted``, ``learned``, ``zenoh``).
+        seed: Scene seed.
+        success_percentage: Share of final tissue mesh vertices beyond the target plane (%).
+        success_percentage_cloud: The same on the final camera cloud (%).
+        sim_time_s: Simulated seconds.
+        wall_time_s: Wall-clock seconds of the whole episode (build included).
+        n_tetrahedra: Tissue tetrahedra.
+        diverged: Whether the simulation diverged.
+        reason: Why the episode ended (``success``, ``step_budget``, ``diverged: ...``).
+        steps: Control steps taken.
+        build_time_s: Wall seconds to build the diagram.
+        sim_wall_time_s: Wall seconds spent advancing the simulator.
+    """
+
+    task: str
+    policy: str
+    seed: int
+    success_percentage: float
+    success_percentage_cloud: float
+    sim_time_s: float
+    wall_time_s: float
+    n_tetrahedra: int
+    diverged: bool
+    reason: str
+    steps: int
+    build_time_s: float = 0.0
+    sim_wall_time_s: float = 0.0
+    extra: dict = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> str:
+        """One JSON object (NaN written as null)."""
+        data = dataclasses.asdict(self)
+        extra = data.pop("extra")
+        data.update(extra)
+        return json.dumps(_json_safe(data), sort_keys=False)
+
+
+def _json_safe(value):
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(item) for item in value]
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    return value
+
+
+@dataclasses.dataclass
+class EpisodeArtifacts:
+    """Clouds and states an episode leaves behind (demonstration data).
+
+    Attributes:
+        initial_object_cloud: (N, 3) float32 tissue cloud at t = 0 (world, m).
+        context_cloud: (M, 3) float32 unoccluded kidney cloud at t = 0 (world, m).
+        final_object_cloud: (K, 3) float32 tissue cloud at the end.
+        waypoint_clouds: Tissue clouds recorded along the way.
+        final_vertices_W: (V, 3) final tissue mesh vertices.
+        grasp_point_W: (3,) manipulation point.
+        tool_tip_trajectory_W: (S, 3) commanded tool-tip positions per control step.
+    """
+
+    initial_object_cloud: np.ndarray
+    context_cloud: np.ndarray
+    final_object_cloud: np.ndarray
+    waypoint_clouds: list[np.ndarray]
+    final_vertices_W: np.ndarray
+    grasp_point_W: np.ndarray
+    tool_tip_trajectory_W: np.ndarray
+
+
+class Divergence(RuntimeError):
+    """The simulation left its valid regime."""
+
+
+@contextlib.contextmanager
+def episode_workdir(prefix: str = "defgoal_episode_") -> Iterator[Path]:
+    """A temporary directory for an episode's generated meshes, removed afterwards."""
+    path = Path(tempfile.mkdtemp(prefix=prefix))
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def check_tissue_state(task: TaskDiagram, plant_context) -> None:
+    """Raises :class:`Divergence` on NaN, exploding speeds or runaway vertices."""
+    model = task.plant.deformable_model()
+    positions = model.GetPositions(plant_context, task.tissue.body_id)
+    velocities = model.GetVelocities(plant_context, task.tissue.body_id)
+    if not (np.all(np.isfinite(positions)) and np.all(np.isfinite(velocities))):
+        raise Divergence("non-finite tissue state")
+    speed = float(np.max(np.linalg.norm(velocities, axis=0)))
+    if speed > MAX_VERTEX_SPEED_M_S:
+        raise Divergence(f"tissue vertex speed {speed:.2f} m/s > {MAX_VERTEX_SPEED_M_S} m/s")
+    displacement = np.linalg.norm(positions.T - task.tissue.reference_vertices_W, axis=1).max()
+    if displacement > MAX_VERTEX_DISPLACEMENT_M:
+        raise Divergence(f"tissue vertex moved {displacement:.2f} m from its rest position")
+
+
+def tissue_vertices(task: TaskDiagram, context) -> np.ndarray:
+    """(V, 3) current tissue mesh vertices in world, metres."""
+    plant_context = task.plant.GetMyContextFromRoot(context)
+    return task.plant.deformable_model().GetPositions(plant_context, task.tissue.body_id).T.copy()
+
+
+def _clouds(task: TaskDiagram, context) -> tuple[np.ndarray, np.ndarray]:
+    extractor_context = task.cloud_extractor.GetMyContextFromRoot(context)
+    tissue = task.cloud_extractor.GetOutputPort("object_cloud_W").Eval(extractor_context)
+    kidney = task.cloud_extractor.GetOutputPort("context_cloud_W").Eval(extractor_context)
+    return np.array(tissue, np.float32), np.array(kidney, np.float32)
+
+
+def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: int,
+                control_period_s: float, settle_time_s: float, status_fn,
+                record_every: int = 10, progress=None) -> tuple[EpisodeResult, EpisodeArtifacts]:
+    """Simulates a built task diagram until its policy is done, then settles.
+
+    Args:
+        task: The built diagram.
+        seed: Scene seed (reported).
+        policy_name: Reported policy name.
+        max_steps: Control-step budget.
+        control_period_s: Control period.
+        settle_time_s: Time to hold after termination before measuring.
+        status_fn: ``f(context) -> (steps, done, reason)`` reading the policy's state.
+        record_every: Record a tissue cloud every this many steps.
+        progress: Optional callable ``f(step, max_steps)``.
+
+    Returns:
+        ``(result, artifacts)``.
+    """
+    start = time.perf_counter()
+    simulator = Simulator(task.diagram)
+    context = simulator.get_mutable_context()
+    InitializeTaskContext(task, context)
+    simulator.Initialize()
+    plant = task.plant
+    initial_cloud, context_cloud = _clouds(task, context)
+    waypoint_clouds = [initial_cloud]
+    trajectory = []
+    reason, diverged, steps = "step_budget", False, 0
+    sim_start = time.perf_counter()
+    x_we_port = task.policy.GetOutputPort("X_WE_desired")
+    policy_context = task.policy.GetMyContextFromRoot(context)
+    try:
+        for step in range(max_steps + 1):
+            simulator.AdvanceTo(context.get_time() + control_period_s)
+            check_tissue_state(task, plant.GetMyContextFromRoot(context))
+            trajectory.append(x_we_port.Eval(policy_context).translation().copy())
+            steps, done, why = status_fn(context)
+            if progress is not None:
+                progress(step, max_steps)
+            if (step + 1) % record_every == 0:
+                waypoint_clouds.append(_clouds(task, context)[0])
+            if done:
+                reason = why
+                break
+        end_time = context.get_time() + settle_time_s
+        while context.get_time() < end_time - 1e-9:
+            simulator.AdvanceTo(min(end_time, context.get_time() + control_period_s))
+            check_tissue_state(task, plant.GetMyContextFromRoot(context))
+    except Divergence as error:
+        diverged, reason = True, f"diverged: {error}"
+    except RuntimeError as error:  # Drake's SAP solver reports non-convergence this way.
+        diverged, reason = True, f"diverged: solver failure ({str(error).splitlines()[0][:200]})"
+    sim_wall = time.perf_counter() - sim_start
+    vertices = tissue_vertices(task, context)
+    if diverged:
+        final_cloud = np.zeros((0, 3), np.float32)
+        mesh_success = float("nan")
+        cloud_success = float("nan")
+    else:
+        final_cloud = _clouds(task, context)[0]
+        mesh_success = success_percentage(vertices, task.layout)
+        cloud_success = success_percentage(final_cloud, task.layout)
+    waypoint_clouds.append(final_cloud)
+    result = EpisodeResult(
+        task="retraction", policy=policy_name, seed=int(seed), success_percentage=mesh_success,
+        success_percentage_cloud=cloud_success, sim_time_s=float(context.get_time()),
+        wall_time_s=0.0, n_tetrahedra=task.tissue.num_tetrahedra, diverged=diverged, reason=reason,
+        steps=int(steps), sim_wall_time_s=sim_wall)
+    result.wall_time_s = time.perf_counter() - start
+    artifacts = EpisodeArtifacts(
+        initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
+        waypoint_clouds=waypoint_clouds, final_vertices_W=vertices, grasp_point_W=task.grasp_point_W.copy(),
+        tool_tip_trajectory_W=np.array(trajectory).reshape(-1, 3))
+    return result, artifacts
+
+
+def scripted_status_fn(task: TaskDiagram):
+    """Reads the scripted demonstrator's ``status`` port as ``(steps, done, reason)``."""
+    port = task.policy.GetOutputPort("status")
+    threshold = None
+
+    def status(context):
+        steps, done, success = port.Eval(task.policy.GetMyContextFromRoot(context))
+        nonlocal threshold
+        if threshold is None:
+            threshold = task.policy._threshold  # noqa: SLF001 - same package
+        reason = "success" if success >= threshold else "step_budget"
+        return int(steps), bool(done), reason
+
+    return status
+
+
+def run_scripted_retraction(scenario: Scenario, seed: int, *, meshcat: Meshcat | None = None,
+                            progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
+    """Samples a retraction scene, builds it with the scripted demonstrator and runs it.
+
+    Args:
+        scenario: The retraction scenario.
+        seed: Scene seed.
+        meshcat: Optional live visualisation.
+        progress: Optional ``f(step, max_steps)``.
+
+    Returns:
+        ``(result, artifacts, params)``.
+    """
+    start = time.perf_counter()
+    params = sample_retraction_params(scenario, seed)
+    with episode_workdir() as workdir:
+        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
+        build_time = time.perf_counter() - start
+        demo = scenario.demonstrator
+        result, artifacts = run_episode(
+            task, seed=seed, policy_name="scripted", max_steps=task.policy.num_waypoints + 2,
+            control_period_s=demo.control_period_s, settle_time_s=demo.settle_time_s,
+            status_fn=scripted_status_fn(task), progress=progress)
+    result.build_time_s = build_time
+    result.wall_time_s = time.perf_counter() - start
+    return result, artifacts, params

@@ -1,0 +1,428 @@
+"""Typed scenario files (``diagrams/<task>.yaml``) and their validation.
+
+A scenario describes the distribution of scenes of one task: simulation settings, kidney
+and tissue size/pose ranges, tissue material and mesh resolution, how the tissue is
+anchored, the PSM base pose, the cameras, and the demonstrator. It is loaded with Drake's
+``yaml_load_typed`` into the dataclasses below (unknown keys are rejected), then checked
+by :func:`validate_scenario`, which names the key, the value and what was expected.
+
+Units are SI and in the field names: ``_m`` metres, ``_deg`` degrees, ``_s`` seconds,
+``_pa`` pascal, ``_kg_m3`` kg/m^3.
+"""
+
+import copy
+import dataclasses
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
+
+MATERIAL_MODELS = ("linear_corotated", "corotated", "neohookean", "linear")
+CONTACT_APPROXIMATIONS = ("sap", "similar", "lagged")
+ANCHOR_MODES = ("wall",)
+
+
+class ScenarioError(ValueError):
+    """A scenario file or override is malformed or holds an invalid value."""
+
+
+@dataclasses.dataclass
+class UniformRange:
+    """A closed interval ``[min, max]`` sampled uniformly; ``min == max`` is a constant."""
+
+    min: float = 0.0
+    max: float = 0.0
+
+    def sample(self, rng: np.random.Generator) -> float:
+        """Draws one value.
+
+        Args:
+            rng: The random generator (the episode seed's).
+
+        Returns:
+            A float in ``[min, max]``.
+        """
+        if self.min == self.max:
+            return float(self.min)
+        return float(rng.uniform(self.min, self.max))
+
+
+@dataclasses.dataclass
+class KidneyConfig:
+    """Kidney size (adult human ranges), pose and contact properties."""
+
+    length_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.10, 0.13))
+    width_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.05, 0.07))
+    thickness_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.03, 0.04))
+    yaw_deg: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-40.0, 40.0))
+    offset_x_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.01, 0.01))
+    offset_y_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.01, 0.01))
+    # Share of the kidney's thickness sunk below the base surface (it lies in a bed of fat).
+    embed_fraction: float = 0.25
+    resolution: int = 8
+    hydroelastic_modulus_pa: float = 1.0e7
+    hunt_crossley_dissipation_s_m: float = 5.0
+    friction: float = 0.5
+    margin_m: float = 2.0e-4
+
+
+@dataclasses.dataclass
+class TissueConfig:
+    """The FEM tissue layer draped over the kidney and anchored along one edge.
+
+    The layer spans the kidney's long axis (x) and runs across it (y) from the anchored
+    edge, beside the kidney on its -y side, over the kidney to a free edge on the +y side.
+    """
+
+    # Layer length along the kidney as a share of the kidney's length: shorter than the
+    # kidney, so the kidney's ends stay visible (the contextual cloud).
+    length_fraction: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.55, 0.8))
+    # Shift of the layer along the kidney's long axis, as a share of the kidney's length.
+    offset_x_fraction: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.08, 0.08))
+    width_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.10, 0.12))
+    thickness_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.006, 0.009))
+    anchor_gap_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.008, 0.015))
+    yaw_deg: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-5.0, 5.0))
+    divisions: list[int] = dataclasses.field(default_factory=lambda: [10, 8, 2])
+    youngs_modulus_pa: float = 3.0e4
+    poisson_ratio: float = 0.3
+    density_kg_m3: float = 100.0
+    material_model: str = "linear_corotated"
+    mass_damping_1_s: float = 0.0
+    stiffness_damping_s: float = 0.01
+    anchor: str = "wall"
+    anchor_width_m: float = 0.01
+    drape_clearance_m: float = 5.0e-4
+    drape_max_slope: float = 0.8
+
+
+@dataclasses.dataclass
+class PsmConfig:
+    """dVRK PSM base placement (its remote centre of motion) and joint PD gains."""
+
+    rcm_xyz_m: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.17])
+    rcm_rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # Joint PD gains (N m/rad or N/m); 0 = the PSM model's per-joint defaults.
+    kp: float = 0.0
+    kd: float = 0.0
+    grasp_radius_m: float = 0.007
+
+
+@dataclasses.dataclass
+class CameraConfig:
+    """A depth + label camera looking from ``xyz_m`` at ``target_xyz_m`` (world frame)."""
+
+    name: str = "overhead"
+    xyz_m: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.22, 0.30])
+    target_xyz_m: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.02])
+    width: int = 320
+    height: int = 240
+    fov_y_deg: float = 50.0
+    depth_range_m: list[float] = dataclasses.field(default_factory=lambda: [0.05, 1.5])
+
+
+@dataclasses.dataclass
+class DemonstratorConfig:
+    """Scripted retraction: grasp the point farthest from the plane, sweep it over the anchor."""
+
+    control_period_s: float = 0.05
+    step_m: float = 0.004
+    max_steps: int = 160
+    sweep_deg: float = 120.0
+    radius_scale: float = 0.92
+    settle_time_s: float = 0.3
+    success_threshold_percentage: float = 99.0
+
+
+@dataclasses.dataclass
+class Scenario:
+    """One task's scene distribution and simulation settings."""
+
+    task: str = "retraction"
+    time_step_s: float = 0.01
+    discrete_contact_approximation: str = "sap"
+    gravity_m_s2: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, -9.81])
+    cloud_max_points: int = 2048
+    # False removes the kidney's and base's collision geometry (benchmarks: FEM cost alone).
+    contact: bool = True
+    kidney: KidneyConfig = dataclasses.field(default_factory=KidneyConfig)
+    tissue: TissueConfig = dataclasses.field(default_factory=TissueConfig)
+    psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
+    cameras: list[CameraConfig] = dataclasses.field(default_factory=lambda: [CameraConfig()])
+    demonstrator: DemonstratorConfig = dataclasses.field(default_factory=DemonstratorConfig)
+
+
+def _fail(key: str, value: object, expected: str) -> None:
+    raise ScenarioError(f"scenario key '{key}' = {value!r}: expected {expected}")
+
+
+def _check_range(key: str, value: UniformRange, *, lower: float | None = None,
+                 upper: float | None = None, positive: bool = False) -> None:
+    if not (math.isfinite(value.min) and math.isfinite(value.max)):
+        _fail(key, (value.min, value.max), "finite numbers")
+    if value.min > value.max:
+        _fail(key, (value.min, value.max), "min <= max")
+    if positive and value.min <= 0:
+        _fail(key + ".min", value.min, "a positive value")
+    if lower is not None and value.min < lower:
+        _fail(key + ".min", value.min, f">= {lower}")
+    if upper is not None and value.max > upper:
+        _fail(key + ".max", value.max, f"<= {upper}")
+
+
+def _check_positive(key: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0):
+        _fail(key, value, "a finite positive number")
+
+
+def _check_vector(key: str, value: Sequence[float], size: int) -> None:
+    if len(value) != size or not all(math.isfinite(v) for v in value):
+        _fail(key, list(value), f"a list of {size} finite numbers")
+
+
+def _validate_kidney(kidney: KidneyConfig) -> None:
+    for name in ("length_m", "width_m", "thickness_m"):
+        _check_range(f"kidney.{name}", getattr(kidney, name), positive=True)
+    _check_range("kidney.yaw_deg", kidney.yaw_deg, lower=-180.0, upper=180.0)
+    _check_range("kidney.offset_x_m", kidney.offset_x_m)
+    _check_range("kidney.offset_y_m", kidney.offset_y_m)
+    if not 0.0 <= kidney.embed_fraction < 0.5:
+        _fail("kidney.embed_fraction", kidney.embed_fraction, "a value in [0, 0.5)")
+    if kidney.resolution < 2:
+        _fail("kidney.resolution", kidney.resolution, "an integer >= 2")
+    _check_positive("kidney.hydroelastic_modulus_pa", kidney.hydroelastic_modulus_pa)
+    if kidney.hunt_crossley_dissipation_s_m < 0:
+        _fail("kidney.hunt_crossley_dissipation_s_m", kidney.hunt_crossley_dissipation_s_m, ">= 0")
+    if kidney.friction < 0:
+        _fail("kidney.friction", kidney.friction, ">= 0")
+    if kidney.margin_m < 0:
+        _fail("kidney.margin_m", kidney.margin_m, ">= 0")
+
+
+def _validate_tissue(tissue: TissueConfig) -> None:
+    for name in ("width_m", "thickness_m", "anchor_gap_m"):
+        _check_range(f"tissue.{name}", getattr(tissue, name), positive=True)
+    _check_range("tissue.length_fraction", tissue.length_fraction, lower=0.1, upper=1.5)
+    _check_range("tissue.offset_x_fraction", tissue.offset_x_fraction, lower=-0.5, upper=0.5)
+    _check_range("tissue.yaw_deg", tissue.yaw_deg, lower=-45.0, upper=45.0)
+    if len(tissue.divisions) != 3 or any(int(d) < 1 for d in tissue.divisions):
+        _fail("tissue.divisions", tissue.divisions, "three integers >= 1 (nx, ny, nz)")
+    _check_positive("tissue.youngs_modulus_pa", tissue.youngs_modulus_pa)
+    if not (math.isfinite(tissue.poisson_ratio) and 0.0 <= tissue.poisson_ratio < 0.5):
+        _fail("tissue.poisson_ratio", tissue.poisson_ratio, "a value in [0, 0.5)")
+    _check_positive("tissue.density_kg_m3", tissue.density_kg_m3)
+    if tissue.material_model not in MATERIAL_MODELS:
+        _fail("tissue.material_model", tissue.material_model, f"one of {MATERIAL_MODELS}")
+    if tissue.mass_damping_1_s < 0 or tissue.stiffness_damping_s < 0:
+        _fail("tissue.*_damping", (tissue.mass_damping_1_s, tissue.stiffness_damping_s), ">= 0")
+    if tissue.anchor not in ANCHOR_MODES:
+        _fail("tissue.anchor", tissue.anchor, f"one of {ANCHOR_MODES}")
+    _check_positive("tissue.anchor_width_m", tissue.anchor_width_m)
+    if tissue.anchor_width_m >= tissue.width_m.min:
+        _fail("tissue.anchor_width_m", tissue.anchor_width_m, f"< tissue.width_m.min ({tissue.width_m.min})")
+    if tissue.drape_clearance_m < 0 or not 0.05 <= tissue.drape_max_slope <= 5.0:
+        _fail("tissue.drape_*", (tissue.drape_clearance_m, tissue.drape_max_slope), "clearance >= 0 and slope in [0.05, 5]")
+
+
+def _validate_camera(index: int, camera: CameraConfig, scenario: Scenario) -> None:
+    key = f"cameras[{index}]"
+    _check_vector(key + ".xyz_m", camera.xyz_m, 3)
+    _check_vector(key + ".target_xyz_m", camera.target_xyz_m, 3)
+    if camera.width < 16 or camera.height < 16:
+        _fail(key + ".width/height", (camera.width, camera.height), "at least 16 x 16 pixels")
+    if not 1.0 < camera.fov_y_deg < 170.0:
+        _fail(key + ".fov_y_deg", camera.fov_y_deg, "a value in (1, 170) degrees")
+    near, far = (camera.depth_range_m + [0.0, 0.0])[:2]
+    if len(camera.depth_range_m) != 2 or not 0 < near < far:
+        _fail(key + ".depth_range_m", camera.depth_range_m, "[near, far] with 0 < near < far")
+    # The kidney must be in view wherever the scenario may place it.
+    for corner in _kidney_extreme_centres(scenario.kidney):
+        pixel, depth = project_point(camera, corner)
+        if not (near < depth < far and 0 <= pixel[0] < camera.width and 0 <= pixel[1] < camera.height):
+            _fail(key, dataclasses.asdict(camera),
+                  f"a camera that sees the kidney (kidney centre {corner.round(3).tolist()} "
+                  f"projects to pixel {np.round(pixel, 1).tolist()} at depth {depth:.3f} m)")
+
+
+def _kidney_extreme_centres(kidney: KidneyConfig) -> list[np.ndarray]:
+    z = 0.5 * kidney.thickness_m.max * (1.0 - 2.0 * kidney.embed_fraction)
+    return [np.array([x, y, z]) for x in (kidney.offset_x_m.min, kidney.offset_x_m.max)
+            for y in (kidney.offset_y_m.min, kidney.offset_y_m.max)]
+
+
+def camera_rotation(camera: CameraConfig) -> np.ndarray:
+    """Rotation R_WC of a camera frame (x right, y down, z forward) looking at its target.
+
+    Args:
+        camera: The camera configuration.
+
+    Returns:
+        The (3, 3) rotation matrix whose columns are the camera axes in world.
+
+    Raises:
+        ScenarioError: If the camera sits on its target.
+    """
+    forward = np.asarray(camera.target_xyz_m, float) - np.asarray(camera.xyz_m, float)
+    norm = np.linalg.norm(forward)
+    if norm < 1e-9:
+        _fail(f"camera '{camera.name}'.target_xyz_m", camera.target_xyz_m, "a point away from xyz_m")
+    z_axis = forward / norm
+    up = np.array([0.0, 0.0, 1.0]) if abs(z_axis[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
+    x_axis = np.cross(z_axis, up)
+    x_axis /= np.linalg.norm(x_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    return np.column_stack([x_axis, y_axis, z_axis])
+
+
+def project_point(camera: CameraConfig, p_W: np.ndarray) -> tuple[np.ndarray, float]:
+    """Projects a world point into a pinhole camera.
+
+    Args:
+        camera: The camera configuration.
+        p_W: (3,) point in world, metres.
+
+    Returns:
+        ``(pixel (2,), depth_m)``; depth <= 0 means behind the camera.
+    """
+    R_WC = camera_rotation(camera)
+    p_C = R_WC.T @ (np.asarray(p_W, float) - np.asarray(camera.xyz_m, float))
+    focal = 0.5 * camera.height / math.tan(math.radians(camera.fov_y_deg) / 2)
+    if p_C[2] <= 1e-9:
+        return np.array([-1.0, -1.0]), float(p_C[2])
+    u = focal * p_C[0] / p_C[2] + 0.5 * camera.width
+    v = focal * p_C[1] / p_C[2] + 0.5 * camera.height
+    return np.array([u, v]), float(p_C[2])
+
+
+def validate_scenario(scenario: Scenario) -> Scenario:
+    """Checks every value; raises :class:`ScenarioError` naming key, value and expectation.
+
+    Args:
+        scenario: The loaded scenario.
+
+    Returns:
+        The same scenario, for chaining.
+    """
+    if scenario.task not in ("retraction", "wrapping", "hand_retraction"):
+        _fail("task", scenario.task, "'retraction', 'wrapping' or 'hand_retraction'")
+    _check_positive("time_step_s", scenario.time_step_s)
+    if scenario.discrete_contact_approximation not in CONTACT_APPROXIMATIONS:
+        _fail("discrete_contact_approximation", scenario.discrete_contact_approximation,
+              f"one of {CONTACT_APPROXIMATIONS}")
+    _check_vector("gravity_m_s2", scenario.gravity_m_s2, 3)
+    if scenario.cloud_max_points < 16:
+        _fail("cloud_max_points", scenario.cloud_max_points, "an integer >= 16")
+    _validate_kidney(scenario.kidney)
+    _validate_tissue(scenario.tissue)
+    _check_vector("psm.rcm_xyz_m", scenario.psm.rcm_xyz_m, 3)
+    _check_vector("psm.rcm_rpy_deg", scenario.psm.rcm_rpy_deg, 3)
+    if not (scenario.psm.kp >= 0 and scenario.psm.kd >= 0):
+        _fail("psm.kp/kd", (scenario.psm.kp, scenario.psm.kd), "gains >= 0 (0 = model defaults)")
+    _check_positive("psm.grasp_radius_m", scenario.psm.grasp_radius_m)
+    if not scenario.cameras:
+        _fail("cameras", scenario.cameras, "at least one camera")
+    names = [camera.name for camera in scenario.cameras]
+    if len(set(names)) != len(names):
+        _fail("cameras[*].name", names, "unique names")
+    for index, camera in enumerate(scenario.cameras):
+        _validate_camera(index, camera, scenario)
+    demo = scenario.demonstrator
+    _check_positive("demonstrator.control_period_s", demo.control_period_s)
+    if demo.control_period_s < scenario.time_step_s:
+        _fail("demonstrator.control_period_s", demo.control_period_s, f">= time_step_s ({scenario.time_step_s})")
+    _check_positive("demonstrator.step_m", demo.step_m)
+    if demo.max_steps < 1:
+        _fail("demonstrator.max_steps", demo.max_steps, "an integer >= 1")
+    if not 0 < demo.sweep_deg <= 170:
+        _fail("demonstrator.sweep_deg", demo.sweep_deg, "a value in (0, 170]")
+    if not 0.3 <= demo.radius_scale <= 1.2:
+        _fail("demonstrator.radius_scale", demo.radius_scale, "a value in [0.3, 1.2]")
+    if demo.settle_time_s < 0:
+        _fail("demonstrator.settle_time_s", demo.settle_time_s, ">= 0")
+    if not 0 < demo.success_threshold_percentage <= 100:
+        _fail("demonstrator.success_threshold_percentage", demo.success_threshold_percentage, "(0, 100]")
+    return scenario
+
+
+def _set_nested(tree: dict, dotted_key: str, value: object) -> None:
+    parts = dotted_key.split(".")
+    node = tree
+    for part in parts[:-1]:
+        if not isinstance(node, dict):
+            raise ScenarioError(f"override '{dotted_key}': '{part}' is not a mapping")
+        node = node.setdefault(part, {})
+    if not isinstance(node, dict):
+        raise ScenarioError(f"override '{dotted_key}': parent is not a mapping")
+    node[parts[-1]] = value
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, object]:
+    """Parses ``key.sub=value`` strings (values in YAML syntax) into a dict.
+
+    Args:
+        items: Strings such as ``"tissue.divisions=[4, 4, 1]"``.
+
+    Returns:
+        Dotted key -> parsed value.
+
+    Raises:
+        ScenarioError: If an item has no ``=`` or an unparsable value.
+    """
+    overrides: dict[str, object] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ScenarioError(f"override {item!r}: expected 'key=value'")
+        try:
+            overrides[key.strip()] = yaml.safe_load(raw)
+        except yaml.YAMLError as error:
+            raise ScenarioError(f"override {item!r}: value is not valid YAML ({error})") from error
+    return overrides
+
+
+def _load_typed(text: str, origin: str) -> Scenario:
+    try:
+        return yaml_load_typed(schema=Scenario, data=text)
+    except (RuntimeError, TypeError, ValueError, AssertionError) as error:
+        raise ScenarioError(f"{origin}: {error}") from error
+
+
+def load_scenario(path: str | Path | None = None, *, task: str = "retraction",
+                  overrides: dict[str, object] | None = None) -> Scenario:
+    """Loads, overrides and validates a scenario.
+
+    Args:
+        path: A YAML file; ``None`` means ``diagrams/<task>.yaml``.
+        task: Used to find the default file.
+        overrides: Dotted key -> value, applied on top of the file.
+
+    Returns:
+        The validated :class:`Scenario`.
+
+    Raises:
+        ScenarioError: If the file is missing, malformed, has unknown keys or bad values.
+    """
+    path = Path(path) if path is not None else DIAGRAMS_DIR / f"{task}.yaml"
+    if not path.is_file():
+        raise ScenarioError(f"scenario file {str(path)!r} does not exist")
+    try:
+        tree = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as error:
+        raise ScenarioError(f"{path}: not valid YAML ({error})") from error
+    if not isinstance(tree, dict):
+        raise ScenarioError(f"{path}: expected a mapping at the top level, got {type(tree).__name__}")
+    tree = copy.deepcopy(tree)
+    for key, value in (overrides or {}).items():
+        _set_nested(tree, key, value)
+    scenario = _load_typed(yaml.safe_dump(tree), str(path))
+    return validate_scenario(scenario)
+
+
+def scenario_to_yaml(scenario: Scenario) -> str:
+    """Serialises a scenario (for logs and for datasets' provenance)."""
+    return yaml_dump_typed(scenario)

@@ -1,0 +1,94 @@
+"""A scripted demonstrator: walks the tool tip along precomputed waypoints until success."""
+
+from collections.abc import Callable
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import GeometryConfigurationVector
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
+
+# Discrete state layout.
+_STEP = 0
+_DONE = 1
+_SUCCESS = 2
+
+
+class ScriptedDemonstrator(LeafSystem):
+    """Commands ``X_WE_desired`` along waypoints, one waypoint per control period.
+
+    The task supplies the waypoints (its demonstrator rule) and a success function on the
+    deformable object's vertices; the demonstrator stops advancing once success reaches
+    the threshold or the waypoints (the step budget) run out, and then holds its pose.
+
+    .. pydrake_system::
+
+        name: ScriptedDemonstrator
+        input_ports:
+        - deformable_configuration
+        output_ports:
+        - X_WE_desired
+        - status
+
+    ``status`` is ``[steps_taken, done (0/1), success_percentage]``.
+    """
+
+    def __init__(self, *, waypoints_W: np.ndarray, R_WE: RotationMatrix, geometry_id,
+                 success_fn: Callable[[np.ndarray], float], success_threshold_percentage: float,
+                 control_period_s: float) -> None:
+        """Declares ports, the discrete state and the periodic update.
+
+        Args:
+            waypoints_W: (K, 3) tool-tip positions in world, metres; K >= 1.
+            R_WE: Tool-tip orientation to hold.
+            geometry_id: The deformable geometry whose vertices ``success_fn`` reads.
+            success_fn: (V, 3) vertices in world -> success percentage in [0, 100].
+            success_threshold_percentage: Stop once success reaches this.
+            control_period_s: Period of the waypoint updates.
+        """
+        super().__init__()
+        waypoints_W = np.asarray(waypoints_W, float)
+        if waypoints_W.ndim != 2 or waypoints_W.shape[1] != 3 or waypoints_W.shape[0] < 1:
+            raise ValueError(f"ScriptedDemonstrator: waypoints_W must be (K>=1, 3), got {waypoints_W.shape}")
+        self._waypoints = waypoints_W
+        self._R_WE = R_WE
+        self._geometry_id = geometry_id
+        self._success_fn = success_fn
+        self._threshold = float(success_threshold_percentage)
+        self.DeclareAbstractInputPort("deformable_configuration",
+                                      AbstractValue.Make(GeometryConfigurationVector()))
+        self._state_index = self.DeclareDiscreteState(3)
+        self.DeclareAbstractOutputPort(
+            "X_WE_desired", lambda: AbstractValue.Make(RigidTransform()), self.CalcDesiredPose,
+            prerequisites_of_calc={self.xd_ticket()})
+        self.DeclareStateOutputPort("status", self._state_index)
+        self.DeclarePeriodicDiscreteUpdateEvent(period_sec=control_period_s, offset_sec=control_period_s,
+                                                update=self.UpdateStep)
+
+    @property
+    def num_waypoints(self) -> int:
+        """Number of waypoints (the step budget)."""
+        return self._waypoints.shape[0]
+
+    def vertices(self, context) -> np.ndarray:
+        """(V, 3) deformable vertices in world, metres, read from the input port."""
+        configuration = self.get_input_port(0).Eval(context)
+        return np.asarray(configuration.value(self._geometry_id)).reshape(-1, 3)
+
+    def UpdateStep(self, context, discrete_state) -> EventStatus:
+        """Advances one waypoint unless done; records the success percentage."""
+        step, done, _ = context.get_discrete_state(self._state_index).value()
+        success = float(self._success_fn(self.vertices(context)))
+        if not done:
+            if success >= self._threshold or step >= self.num_waypoints - 1:
+                done = 1.0
+            else:
+                step += 1.0
+        discrete_state.get_mutable_vector(self._state_index).SetFromVector([step, done, success])
+        return EventStatus.Succeeded()
+
+    def CalcDesiredPose(self, context, output) -> None:
+        """Writes the current waypoint's pose."""
+        step = int(context.get_discrete_state(self._state_index).value()[_STEP])
+        step = min(step, self.num_waypoints - 1)
+        output.set_value(RigidTransform(self._R_WE, self._waypoints[step]))

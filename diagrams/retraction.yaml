@@ -1,0 +1,67 @@
+# Surgical retraction (paper Sec. V-B-1): lift a tissue layer off a kidney until every
+# tissue point has passed the target plane that bisects the kidney along its long axis.
+# Loaded by defgoal_sys.scenario.load_scenario into defgoal_sys.scenario.Scenario;
+# unknown keys are rejected. Units are in the key names (m, deg, s, Pa, kg/m^3).
+task: retraction
+time_step_s: 0.02
+discrete_contact_approximation: sap
+gravity_m_s2: [0.0, 0.0, -9.81]
+cloud_max_points: 2048
+
+kidney:                       # adult human kidney ranges
+  length_m: {min: 0.10, max: 0.13}
+  width_m: {min: 0.05, max: 0.07}
+  thickness_m: {min: 0.03, max: 0.04}
+  yaw_deg: {min: -40.0, max: 40.0}
+  offset_x_m: {min: -0.01, max: 0.01}
+  offset_y_m: {min: -0.01, max: 0.01}
+  embed_fraction: 0.25        # share of the thickness below the base surface
+  resolution: 8
+  hydroelastic_modulus_pa: 1.0e7
+  hunt_crossley_dissipation_s_m: 5.0
+  friction: 0.5
+  margin_m: 2.0e-4
+
+tissue:                       # box-like layer, uniform sizes
+  length_fraction: {min: 0.55, max: 0.8}    # of the kidney length (its ends stay visible)
+  offset_x_fraction: {min: -0.08, max: 0.08} # shift along the kidney, share of its length
+  width_m: {min: 0.10, max: 0.12}           # from the anchored edge across the kidney
+  thickness_m: {min: 0.006, max: 0.009}
+  anchor_gap_m: {min: 0.008, max: 0.015}    # anchored edge to the kidney's side
+  yaw_deg: {min: -5.0, max: 5.0}            # relative to the kidney
+  divisions: [10, 8, 2]                     # 6 * nx * ny * nz tetrahedra (960)
+  youngs_modulus_pa: 3.0e4
+  poisson_ratio: 0.3
+  density_kg_m3: 100.0
+  material_model: linear_corotated
+  mass_damping_1_s: 0.0
+  stiffness_damping_s: 0.01
+  anchor: wall                # zero-displacement boundary condition on the anchored edge
+  anchor_width_m: 0.01
+  drape_clearance_m: 5.0e-4
+  drape_max_slope: 0.8         # steepest slope of the draped layer (rise over run)
+
+psm:
+  rcm_xyz_m: [0.0, 0.0, 0.17]
+  rcm_rpy_deg: [0.0, 0.0, 0.0]
+  kp: 0.0                     # joint PD gains; 0 = the PSM model's per-joint defaults
+  kd: 0.0
+  grasp_radius_m: 0.007
+
+cameras:
+  - name: overhead
+    xyz_m: [0.0, 0.22, 0.30]
+    target_xyz_m: [0.0, 0.0, 0.02]
+    width: 320
+    height: 240
+    fov_y_deg: 50.0
+    depth_range_m: [0.05, 1.5]
+
+demonstrator:
+  control_period_s: 0.05
+  step_m: 0.004
+  max_steps: 160
+  sweep_deg: 120.0
+  radius_scale: 0.92
+  settle_time_s: 0.3
+  success_threshold_percentage: 99.0

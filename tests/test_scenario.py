@@ -1,0 +1,83 @@
+"""Scenario loading and validation: every bad value names its key, value and expectation."""
+
+import textwrap
+
+import pytest
+
+from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides, project_point
+
+
+def test_default_retraction_scenario_loads():
+    scenario = load_scenario(task="retraction")
+    assert scenario.task == "retraction"
+    assert scenario.discrete_contact_approximation == "sap"
+    assert scenario.tissue.divisions == [10, 8, 2]
+    assert 0 < scenario.tissue.poisson_ratio < 0.5
+    assert scenario.kidney.length_m.min == pytest.approx(0.10)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "fragment"),
+    [
+        ({"kidney.length_m": {"min": -0.1, "max": 0.12}}, "kidney.length_m.min", "positive"),
+        ({"tissue.width_m": {"min": 0.12, "max": 0.10}}, "tissue.width_m", "min <= max"),
+        ({"tissue.poisson_ratio": 0.5}, "tissue.poisson_ratio", "[0, 0.5)"),
+        ({"tissue.poisson_ratio": 0.7}, "tissue.poisson_ratio", "[0, 0.5)"),
+        ({"tissue.divisions": [4, 0, 1]}, "tissue.divisions", "integers >= 1"),
+        ({"tissue.material_model": "rubber"}, "tissue.material_model", "one of"),
+        ({"time_step_s": 0.0}, "time_step_s", "positive"),
+        ({"discrete_contact_approximation": "tamsi"}, "discrete_contact_approximation", "one of"),
+        ({"cameras": [{"name": "away", "xyz_m": [0, 0, 0.3], "target_xyz_m": [0, 0, 1.0]}]},
+         "cameras[0]", "sees the kidney"),
+        ({"cameras": []}, "cameras", "at least one camera"),
+        ({"demonstrator.sweep_deg": 400}, "demonstrator.sweep_deg", "(0, 170]"),
+    ],
+)
+def test_invalid_values_name_key_value_and_expectation(overrides, key, fragment):
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(task="retraction", overrides=overrides)
+    message = str(info.value)
+    assert f"'{key}'" in message
+    assert fragment in message
+
+
+def test_unknown_key_is_rejected(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text(textwrap.dedent("""
+        task: retraction
+        tissue:
+          youngs_modulus_pa: 3.0e4
+          stiffnes: 2
+    """))
+    with pytest.raises(ScenarioError, match="stiffnes"):
+        load_scenario(path)
+
+
+def test_wrong_type_and_missing_file_are_rejected(tmp_path):
+    path = tmp_path / "typed.yaml"
+    path.write_text("time_step_s: fast\n")
+    with pytest.raises(ScenarioError, match="typed.yaml"):
+        load_scenario(path)
+    with pytest.raises(ScenarioError, match="does not exist"):
+        load_scenario(tmp_path / "nope.yaml")
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    with pytest.raises(ScenarioError, match="mapping"):
+        load_scenario(tmp_path / "list.yaml")
+
+
+def test_overrides_parse_yaml_values():
+    parsed = parse_overrides(["tissue.divisions=[4, 3, 1]", "time_step_s=0.01", "task=retraction"])
+    assert parsed == {"tissue.divisions": [4, 3, 1], "time_step_s": 0.01, "task": "retraction"}
+    with pytest.raises(ScenarioError, match="key=value"):
+        parse_overrides(["tissue.divisions"])
+    scenario = load_scenario(task="retraction", overrides=parsed)
+    assert scenario.tissue.divisions == [4, 3, 1]
+    assert scenario.time_step_s == 0.01
+
+
+def test_default_camera_sees_the_kidney_centre():
+    scenario = load_scenario(task="retraction")
+    camera = scenario.cameras[0]
+    pixel, depth = project_point(camera, [0.0, 0.0, 0.01])
+    assert depth > 0
+    assert 0 <= pixel[0] < camera.width and 0 <= pixel[1] < camera.height
