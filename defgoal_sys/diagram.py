@@ -41,6 +41,9 @@ from defgoal_sys.scene.builder import (
 from defgoal_sys.scene.mesh_io import write_obj, write_tet_vtk
 from defgoal_sys.scene.psm import AddPsm, MakePsmIkPlant, PsmHandles
 from defgoal_sys.systems.cloud_extractor import CameraModel, CloudExtractor
+from defgoal_sys.systems.frame_pose import FramePose
+from defgoal_sys.systems.goal_predictor import GoalPredictor
+from defgoal_sys.systems.shape_servo import ShapeServo
 from defgoal_sys.systems.scripted_demonstrator import ScriptedDemonstrator
 from defgoal_sys.tasks.retraction import (
     RetractionLayout,
@@ -173,7 +176,7 @@ def _add_ik(builder: DiagramBuilder, ik_plant: MultibodyPlant, ik_handles: PsmHa
 
 def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_dir: Path,
                           grasp_point_W: np.ndarray | None = None, meshcat: Meshcat | None = None,
-                          policy_builder=None) -> TaskDiagram:
+                          policy_builder=None, attach_grasp: bool = True) -> TaskDiagram:
     """Builds the retraction episode diagram.
 
     Args:
@@ -185,6 +188,9 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
         meshcat: Optional Meshcat to visualise in.
         policy_builder: Optional ``f(builder, handles_dict) -> system`` adding a learned
             policy whose ``X_WE_desired`` output drives the IK; ``None`` = scripted.
+        attach_grasp: ``False`` builds the sensing pass: no grasp constraint, the tool
+            parked below its RCM, the scripted policy holding it there (used to render
+            the initial clouds from which the goal and the grasp point are predicted).
 
     Returns:
         The :class:`TaskDiagram`.
@@ -217,12 +223,15 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
         top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]
         grasp_point_W = farthest_point_from_plane(top, layout)
     grasp_point_W = np.asarray(grasp_point_W, float)
-    q0 = solve_psm_configuration(ik_plant, ik_handles, grasp_point_W)
+    # Without a grasp (the sensing pass) the tool waits just below the RCM, out of view.
+    p_W_tip_start = grasp_point_W if attach_grasp else X_W_rcm.translation() - np.array([0.0, 0.0, 0.03])
+    q0 = solve_psm_configuration(ik_plant, ik_handles, p_W_tip_start)
     ik_context = ik_plant.CreateDefaultContext()
     ik_plant.SetPositions(ik_context, q0)
     X_W_tip0 = ik_handles.tool_tip_frame.CalcPoseInWorld(ik_context)
     X_W_body0 = ik_handles.tool_tip_frame.body().EvalPoseInWorld(ik_context)
-    _add_grasp_constraint(plant, tissue, psm, X_W_tip0, X_W_body0, scenario.psm.grasp_radius_m)
+    if attach_grasp:
+        _add_grasp_constraint(plant, tissue, psm, X_W_tip0, X_W_body0, scenario.psm.grasp_radius_m)
     plant.Finalize()
     RelabelModelPerception(plant, scene_graph, psm.model_instance, LABEL_ROBOT)
 
@@ -242,16 +251,19 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
     ik, _ = _add_ik(builder, ik_plant, ik_handles, plant, psm, scenario.time_step_s, q0)
     handles = {"plant": plant, "scene_graph": scene_graph, "tissue": tissue, "psm": psm,
                "layout": layout, "cloud_extractor": extractor, "grasp_point_W": grasp_point_W,
-               "X_W_tip0": X_W_tip0, "scenario": scenario}
+               "X_W_tip0": X_W_tip0, "X_B_tip": X_W_body0.inverse() @ X_W_tip0, "scenario": scenario}
     if policy_builder is None:
         demo = scenario.demonstrator
-        waypoints = retraction_waypoints(layout, grasp_point_W, step_m=demo.step_m, sweep_deg=demo.sweep_deg,
-                                         radius_scale=demo.radius_scale, max_steps=demo.max_steps)
+        if attach_grasp:
+            waypoints = retraction_waypoints(layout, grasp_point_W, step_m=demo.step_m, sweep_deg=demo.sweep_deg,
+                                             radius_scale=demo.radius_scale, max_steps=demo.max_steps)
+        else:
+            waypoints = X_W_tip0.translation()[None, :]
         policy = builder.AddNamedSystem("scripted_demonstrator", ScriptedDemonstrator(
             waypoints_W=waypoints, R_WE=X_W_tip0.rotation(), geometry_id=tissue.geometry_id,
             success_fn=lambda vertices: success_percentage(vertices, layout),
             success_threshold_percentage=demo.success_threshold_percentage,
-            control_period_s=demo.control_period_s))
+            control_period_s=demo.control_period_s, overshoot_steps=demo.overshoot_steps))
         builder.Connect(plant.get_deformable_body_configuration_output_port(), policy.get_input_port(0))
     else:
         policy = policy_builder(builder, handles)
@@ -264,6 +276,42 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
     return TaskDiagram(diagram=diagram, plant=plant, scene_graph=scene_graph, tissue=tissue, psm=psm,
                        layout=layout, cameras=cameras, cloud_extractor=extractor, policy=policy,
                        q0=q0, grasp_point_W=grasp_point_W, meshcat=meshcat)
+
+
+def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: np.ndarray | None = None):
+    """A ``policy_builder`` wiring GoalPredictor (DefGoalNet) into ShapeServo (DeformerNet).
+
+    Args:
+        goal_predictor: Object with ``predict(current_W, context_W)`` (pipeline or client).
+        servo: Object with ``predict(current_W, goal_W, p_manip_W)`` (pipeline or client).
+        servo_config: The scenario's :class:`defgoal_sys.scenario.ServoConfig`.
+        fixed_goal_W: Optional (K, 3) goal replacing the prediction (``--goal oracle``).
+
+    Returns:
+        ``f(builder, handles) -> ShapeServo``.
+    """
+
+    def build(builder: DiagramBuilder, handles: dict):
+        plant = handles["plant"]
+        extractor = handles["cloud_extractor"]
+        body = handles["psm"].tool_tip_frame.body()
+        tool_pose = builder.AddNamedSystem("tool_tip_pose", FramePose(
+            body_index=body.index(), X_BF=handles["X_B_tip"]))
+        builder.Connect(plant.get_body_poses_output_port(), tool_pose.get_input_port(0))
+        predictor = builder.AddNamedSystem("goal_predictor", GoalPredictor(
+            goal_predictor, fixed_goal_W=fixed_goal_W))
+        builder.Connect(extractor.GetOutputPort("object_cloud_W"), predictor.GetInputPort("object_cloud_W"))
+        builder.Connect(extractor.GetOutputPort("context_cloud_W"), predictor.GetInputPort("context_cloud_W"))
+        shape_servo = builder.AddNamedSystem("shape_servo", ShapeServo(
+            servo, control_period_s=servo_config.control_period_s, max_step_m=servo_config.max_step_m,
+            small_step_m=servo_config.small_step_m, shape_tolerance_m=servo_config.shape_tolerance_m,
+            max_steps=servo_config.max_steps, min_steps=servo_config.min_steps))
+        builder.Connect(extractor.GetOutputPort("object_cloud_W"), shape_servo.GetInputPort("object_cloud_W"))
+        builder.Connect(predictor.GetOutputPort("goal_cloud_W"), shape_servo.GetInputPort("goal_cloud_W"))
+        builder.Connect(tool_pose.get_output_port(0), shape_servo.GetInputPort("X_WE_measured"))
+        return shape_servo
+
+    return build
 
 
 def InitializeTaskContext(task: TaskDiagram, context) -> None:

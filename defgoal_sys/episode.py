@@ -233,14 +233,11 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
 def scripted_status_fn(task: TaskDiagram):
     """Reads the scripted demonstrator's ``status`` port as ``(steps, done, reason)``."""
     port = task.policy.GetOutputPort("status")
-    threshold = None
+    threshold = task.policy.success_threshold_percentage
 
     def status(context):
-        steps, done, success = port.Eval(task.policy.GetMyContextFromRoot(context))
-        nonlocal threshold
-        if threshold is None:
-            threshold = task.policy._threshold  # noqa: SLF001 - same package
-        reason = "success" if success >= threshold else "step_budget"
+        steps, done, success, overshoot = port.Eval(task.policy.GetMyContextFromRoot(context))
+        reason = "success" if (success >= threshold or overshoot > 0) else "step_budget"
         return int(steps), bool(done), reason
 
     return status
@@ -271,4 +268,120 @@ def run_scripted_retraction(scenario: Scenario, seed: int, *, meshcat: Meshcat |
             status_fn=scripted_status_fn(task), progress=progress)
     result.build_time_s = build_time
     result.wall_time_s = time.perf_counter() - start
+    return result, artifacts, params
+
+
+def servo_status_fn(task: TaskDiagram):
+    """Reads the ShapeServo's ``status`` port as ``(steps, done, reason)``."""
+    from defgoal_sys.systems.shape_servo import REASONS
+
+    port = task.policy.GetOutputPort("status")
+
+    def status(context):
+        steps, done, reason, _ = port.Eval(task.policy.GetMyContextFromRoot(context))
+        return int(steps), bool(done), REASONS.get(float(reason), "running")
+
+    return status
+
+
+def sense_initial_clouds(scenario: Scenario, params: RetractionParams, workdir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Renders the scene before anything moves (tool parked) -> (object, context) clouds."""
+    sensing = MakeRetractionDiagram(scenario, params, mesh_dir=workdir / "sensing", attach_grasp=False)
+    context = sensing.diagram.CreateDefaultContext()
+    InitializeTaskContext(sensing, context)
+    return _clouds(sensing, context)
+
+
+def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarray, context_cloud_W: np.ndarray,
+                        *, fixed_goal_W: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Runs the GoalPredictor and GraspSelector systems on the initial clouds.
+
+    Args:
+        goal_predictor: DefGoalNet pipeline or client (``predict(current, context)``).
+        grasp_selector: Dense-predictor pipeline or client (``predict(current, goal, mode)``).
+        object_cloud_W: (N, 3) initial tissue cloud.
+        context_cloud_W: (M, 3) initial context cloud.
+        fixed_goal_W: Optional oracle goal (skips the prediction).
+
+    Returns:
+        ``(goal_cloud_W (K, 3), p_grasp_W (3,))``.
+    """
+    from defgoal_sys.systems.goal_predictor import GoalPredictor
+    from defgoal_sys.systems.grasp_selector import GraspSelector
+
+    predictor = GoalPredictor(goal_predictor, fixed_goal_W=fixed_goal_W)
+    predictor_context = predictor.CreateDefaultContext()
+    predictor.GetInputPort("object_cloud_W").FixValue(predictor_context, object_cloud_W)
+    predictor.GetInputPort("context_cloud_W").FixValue(predictor_context, context_cloud_W)
+    predictor.ExecuteInitializationEvents(predictor_context)
+    goal = np.array(predictor.GetOutputPort("goal_cloud_W").Eval(predictor_context), np.float32)
+    selector = GraspSelector(grasp_selector)
+    selector_context = selector.CreateDefaultContext()
+    selector.GetInputPort("object_cloud_W").FixValue(selector_context, object_cloud_W)
+    selector.GetInputPort("goal_cloud_W").FixValue(selector_context, goal)
+    p_grasp = selector.GetOutputPort("p_grasp_W").Eval(selector_context)[:3].copy()
+    return goal, p_grasp
+
+
+def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
+                           policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
+                           reference_goal_W: np.ndarray | None = None, meshcat: Meshcat | None = None,
+                           progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
+    """The learned pipeline: sense, predict the goal (DefGoalNet), pick the grasp (dense
+    predictor), then servo (DeformerNet) through differential IK.
+
+    Args:
+        scenario: The retraction scenario.
+        seed: Scene seed.
+        goal_predictor: ``predict(current_W, context_W) -> goal_W``.
+        servo: ``predict(current_W, goal_W, p_manip_W) -> (delta_p_W, delta_R_W)``.
+        grasp_selector: ``predict(current_W, goal_W, mode) -> (1, 3)``.
+        policy_name: Reported policy name.
+        oracle_goal_W: Use this goal instead of the prediction (``--goal oracle``).
+        reference_goal_W: The demonstrated goal of this configuration, if known: the
+            result then reports the goal Chamfer (predicted vs. demonstrated).
+        meshcat: Optional live visualisation.
+        progress: Optional ``f(step, max_steps)``.
+
+    Returns:
+        ``(result, artifacts, params)``.
+    """
+    from defgoal_sys.diagram import LearnedPolicyBuilder
+    from defgoal_sys.ops.chamfer import chamfer_distance
+
+    start = time.perf_counter()
+    params = sample_retraction_params(scenario, seed)
+    with episode_workdir() as workdir:
+        object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
+        goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,
+                                            fixed_goal_W=oracle_goal_W)
+        task = MakeRetractionDiagram(
+            scenario, params, mesh_dir=workdir / "episode", grasp_point_W=p_grasp, meshcat=meshcat,
+            policy_builder=LearnedPolicyBuilder(goal_predictor=goal_predictor, servo=servo,
+                                                servo_config=scenario.servo, fixed_goal_W=goal))
+        build_time = time.perf_counter() - start
+        result, artifacts = run_episode(
+            task, seed=seed, policy_name=policy_name, max_steps=scenario.servo.max_steps + 2,
+            control_period_s=scenario.servo.control_period_s, settle_time_s=scenario.servo.settle_time_s,
+            status_fn=servo_status_fn(task), progress=progress)
+    artifacts.initial_object_cloud, artifacts.context_cloud = object_cloud, context_cloud
+    result.build_time_s = build_time
+    result.wall_time_s = time.perf_counter() - start
+    result.extra["goal_source"] = "oracle" if oracle_goal_W is not None else "predicted"
+    result.extra["p_grasp_W"] = [float(v) for v in p_grasp]
+    if len(artifacts.final_object_cloud):
+        import torch
+
+        final_to_goal = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None],
+                                         torch.from_numpy(goal)[None])
+        result.extra["final_to_goal_chamfer_m2"] = float(final_to_goal.sum_sq_m2[0])
+        result.extra["final_to_goal_mean_nn_mm"] = 1e3 * float(final_to_goal.mean_nn_m[0])
+    if reference_goal_W is not None:
+        import torch
+
+        goal_error = chamfer_distance(torch.from_numpy(goal)[None],
+                                      torch.from_numpy(np.asarray(reference_goal_W, np.float32))[None])
+        result.extra["goal_chamfer_m2"] = float(goal_error.sum_sq_m2[0])
+        result.extra["goal_mean_nn_mm"] = 1e3 * float(goal_error.mean_nn_m[0])
+    artifacts.goal_cloud_W = goal
     return result, artifacts, params

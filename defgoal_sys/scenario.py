@@ -137,6 +137,21 @@ class DemonstratorConfig:
     radius_scale: float = 0.92
     settle_time_s: float = 0.3
     success_threshold_percentage: float = 99.0
+    # Steps taken past the first success, so the flap ends securely beyond the plane.
+    overshoot_steps: int = 6
+
+
+@dataclasses.dataclass
+class ServoConfig:
+    """The learned closed loop (DeformerNet shape servo), FACTS.md section 2."""
+
+    control_period_s: float = 0.1
+    max_step_m: float = 0.01
+    small_step_m: float = 0.006
+    shape_tolerance_m: float = 0.002
+    max_steps: int = 60
+    min_steps: int = 3
+    settle_time_s: float = 0.3
 
 
 @dataclasses.dataclass
@@ -155,6 +170,7 @@ class Scenario:
     psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
     cameras: list[CameraConfig] = dataclasses.field(default_factory=lambda: [CameraConfig()])
     demonstrator: DemonstratorConfig = dataclasses.field(default_factory=DemonstratorConfig)
+    servo: ServoConfig = dataclasses.field(default_factory=ServoConfig)
 
 
 def _fail(key: str, value: object, expected: str) -> None:
@@ -344,8 +360,19 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("demonstrator.radius_scale", demo.radius_scale, "a value in [0.3, 1.2]")
     if demo.settle_time_s < 0:
         _fail("demonstrator.settle_time_s", demo.settle_time_s, ">= 0")
+    if demo.overshoot_steps < 0:
+        _fail("demonstrator.overshoot_steps", demo.overshoot_steps, "an integer >= 0")
     if not 0 < demo.success_threshold_percentage <= 100:
         _fail("demonstrator.success_threshold_percentage", demo.success_threshold_percentage, "(0, 100]")
+    servo = scenario.servo
+    for name in ("control_period_s", "max_step_m", "small_step_m", "shape_tolerance_m"):
+        _check_positive(f"servo.{name}", getattr(servo, name))
+    if servo.control_period_s < scenario.time_step_s:
+        _fail("servo.control_period_s", servo.control_period_s, f">= time_step_s ({scenario.time_step_s})")
+    if servo.max_steps < 1 or servo.min_steps < 0:
+        _fail("servo.max_steps/min_steps", (servo.max_steps, servo.min_steps), "max_steps >= 1, min_steps >= 0")
+    if servo.settle_time_s < 0:
+        _fail("servo.settle_time_s", servo.settle_time_s, ">= 0")
     return scenario
 
 

@@ -65,3 +65,13 @@ demonstrator:
   radius_scale: 0.92
   settle_time_s: 0.3
   success_threshold_percentage: 99.0
+  overshoot_steps: 6          # keep going this many steps after first success
+
+servo:                        # learned closed loop (DeformerNet), replans every period
+  control_period_s: 0.1
+  max_step_m: 0.01            # bound on the commanded tool-tip translation per period
+  small_step_m: 0.006         # stop when every predicted |translation| component is below
+  shape_tolerance_m: 0.002    # stop when the goal mean-NN distance is below
+  max_steps: 60
+  min_steps: 3
+  settle_time_s: 0.3

@@ -12,6 +12,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 _STEP = 0
 _DONE = 1
 _SUCCESS = 2
+_OVERSHOOT = 3
 
 
 class ScriptedDemonstrator(LeafSystem):
@@ -30,12 +31,12 @@ class ScriptedDemonstrator(LeafSystem):
         - X_WE_desired
         - status
 
-    ``status`` is ``[steps_taken, done (0/1), success_percentage]``.
+    ``status`` is ``[steps_taken, done (0/1), success_percentage, overshoot_steps_taken]``.
     """
 
     def __init__(self, *, waypoints_W: np.ndarray, R_WE: RotationMatrix, geometry_id,
                  success_fn: Callable[[np.ndarray], float], success_threshold_percentage: float,
-                 control_period_s: float) -> None:
+                 control_period_s: float, overshoot_steps: int = 0) -> None:
         """Declares ports, the discrete state and the periodic update.
 
         Args:
@@ -45,6 +46,8 @@ class ScriptedDemonstrator(LeafSystem):
             success_fn: (V, 3) vertices in world -> success percentage in [0, 100].
             success_threshold_percentage: Stop once success reaches this.
             control_period_s: Period of the waypoint updates.
+            overshoot_steps: Waypoints to keep going after success is first reached, so the
+                object ends securely past the goal rather than balanced on its edge.
         """
         super().__init__()
         waypoints_W = np.asarray(waypoints_W, float)
@@ -55,9 +58,10 @@ class ScriptedDemonstrator(LeafSystem):
         self._geometry_id = geometry_id
         self._success_fn = success_fn
         self._threshold = float(success_threshold_percentage)
+        self._overshoot_steps = int(overshoot_steps)
         self.DeclareAbstractInputPort("deformable_configuration",
                                       AbstractValue.Make(GeometryConfigurationVector()))
-        self._state_index = self.DeclareDiscreteState(3)
+        self._state_index = self.DeclareDiscreteState(4)
         self.DeclareAbstractOutputPort(
             "X_WE_desired", lambda: AbstractValue.Make(RigidTransform()), self.CalcDesiredPose,
             prerequisites_of_calc={self.xd_ticket()})
@@ -75,16 +79,23 @@ class ScriptedDemonstrator(LeafSystem):
         configuration = self.get_input_port(0).Eval(context)
         return np.asarray(configuration.value(self._geometry_id)).reshape(-1, 3)
 
+    @property
+    def success_threshold_percentage(self) -> float:
+        """The success percentage at which the demonstrator stops advancing."""
+        return self._threshold
+
     def UpdateStep(self, context, discrete_state) -> EventStatus:
         """Advances one waypoint unless done; records the success percentage."""
-        step, done, _ = context.get_discrete_state(self._state_index).value()
+        step, done, _, overshoot = context.get_discrete_state(self._state_index).value()
         success = float(self._success_fn(self.vertices(context)))
         if not done:
-            if success >= self._threshold or step >= self.num_waypoints - 1:
+            reached = success >= self._threshold or overshoot > 0
+            if step >= self.num_waypoints - 1 or (reached and overshoot >= self._overshoot_steps):
                 done = 1.0
             else:
                 step += 1.0
-        discrete_state.get_mutable_vector(self._state_index).SetFromVector([step, done, success])
+                overshoot += 1.0 if reached else 0.0
+        discrete_state.get_mutable_vector(self._state_index).SetFromVector([step, done, success, overshoot])
         return EventStatus.Succeeded()
 
     def CalcDesiredPose(self, context, output) -> None:

@@ -1,0 +1,132 @@
+"""ShapeServo: DeformerNet as a Drake system (closed-loop tool-tip pose commands)."""
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.math import SpatialVelocity
+from pydrake.systems.framework import EventStatus, LeafSystem
+
+from defgoal_sys.ops.chamfer import chamfer_distance
+
+# Termination codes in the status output.
+RUNNING = 0.0
+DONE_SMALL_STEP = 1.0
+DONE_SHAPE_REACHED = 2.0
+DONE_STEP_BUDGET = 3.0
+REASONS = {RUNNING: "running", DONE_SMALL_STEP: "small_step", DONE_SHAPE_REACHED: "shape_reached",
+           DONE_STEP_BUDGET: "step_budget"}
+
+
+def _chamfer_mean_nn_m(a: np.ndarray, b: np.ndarray) -> float:
+    import torch
+
+    result = chamfer_distance(torch.from_numpy(np.ascontiguousarray(a, np.float32))[None],
+                              torch.from_numpy(np.ascontiguousarray(b, np.float32))[None])
+    return float(result.mean_nn_m[0])
+
+
+class ShapeServo(LeafSystem):
+    """Replans a bounded tool-tip step toward the goal shape every control period.
+
+    .. pydrake_system::
+
+        name: ShapeServo
+        input_ports:
+        - object_cloud_W
+        - goal_cloud_W
+        - X_WE_measured
+        output_ports:
+        - X_WE_desired
+        - status
+
+    Each period the policy (``predict(current_W, goal_W, p_manip_W (A, 3)) ->
+    (delta_p_W (A, 3) m, delta_R_W (A, 3, 3))``, e.g.
+    :class:`defgoal_sys.nets.deformernet.ServoPipeline` or a Zenoh action client) gets the
+    current cloud, the goal and the manipulation point (the grasped point moves with the
+    tool tip, so it is the measured tool-tip position), and the command becomes the
+    measured pose moved by the predicted delta, clipped to ``max_step_m`` /
+    ``max_rotation_rad``. It terminates when every predicted translation component is at
+    most ``small_step_m`` (FACTS: 6 mm), when the mean nearest-neighbour distance to the
+    goal is below ``shape_tolerance_m``, or after ``max_steps``; then it holds the pose.
+    ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
+    """
+
+    def __init__(self, policy, *, control_period_s: float, max_step_m: float = 0.01,
+                 max_rotation_rad: float = 0.05, small_step_m: float = 0.006,
+                 shape_tolerance_m: float = 0.002, max_steps: int = 100, min_steps: int = 3,
+                 use_rotation: bool = False) -> None:
+        """Declares ports, state and the periodic update.
+
+        Args:
+            policy: Object with ``predict(current_W, goal_W, p_manip_W)``.
+            control_period_s: Replanning period.
+            max_step_m: Bound on the commanded translation per period.
+            max_rotation_rad: Bound on the commanded rotation per period.
+            small_step_m: Terminate when every predicted |translation| component is below.
+            shape_tolerance_m: Terminate when the goal mean-NN distance is below.
+            max_steps: Step budget.
+            min_steps: Steps before the small-step test applies.
+            use_rotation: Apply the predicted rotation (else hold the orientation).
+        """
+        super().__init__()
+        self._policy = policy
+        self._max_step = float(max_step_m)
+        self._max_rotation = float(max_rotation_rad)
+        self._small_step = float(small_step_m)
+        self._tolerance = float(shape_tolerance_m)
+        self._max_steps = int(max_steps)
+        self._min_steps = int(min_steps)
+        self._use_rotation = bool(use_rotation)
+        empty = AbstractValue.Make(np.zeros((0, 3), np.float32))
+        self.DeclareAbstractInputPort("object_cloud_W", empty.Clone())
+        self.DeclareAbstractInputPort("goal_cloud_W", empty.Clone())
+        self.DeclareAbstractInputPort("X_WE_measured", AbstractValue.Make(RigidTransform()))
+        self._command_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
+        self._status_index = self.DeclareDiscreteState(4)
+        self.DeclareStateOutputPort("X_WE_desired", self._command_index)
+        self.DeclareStateOutputPort("status", self._status_index)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self.Initialize)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period_sec=control_period_s, offset_sec=control_period_s,
+                                                    update=self.UpdateCommand)
+
+    def Initialize(self, context, state) -> EventStatus:
+        """Starts by holding the measured pose."""
+        state.get_mutable_abstract_state(int(self._command_index)).set_value(
+            RigidTransform(self.get_input_port(2).Eval(context)))
+        return EventStatus.Succeeded()
+
+    def _bounded(self, X_WE: RigidTransform, delta_p: np.ndarray, delta_R: np.ndarray) -> RigidTransform:
+        step = np.asarray(delta_p, float)
+        norm = np.linalg.norm(step)
+        if norm > self._max_step:
+            step = step * (self._max_step / norm)
+        rotation = X_WE.rotation()
+        if self._use_rotation:
+            angle_axis = RotationMatrix(delta_R).ToAngleAxis()
+            angle = min(angle_axis.angle(), self._max_rotation)
+            rotation = RotationMatrix(type(angle_axis)(angle, angle_axis.axis())) @ rotation
+        return RigidTransform(rotation, X_WE.translation() + step)
+
+    def UpdateCommand(self, context, state) -> EventStatus:
+        """One replanning step."""
+        steps, done, reason, _ = context.get_discrete_state(self._status_index).value()
+        current = np.array(self.get_input_port(0).Eval(context), np.float32, copy=True)
+        goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
+        X_WE = RigidTransform(self.get_input_port(2).Eval(context))
+        error = _chamfer_mean_nn_m(current, goal) if len(current) and len(goal) else float("nan")
+        if not done:
+            if error < self._tolerance:
+                done, reason = 1.0, DONE_SHAPE_REACHED
+            elif steps >= self._max_steps:
+                done, reason = 1.0, DONE_STEP_BUDGET
+            else:
+                delta_p, delta_R = self._policy.predict(current, goal, X_WE.translation()[None, :])
+                delta_p = np.asarray(delta_p, float)[0]
+                if steps >= self._min_steps and np.all(np.abs(delta_p) <= self._small_step):
+                    done, reason = 1.0, DONE_SMALL_STEP
+                else:
+                    command = self._bounded(X_WE, delta_p, np.asarray(delta_R, float)[0])
+                    state.get_mutable_abstract_state(int(self._command_index)).set_value(command)
+                    steps += 1.0
+        state.get_mutable_discrete_state(int(self._status_index)).set_value([steps, done, reason, error])
+        return EventStatus.Succeeded()
