@@ -176,7 +176,8 @@ def _add_ik(builder: DiagramBuilder, ik_plant: MultibodyPlant, ik_handles: PsmHa
 
 def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_dir: Path,
                           grasp_point_W: np.ndarray | None = None, meshcat: Meshcat | None = None,
-                          policy_builder=None, attach_grasp: bool = True) -> TaskDiagram:
+                          policy_builder=None, attach_grasp: bool = True,
+                          demonstrator_waypoints_W: np.ndarray | None = None) -> TaskDiagram:
     """Builds the retraction episode diagram.
 
     Args:
@@ -191,6 +192,8 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
         attach_grasp: ``False`` builds the sensing pass: no grasp constraint, the tool
             parked below its RCM, the scripted policy holding it there (used to render
             the initial clouds from which the goal and the grasp point are predicted).
+        demonstrator_waypoints_W: Optional (K, 3) path for the scripted policy instead of
+            the retraction rule (random-action data); it then runs to the path's end.
 
     Returns:
         The :class:`TaskDiagram`.
@@ -254,7 +257,10 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
                "X_W_tip0": X_W_tip0, "X_B_tip": X_W_body0.inverse() @ X_W_tip0, "scenario": scenario}
     if policy_builder is None:
         demo = scenario.demonstrator
-        if attach_grasp:
+        threshold = demo.success_threshold_percentage
+        if demonstrator_waypoints_W is not None:
+            waypoints, threshold = np.asarray(demonstrator_waypoints_W, float), 101.0
+        elif attach_grasp:
             waypoints = retraction_waypoints(layout, grasp_point_W, step_m=demo.step_m, sweep_deg=demo.sweep_deg,
                                              radius_scale=demo.radius_scale, max_steps=demo.max_steps)
         else:
@@ -262,15 +268,19 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
         policy = builder.AddNamedSystem("scripted_demonstrator", ScriptedDemonstrator(
             waypoints_W=waypoints, R_WE=X_W_tip0.rotation(), geometry_id=tissue.geometry_id,
             success_fn=lambda vertices: success_percentage(vertices, layout),
-            success_threshold_percentage=demo.success_threshold_percentage,
+            success_threshold_percentage=threshold,
             control_period_s=demo.control_period_s, overshoot_steps=demo.overshoot_steps))
         builder.Connect(plant.get_deformable_body_configuration_output_port(), policy.get_input_port(0))
     else:
         policy = policy_builder(builder, handles)
     builder.Connect(policy.GetOutputPort("X_WE_desired"), ik.GetInputPort("X_AE_desired"))
     if meshcat is not None:
+        from defgoal_sys.visualization import AddMeshcatInspection  # MeshCat-only dependency
+
         MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat,
                                        MeshcatVisualizerParams(role=Role.kIllustration))
+        AddMeshcatInspection(builder, meshcat, handles, tissue_rgba=TISSUE_RGBA, grasp_held=attach_grasp,
+                             target_path_W=waypoints if policy_builder is None else None)
     diagram = builder.Build()
     diagram.set_name(f"{scenario.task}_diagram")
     return TaskDiagram(diagram=diagram, plant=plant, scene_graph=scene_graph, tissue=tissue, psm=psm,

@@ -100,6 +100,9 @@ class EpisodeArtifacts:
         final_vertices_W: (V, 3) final tissue mesh vertices.
         grasp_point_W: (3,) manipulation point.
         tool_tip_trajectory_W: (S, 3) commanded tool-tip positions per control step.
+        recorded_tool_poses_W: (R, 4, 4) measured tool-tip poses at the recorded clouds
+            (``waypoint_clouds[i]`` was taken at ``recorded_tool_poses_W[i]``).
+        goal_cloud_W: (K, 3) the goal the policy servoed to (learned policies), else empty.
     """
 
     initial_object_cloud: np.ndarray
@@ -109,6 +112,8 @@ class EpisodeArtifacts:
     final_vertices_W: np.ndarray
     grasp_point_W: np.ndarray
     tool_tip_trajectory_W: np.ndarray
+    recorded_tool_poses_W: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
+    goal_cloud_W: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
 class Divergence(RuntimeError):
@@ -180,6 +185,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     plant = task.plant
     initial_cloud, context_cloud = _clouds(task, context)
     waypoint_clouds = [initial_cloud]
+    tool_poses = [_tool_pose(task, context)]
     trajectory = []
     reason, diverged, steps = "step_budget", False, 0
     sim_start = time.perf_counter()
@@ -195,6 +201,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
                 progress(step, max_steps)
             if (step + 1) % record_every == 0:
                 waypoint_clouds.append(_clouds(task, context)[0])
+                tool_poses.append(_tool_pose(task, context))
             if done:
                 reason = why
                 break
@@ -217,6 +224,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         mesh_success = success_percentage(vertices, task.layout)
         cloud_success = success_percentage(final_cloud, task.layout)
     waypoint_clouds.append(final_cloud)
+    tool_poses.append(_tool_pose(task, context))
     result = EpisodeResult(
         task="retraction", policy=policy_name, seed=int(seed), success_percentage=mesh_success,
         success_percentage_cloud=cloud_success, sim_time_s=float(context.get_time()),
@@ -226,8 +234,15 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     artifacts = EpisodeArtifacts(
         initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
         waypoint_clouds=waypoint_clouds, final_vertices_W=vertices, grasp_point_W=task.grasp_point_W.copy(),
-        tool_tip_trajectory_W=np.array(trajectory).reshape(-1, 3))
+        tool_tip_trajectory_W=np.array(trajectory).reshape(-1, 3),
+        recorded_tool_poses_W=np.array(tool_poses))
     return result, artifacts
+
+
+def _tool_pose(task: TaskDiagram, context) -> np.ndarray:
+    """(4, 4) measured tool-tip pose in world."""
+    plant_context = task.plant.GetMyContextFromRoot(context)
+    return task.psm.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4()
 
 
 def scripted_status_fn(task: TaskDiagram):

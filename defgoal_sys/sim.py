@@ -9,21 +9,38 @@ Logs go to stderr; with ``--json`` the last line on stdout is the episode's JSON
 import argparse
 import logging
 import sys
+from pathlib import Path
 
 from tqdm import tqdm
 
 from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
 
 LOGGER = logging.getLogger("defgoal_sys.sim")
-POLICIES = ("scripted",)
+POLICIES = ("learned", "scripted", "zenoh")
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
+CHECKPOINT_NAMES = ("{task}_defgoalnet.pt", "{task}_deformernet.pt", "{task}_dense_predictor.pt")
+
+
+def shipped_checkpoints_exist(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) -> bool:
+    """Whether the learned pipeline's three checkpoints are present for ``task``."""
+    return all((checkpoint_dir / name.format(task=task)).is_file() for name in CHECKPOINT_NAMES)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.sim", description=__doc__.splitlines()[0])
     parser.add_argument("task", choices=("retraction",), help="task to run")
-    parser.add_argument("--policy", choices=POLICIES, default="scripted",
-                        help="who drives the PSM (default: %(default)s)")
+    parser.add_argument("--policy", choices=POLICIES, default=None,
+                        help="who drives the PSM: the learned pipeline from the shipped checkpoints "
+                             "(default when they exist), the scripted demonstrator, or the learned "
+                             "pipeline served over Zenoh")
+    parser.add_argument("--goal", choices=("predicted", "oracle"), default="predicted",
+                        help="learned policies: DefGoalNet's goal, or the demonstrator's real final "
+                             "shape of this scene (separates goal error from control error)")
+    parser.add_argument("--checkpoints", type=Path, default=CHECKPOINT_DIR, help="checkpoint folder")
+    parser.add_argument("--zenoh-config", default=None, help="--policy zenoh: client json5 config")
+    parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                        help="--policy zenoh: endpoint to connect to (e.g. tcp/127.0.0.1:7447)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
     parser.add_argument("--scenario", default=None, help="scenario YAML (default: diagrams/<task>.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
@@ -31,21 +48,81 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--json", action="store_true", help="print the result as one JSON line last")
     parser.add_argument("--meshcat", action="store_true", help="serve a live MeshCat view on 127.0.0.1")
     parser.add_argument("--meshcat-port", type=int, default=7000, help="first MeshCat port to try")
+    parser.add_argument("--meshcat-wait", action="store_true",
+                        help="keep the MeshCat server up after the episode until Ctrl-C (implies --meshcat)")
+    parser.add_argument("--record", type=Path, default=None, metavar="FILE.html",
+                        help="write a self-contained MeshCat HTML replaying the episode, tissue "
+                             "deformation included (implies a MeshCat server on 127.0.0.1)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
 
 def _make_meshcat(port: int):
-    from pydrake.geometry import Meshcat, MeshcatParams
+    from defgoal_sys.visualization import make_meshcat
 
-    params = MeshcatParams()
-    params.host = "127.0.0.1"
-    params.port = port
-    meshcat = Meshcat(params)
-    LOGGER.info("MeshCat: %s", meshcat.web_url())
+    meshcat = make_meshcat(port)  # 127.0.0.1 only; tries the following ports when taken
     print(f"MeshCat: {meshcat.web_url()}", file=sys.stderr, flush=True)
     return meshcat
+
+
+def _finish_meshcat(args, meshcat, recording, result) -> None:
+    """Writes the ``--record`` HTML (its path goes into the JSON) and honours ``--meshcat-wait``."""
+    if recording is not None:
+        summary = recording.finish(args.record)
+        result.extra["recording_html"] = str(summary.path)
+        print(f"MeshCat recording: {summary.path} ({summary.size_bytes / 1e6:.2f} MB, "
+              f"{summary.frames.get('tissue', 0)} tissue frames)", file=sys.stderr, flush=True)
+    if args.json:
+        print(result.to_json(), flush=True)
+    if args.meshcat_wait and meshcat is not None:
+        import time
+
+        print(f"MeshCat: {meshcat.web_url()} (serving until Ctrl-C)", file=sys.stderr, flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            LOGGER.info("MeshCat: stopped")
+
+
+class PolicyUnavailable(RuntimeError):
+    """The requested policy cannot run (missing checkpoints, no Zenoh service)."""
+
+
+def _run(args, scenario, policy: str, meshcat, progress):
+    from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
+
+    if policy == "scripted":
+        return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
+    oracle = None
+    if args.goal == "oracle":
+        LOGGER.info("oracle goal: running the demonstrator on seed %d first", args.seed)
+        oracle = run_scripted_retraction(scenario, args.seed)[1].final_object_cloud
+    if policy == "learned":
+        from defgoal_sys.nets.errors import CheckpointError
+        from defgoal_sys.services.models import ModelLoadError, load_pipelines
+
+        try:
+            pipelines = load_pipelines(args.task, args.checkpoints)
+        except (CheckpointError, ModelLoadError) as error:
+            raise PolicyUnavailable(f"cannot load the learned pipeline: {error}") from error
+        return run_learned_retraction(
+            scenario, args.seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
+            grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, meshcat=meshcat,
+            progress=progress)[0]
+    from defgoal_sys.client import ActionClient, ClientError, GoalClient, GraspClient, open_client_session
+
+    with open_client_session(args.zenoh_config, connect=args.zenoh_connect) as session:
+        clients = [GoalClient(session, args.task), ActionClient(session, args.task), GraspClient(session, args.task)]
+        try:
+            for client in clients:
+                client.wait_until_available(timeout=10.0)
+        except ClientError as error:
+            raise PolicyUnavailable(f"Zenoh services for {args.task!r} not reachable: {error}") from error
+        return run_learned_retraction(
+            scenario, args.seed, goal_predictor=clients[0], servo=clients[1], grasp_selector=clients[2],
+            policy_name="zenoh", oracle_goal_W=oracle, meshcat=meshcat, progress=progress)[0]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -58,9 +135,18 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    from defgoal_sys.episode import run_scripted_retraction
+    if args.record is not None and args.record.suffix.lower() not in (".html", ".htm"):
+        print(f"error: --record expects a FILE.html path, got {str(args.record)!r}", file=sys.stderr)
+        return 2
+    policy = args.policy or ("learned" if shipped_checkpoints_exist(args.task, args.checkpoints) else "scripted")
+    if args.policy is None and policy == "scripted":
+        LOGGER.warning("no trained checkpoints in %s: running the scripted demonstrator", args.checkpoints)
+    meshcat = _make_meshcat(args.meshcat_port) if (args.meshcat or args.meshcat_wait or args.record) else None
+    recording = None
+    if args.record is not None:
+        from defgoal_sys.visualization import start_episode_recording
 
-    meshcat = _make_meshcat(args.meshcat_port) if args.meshcat else None
+        recording = start_episode_recording(meshcat)
     bar = None if args.no_progress else tqdm(desc=f"{args.task} seed {args.seed}", unit="step", file=sys.stderr)
 
     def progress(step: int, total: int) -> None:
@@ -69,15 +155,17 @@ def main(argv: list[str] | None = None) -> int:
             bar.update(step + 1 - bar.n)
 
     try:
-        result, _, _ = run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)
+        result = _run(args, scenario, policy, meshcat, progress)
+    except PolicyUnavailable as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     finally:
         if bar is not None:
             bar.close()
     LOGGER.info("seed %d: success %.1f%% (mesh), %.1f%% (cloud), %s, sim %.2f s in %.2f s wall",
                 result.seed, result.success_percentage, result.success_percentage_cloud, result.reason,
                 result.sim_time_s, result.wall_time_s)
-    if args.json:
-        print(result.to_json(), flush=True)
+    _finish_meshcat(args, meshcat, recording, result)
     return 0
 
 

@@ -46,5 +46,8 @@ class GraspSelector(LeafSystem):
         """Runs the selector on the current inputs."""
         current = np.array(self.get_input_port(0).Eval(context), np.float32, copy=True)
         goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
-        points = np.asarray(self._selector.predict(current, goal, mode=self._mode), float)
+        if self._mode == "argmax":  # Every selector's default (Zenoh clients offer only it).
+            points = np.asarray(self._selector.predict(current, goal), float)
+        else:
+            points = np.asarray(self._selector.predict(current, goal, mode=self._mode), float)
         output.SetFromVector(points.reshape(-1))

@@ -328,3 +328,87 @@ def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides:
         extras={"final_vertices_W": artifacts.final_vertices_W.astype(np.float32),
                 "grasp_point_W": artifacts.grasp_point_W.astype(np.float32),
                 "tool_tip_trajectory_W": artifacts.tool_tip_trajectory_W.astype(np.float32)})
+
+
+def random_servo_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, rng: np.random.Generator, *,
+                           step_m: float, max_steps: int) -> np.ndarray:
+    """A random tool path for DeformerNet's training data (FACTS.md section 2).
+
+    The path sweeps the grasp about the anchored edge to a random angle (0-130 deg, so
+    it covers partial and full retractions and overshoots), with a random radius
+    scale, a random drift along the edge and a random lateral wobble, so the recorded
+    shapes span the ones the servo must reach.
+
+    Args:
+        layout: The scene layout.
+        p_grasp_W: (3,) grasp point.
+        rng: The episode's generator.
+        step_m: Arc length between waypoints, metres.
+        max_steps: Upper bound on the number of waypoints.
+
+    Returns:
+        (K, 3) waypoints, world frame.
+    """
+    sweep = float(rng.uniform(15.0, 130.0))
+    base = retraction_waypoints(layout, p_grasp_W, step_m=step_m, sweep_deg=sweep,
+                                radius_scale=float(rng.uniform(0.8, 1.05)), max_steps=max_steps)
+    s = np.linspace(0.0, 1.0, len(base))[:, None]
+    axis = layout.hinge_axis_W / np.linalg.norm(layout.hinge_axis_W)
+    drift = float(rng.uniform(-0.015, 0.015)) * s * axis[None, :]
+    wobble_amplitude = float(rng.uniform(0.0, 0.01))
+    wobble = wobble_amplitude * np.sin(np.pi * s * float(rng.uniform(1.0, 3.0))) * np.array([0.0, 0.0, 1.0])
+    return base + drift + wobble
+
+
+def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
+    """One random-action episode for DeformerNet: a random tool path, clouds recorded.
+
+    The record's ``waypoint_clouds[i]`` was taken with the tool tip at
+    ``extras["recorded_tool_poses_W"][i]`` (4 x 4, world); any pair ``i < j`` is a
+    training sample (current = cloud i, goal = cloud j, action = the tool motion i -> j).
+
+    Args:
+        seed: Scene and path seed.
+        scenario_path: Scenario YAML (default ``diagrams/retraction.yaml``).
+        overrides: Dotted scenario keys -> values.
+
+    Returns:
+        A :class:`defgoal_sys.data.record.DemoRecord` (task ``servo_retraction``).
+
+    Raises:
+        RuntimeError: If the simulation diverged.
+    """
+    from defgoal_sys.data.record import DemoRecord
+    from defgoal_sys.diagram import MakeRetractionDiagram
+    from defgoal_sys.episode import episode_workdir, run_episode, scripted_status_fn
+    from defgoal_sys.scenario import load_scenario
+
+    scenario = load_scenario(scenario_path, task="retraction", overrides=overrides)
+    params = sample_retraction_params(scenario, seed)
+    layout = make_retraction_layout(scenario, params)
+    rng = np.random.default_rng([int(seed), 7001])
+    top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]
+    p_grasp = farthest_point_from_plane(top, layout, band_m=float(rng.uniform(0.005, 0.02)))
+    demo = scenario.demonstrator
+    waypoints = random_servo_waypoints(layout, p_grasp, rng, step_m=demo.step_m, max_steps=demo.max_steps)
+    with episode_workdir() as workdir:
+        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir, grasp_point_W=p_grasp,
+                                     demonstrator_waypoints_W=waypoints)
+        result, artifacts = run_episode(
+            task, seed=seed, policy_name="random", max_steps=len(waypoints) + 2,
+            control_period_s=demo.control_period_s, settle_time_s=0.1, status_fn=scripted_status_fn(task),
+            record_every=4)
+    if result.diverged:
+        raise RuntimeError(f"seed {seed}: {result.reason}")
+    keep = [index for index, cloud in enumerate(artifacts.waypoint_clouds) if len(cloud)]
+    clouds = [artifacts.waypoint_clouds[index] for index in keep]
+    poses = artifacts.recorded_tool_poses_W[keep]
+    return DemoRecord(
+        task="servo_retraction", seed=int(seed),
+        initial_object_cloud=artifacts.initial_object_cloud, context_cloud=artifacts.context_cloud,
+        final_object_cloud=artifacts.final_object_cloud, waypoint_clouds=tuple(clouds),
+        success_percentage=float(result.success_percentage), success=True,
+        scene_params={**params.to_dict(), "n_tetrahedra": result.n_tetrahedra},
+        extras={"recorded_tool_poses_W": poses.astype(np.float32),
+                "grasp_point_W": artifacts.grasp_point_W.astype(np.float32),
+                "final_vertices_W": artifacts.final_vertices_W.astype(np.float32)})

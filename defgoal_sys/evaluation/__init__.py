@@ -1,0 +1,1 @@
+"""Evaluations behind ``python -m defgoal_sys.evaluate``."""

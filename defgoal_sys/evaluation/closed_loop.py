@@ -1,0 +1,157 @@
+"""Closed-loop evaluation: the learned pipeline on the held-out test configurations.
+
+For each goal model (DefGoalNet checkpoints trained on 10 demos x 5 subsets, 100 and
+1000 demos), plus the oracle goal (the demonstrator's real final shape of the same
+scene) and the scripted demonstrator itself, it runs the retraction episode on every
+test configuration and records the success percentage. Results are appended to
+``OUT/episodes.jsonl`` one line per finished episode; a re-run skips finished
+``(variant, seed)`` pairs, so an interrupted evaluation resumes where it stopped.
+``OUT/summary.json`` and ``OUT/success_violin.png`` are rewritten from whatever is done.
+"""
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from defgoal_sys.constants import TEST_SEED_OFFSET
+from defgoal_sys.scenario import load_scenario, parse_overrides
+
+LOGGER = logging.getLogger("defgoal_sys.evaluate.retraction")
+CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
+
+
+def _read_done(path: Path) -> dict[tuple[str, int], dict]:
+    done: dict[tuple[str, int], dict] = {}
+    if not path.is_file():
+        return done
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        try:
+            row = json.loads(line)
+            done[(row["variant"], int(row["seed"]))] = row
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            LOGGER.warning("%s:%d: skipping an unreadable line (interrupted write?)", path, number)
+    return done
+
+
+def _append(path: Path, row: dict) -> None:
+    with path.open("a") as stream:
+        stream.write(json.dumps(row) + "\n")
+        stream.flush()
+        os.fsync(stream.fileno())
+
+
+def summarise(rows: list[dict], variants: list[str]) -> dict:
+    """Success-percentage distribution per variant (percent; mesh vertices)."""
+    summary = {}
+    for variant in variants:
+        values = np.array([r["success_percentage"] for r in rows if r["variant"] == variant
+                           and r.get("success_percentage") is not None], float)
+        goal_mm = np.array([r["goal_mean_nn_mm"] for r in rows if r["variant"] == variant
+                            and r.get("goal_mean_nn_mm") is not None], float)
+        if len(values) == 0:
+            continue
+        summary[variant] = {
+            "episodes": int(len(values)), "median_success_pct": float(np.median(values)),
+            "mean_success_pct": float(np.mean(values)), "q25_success_pct": float(np.percentile(values, 25)),
+            "q75_success_pct": float(np.percentile(values, 75)), "min_success_pct": float(values.min()),
+            "diverged": int(sum(1 for r in rows if r["variant"] == variant and r.get("diverged"))),
+        }
+        if len(goal_mm):
+            summary[variant]["median_goal_mean_nn_mm"] = float(np.median(goal_mm))
+    return summary
+
+
+def plot(rows: list[dict], variants: list[str], path: Path) -> None:
+    """Violin plot of success percentage per variant (like the paper's Fig. 2)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data, labels = [], []
+    for variant in variants:
+        values = [r["success_percentage"] for r in rows if r["variant"] == variant
+                  and r.get("success_percentage") is not None]
+        if values:
+            data.append(values)
+            labels.append(f"{variant}\n(n={len(values)})")
+    if not data:
+        return
+    figure, axis = plt.subplots(figsize=(1.6 * len(data) + 2, 4))
+    axis.violinplot(data, showmedians=True)
+    axis.set_xticks(range(1, len(data) + 1), labels, fontsize=8)
+    axis.set_ylabel("success percentage (% of tissue mesh vertices past the plane)")
+    axis.set_ylim(-2, 102)
+    axis.set_title("Retraction on held-out test configurations")
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+def _goal_variants(checkpoint_dir: Path) -> dict[str, Path]:
+    """Goal checkpoints named ``retraction_defgoalnet_<demos>[_<subset>].pt``."""
+    variants = {}
+    for path in sorted(checkpoint_dir.glob("retraction_defgoalnet_*.pt")):
+        variants["defgoalnet_" + path.stem.removeprefix("retraction_defgoalnet_")] = path
+    return variants
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs (or resumes) the evaluation."""
+    parser = argparse.ArgumentParser(prog="python -m defgoal_sys.evaluate retraction", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("results/retraction_closed_loop"))
+    parser.add_argument("--test-data", type=Path, default=Path("data/retraction_test"),
+                        help="the held-out test demos (oracle goals and the demonstrator's success)")
+    parser.add_argument("--checkpoints", type=Path, default=CHECKPOINT_DIR)
+    parser.add_argument("--variants", nargs="*", default=None,
+                        help="subset of variants (default: every goal checkpoint, oracle, scripted)")
+    parser.add_argument("--seeds", type=int, default=100, help="test configurations to run")
+    parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(message)s")
+    from defgoal_sys.data.dataset import DemoDataset
+    from defgoal_sys.episode import run_learned_retraction
+    from defgoal_sys.nets.deformernet import ServoPipeline
+    from defgoal_sys.nets.dense_predictor import GraspPipeline
+    from defgoal_sys.nets.processor import GoalPredictorPipeline
+
+    scenario = load_scenario(task="retraction", overrides=parse_overrides(args.overrides or []))
+    test = DemoDataset(args.test_data)
+    seeds = [s for s in test.seeds if s >= TEST_SEED_OFFSET][: args.seeds]
+    goal_models = _goal_variants(args.checkpoints)
+    variants = args.variants or [*goal_models, "oracle", "scripted"]
+    args.out.mkdir(parents=True, exist_ok=True)
+    episodes_path = args.out / "episodes.jsonl"
+    done = _read_done(episodes_path)
+    servo = ServoPipeline.from_checkpoint(args.checkpoints / "retraction_deformernet.pt")
+    grasp = GraspPipeline.from_checkpoint(args.checkpoints / "retraction_dense_predictor.pt")
+    todo = [(v, s) for v in variants for s in seeds if (v, s) not in done]
+    LOGGER.info("%d episodes done, %d to run (%d variants x %d seeds)", len(done), len(todo), len(variants), len(seeds))
+    goal_pipelines = {}
+    for variant, seed in tqdm(todo, desc="evaluate retraction", unit="episode"):
+        record = test.get(seed)
+        reference = np.asarray(record.final_object_cloud, np.float32)
+        if variant == "scripted":
+            row = {"variant": variant, "seed": seed, "success_percentage": float(record.success_percentage),
+                   "diverged": False, "reason": "recorded demonstration"}
+        else:
+            if variant != "oracle" and variant not in goal_pipelines:
+                goal_pipelines[variant] = GoalPredictorPipeline.from_checkpoint(goal_models[variant])
+            result, _, _ = run_learned_retraction(
+                scenario, seed, goal_predictor=goal_pipelines.get(variant), servo=servo, grasp_selector=grasp,
+                oracle_goal_W=reference if variant == "oracle" else None, reference_goal_W=reference)
+            row = {"variant": variant, **json.loads(result.to_json())}
+        _append(episodes_path, row)
+        done[(variant, seed)] = row
+    rows = list(done.values())
+    summary = summarise(rows, variants)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    plot(rows, variants, args.out / "success_violin.png")
+    print(json.dumps({"evaluate": "retraction", "out": str(args.out), "summary": summary}))
+    return 0

@@ -1,0 +1,88 @@
+"""Task name -> demonstration function, and resolution of ``"module:function"`` paths.
+
+A demonstration function has the signature::
+
+    fn(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None)
+        -> defgoal_sys.data.record.DemoRecord
+
+It may raise; the collector logs the traceback into the dataset's failure log.
+"""
+
+from __future__ import annotations
+
+import importlib
+import re
+from collections.abc import Callable
+
+from defgoal_sys.data.record import DemoRecord
+
+DemoFunction = Callable[..., DemoRecord]
+
+DEMO_FUNCTIONS: dict[str, str] = {
+    "retraction": "defgoal_sys.tasks.retraction:run_demonstration",
+    # Random tool paths with recorded clouds: DeformerNet training data.
+    "servo": "defgoal_sys.tasks.retraction:run_servo_demonstration",
+}
+
+_PATH_PATTERN = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+
+
+class UnknownTaskError(ValueError):
+    """Neither a registered task name nor an importable ``module:function`` path."""
+
+
+def demo_function_path(task_or_path: str) -> str:
+    """The ``"module:function"`` path for a registered task name or an explicit path.
+
+    Args:
+        task_or_path: ``"retraction"`` or e.g. ``"my.module:my_demo"``.
+
+    Returns:
+        The path string.
+
+    Raises:
+        UnknownTaskError: If the argument is neither registered nor path-shaped.
+    """
+    if not isinstance(task_or_path, str):
+        raise UnknownTaskError(
+            f"task_or_path: expected a str, got {type(task_or_path).__name__}"
+        )
+    if task_or_path in DEMO_FUNCTIONS:
+        return DEMO_FUNCTIONS[task_or_path]
+    if _PATH_PATTERN.match(task_or_path):
+        return task_or_path
+    raise UnknownTaskError(
+        f"task: expected a registered task {sorted(DEMO_FUNCTIONS)} or a 'module:function' "
+        f"path, got {task_or_path!r}"
+    )
+
+
+def resolve_demo_function(task_or_path: str) -> DemoFunction:
+    """Imports and returns the demonstration function of a task name or path.
+
+    Args:
+        task_or_path: A key of :data:`DEMO_FUNCTIONS` or a ``"module:function"`` path.
+
+    Returns:
+        The callable.
+
+    Raises:
+        UnknownTaskError: If the name is unknown, the module cannot be imported, or it has
+            no such callable attribute (the message says which).
+    """
+    path = demo_function_path(task_or_path)
+    module_name, function_name = path.split(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as error:
+        raise UnknownTaskError(
+            f"demo function {path!r}: expected an importable module {module_name!r}, "
+            f"got {error}"
+        ) from error
+    function = getattr(module, function_name, None)
+    if not callable(function):
+        raise UnknownTaskError(
+            f"demo function {path!r}: expected a callable {function_name!r} in module "
+            f"{module_name!r}, got {type(function).__name__}"
+        )
+    return function
