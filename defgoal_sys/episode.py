@@ -103,6 +103,8 @@ class EpisodeArtifacts:
         recorded_tool_poses_W: (R, 4, 4) measured tool-tip poses at the recorded clouds
             (``waypoint_clouds[i]`` was taken at ``recorded_tool_poses_W[i]``).
         goal_cloud_W: (K, 3) the goal the policy servoed to (learned policies), else empty.
+        joint_positions: (S, 7) measured PSM joint positions per control step.
+        policy_status: (S, D) the policy's ``status`` output per control step.
     """
 
     initial_object_cloud: np.ndarray
@@ -114,6 +116,8 @@ class EpisodeArtifacts:
     tool_tip_trajectory_W: np.ndarray
     recorded_tool_poses_W: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 4, 4)))
     goal_cloud_W: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    joint_positions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 7)))
+    policy_status: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
 
 
 class Divergence(RuntimeError):
@@ -190,12 +194,16 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     reason, diverged, steps = "step_budget", False, 0
     sim_start = time.perf_counter()
     x_we_port = task.policy.GetOutputPort("X_WE_desired")
+    status_port = task.policy.GetOutputPort("status")
+    joints, statuses = [], []
     policy_context = task.policy.GetMyContextFromRoot(context)
     try:
         for step in range(max_steps + 1):
             simulator.AdvanceTo(context.get_time() + control_period_s)
             check_tissue_state(task, plant.GetMyContextFromRoot(context))
             trajectory.append(x_we_port.Eval(policy_context).translation().copy())
+            joints.append(plant.GetPositions(plant.GetMyContextFromRoot(context), task.psm.model_instance).copy())
+            statuses.append(np.array(status_port.Eval(policy_context), float))
             steps, done, why = status_fn(context)
             if progress is not None:
                 progress(step, max_steps)
@@ -235,7 +243,8 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
         waypoint_clouds=waypoint_clouds, final_vertices_W=vertices, grasp_point_W=task.grasp_point_W.copy(),
         tool_tip_trajectory_W=np.array(trajectory).reshape(-1, 3),
-        recorded_tool_poses_W=np.array(tool_poses))
+        recorded_tool_poses_W=np.array(tool_poses), joint_positions=np.array(joints).reshape(-1, 7),
+        policy_status=np.array(statuses))
     return result, artifacts
 
 

@@ -1,0 +1,172 @@
+"""Command line: serve goal / action / grasp-point services over Zenoh.
+
+Examples::
+
+    python -m defgoal_sys.services goal --task retraction
+    python -m defgoal_sys.services goal action --task retraction --untrained  # + grasp_point
+    python -m defgoal_sys.services action --task wrapping --listen tcp/127.0.0.1:7448
+
+Prints one JSON line ``{"event": "ready", ...}`` (endpoints and key expressions served)
+once every queryable and liveliness token is declared, and one ``{"event": "stopped", ...}``
+line with per-service counters after a clean shutdown on SIGINT or SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+import zenoh
+
+from defgoal_sys.constants import TASKS
+from defgoal_sys.services.config import build_config, describe_config, parse_override
+from defgoal_sys.services.keys import SERVICES
+from defgoal_sys.services.models import DEFAULT_CHECKPOINT_DIR, ModelLoadError, load_pipelines
+from defgoal_sys.services.server import ServiceServer, select_services, serve_until
+
+_LOG = logging.getLogger("defgoal_sys.services")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``python -m defgoal_sys.services``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m defgoal_sys.services",
+        description="Serve DefGoalNet / DeformerNet / grasp-point services over Zenoh.",
+    )
+    parser.add_argument(
+        "services",
+        nargs="+",
+        choices=SERVICES,
+        help="services to serve; 'action' also serves 'grasp_point' (see --without-grasp-point)",
+    )
+    parser.add_argument(
+        "--without-grasp-point",
+        action="store_true",
+        help="with 'action': serve the action service alone",
+    )
+    parser.add_argument("--task", required=True, choices=TASKS)
+    parser.add_argument("--checkpoint-dir", default=str(DEFAULT_CHECKPOINT_DIR))
+    parser.add_argument(
+        "--untrained",
+        action="store_true",
+        help="serve randomly initialised networks (fixed --seed)",
+    )
+    parser.add_argument(
+        "--allow-untrained",
+        action="store_true",
+        help="use a checkpoint where present, a randomly initialised network where missing",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="initialisation seed for --untrained")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument(
+        "--config", default=None, help="json5 Zenoh config (default services/zenoh_service.json5)"
+    )
+    parser.add_argument(
+        "--listen", action="append", default=None, help="listen endpoint (repeatable)"
+    )
+    parser.add_argument(
+        "--connect", action="append", default=None, help="connect endpoint (repeatable)"
+    )
+    parser.add_argument(
+        "--cfg", action="append", default=[], help="Zenoh override KEY:JSON5VALUE (repeatable)"
+    )
+    parser.add_argument(
+        "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
+    )
+    return parser
+
+
+def _install_signal_handlers(stop: threading.Event) -> None:
+    def handle(signum: int, _frame: object) -> None:
+        _LOG.info("received %s, shutting down", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handle)
+    signal.signal(signal.SIGTERM, handle)
+
+
+def _announce(server: ServiceServer, config_summary: dict[str, object]) -> None:
+    line = {
+        "event": "ready",
+        "task": server.task,
+        "listen": config_summary["listen"],
+        "connect": config_summary["connect"],
+        "keys": server.keys,
+        "liveliness": server.liveliness_keys,
+    }
+    for service, key in server.keys.items():
+        _LOG.info(
+            "%s: key %s, listening on %s", service, key, ", ".join(config_summary["listen"]) or "-"
+        )
+    print(json.dumps(line), flush=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the services until SIGINT/SIGTERM.
+
+    The Zenoh session is opened before the (slow) model loading, so a taken port fails
+    fast; liveliness tokens appear only once the models are loaded and the queryables up.
+
+    Returns:
+        Process exit status: 0 after a clean shutdown, 2 on bad arguments, configuration or
+        checkpoints, 3 if the Zenoh session cannot be opened (e.g. port in use).
+    """
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        services = select_services(
+            args.services, action_with_grasp_point=not args.without_grasp_point
+        )
+        config = build_config(
+            "service",
+            config_file=args.config,
+            listen=args.listen,
+            connect=args.connect,
+            overrides=dict(parse_override(text) for text in args.cfg),
+        )
+    except ValueError as error:  # ZenohConfigError is a ValueError
+        _LOG.error("%s", error)
+        return 2
+    summary = describe_config(config)
+    stop = threading.Event()
+    _install_signal_handlers(stop)
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as error:
+        _LOG.error("cannot open Zenoh session (listen %s): %s", summary["listen"], error)
+        return 3
+    with session:
+        import torch  # deferred: slow to import, and not needed to fail on bad arguments
+
+        torch.set_num_threads(max(1, args.threads))
+        try:
+            models = load_pipelines(
+                args.task,
+                args.checkpoint_dir,
+                services=services,
+                allow_untrained=args.allow_untrained,
+                untrained=args.untrained,
+                seed=args.seed,
+            )
+        except ModelLoadError as error:
+            _LOG.error("%s", error)
+            return 2
+        stats = serve_until(
+            session, args.task, models, stop, on_ready=lambda server: _announce(server, summary)
+        )
+    result = {
+        service: {"ok": value.ok, "errors": dict(value.errors)} for service, value in stats.items()
+    }
+    print(json.dumps({"event": "stopped", "task": args.task, "stats": result}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,425 @@
+"""Zenoh queryables that answer goal, action and grasp-point requests.
+
+One :class:`ServiceServer` serves any subset of the three services of one task on one Zenoh
+session. Per service it declares
+
+* a queryable on ``defgoal/<task>/<service>/**``. The ``/**`` tail makes the service see
+  (and reject with ``bad_key``) queries on longer keys or wildcards that merely intersect
+  its key, instead of leaving them unanswered; only the exact key
+  ``defgoal/<task>/<service>`` is served;
+* a liveliness token ``defgoal/@live/<task>/<service>``, declared once the queryable is up
+  and undeclared before it goes down.
+
+Queries are queued in a bounded Zenoh FIFO channel and answered by one worker thread per
+service, so a slow model never blocks Zenoh's own threads and requests to one model are
+processed one at a time (no concurrent use of a torch module). Every request gets exactly
+one reply: the result, or a ``reply_err`` with the JSON body of
+:func:`defgoal_sys.services.wire.error_payload`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from types import TracebackType
+from typing import Protocol, Self
+
+import numpy as np
+import zenoh
+
+from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT
+from defgoal_sys.services import wire
+from defgoal_sys.services.keys import SERVICES, check_task_and_service, liveliness_key, service_key
+
+_LOG = logging.getLogger(__name__)
+
+QUEUE_CAPACITY = 64  # queries waiting per service before Zenoh applies back-pressure
+# Exceptions a model may raise on bad numerics or input it dislikes; they become
+# "model_error" replies. torch errors are RuntimeError subclasses.
+MODEL_EXCEPTIONS: tuple[type[BaseException], ...] = (
+    RuntimeError,
+    ValueError,
+    TypeError,
+    IndexError,
+    KeyError,
+    ArithmeticError,
+    MemoryError,
+)
+
+
+class GoalModel(Protocol):
+    """DefGoalNet pipeline: ``predict(current_W (N, 3), context_W (M, 3)) -> goal_W (512, 3)``."""
+
+    def predict(self, current_W: np.ndarray, context_W: np.ndarray) -> np.ndarray: ...
+
+
+class ActionModel(Protocol):
+    """DeformerNet pipeline: ``predict(current_W (N, 3), goal_W (K, 3), p_manip_W (A, 3))
+    -> (delta_p_W (A, 3) m, delta_R_W (A, 3, 3))``, float32 or float64 outputs."""
+
+    def predict(
+        self, current_W: np.ndarray, goal_W: np.ndarray, p_manip_W: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class GraspModel(Protocol):
+    """Dense predictor pipeline: ``predict(current_W (N, 3), goal_W (K, 3)) -> p_grasp_W (A, 3)``
+    (float32 or float64)."""
+
+    def predict(self, current_W: np.ndarray, goal_W: np.ndarray) -> np.ndarray: ...
+
+
+Compute = Callable[[Mapping[str, np.ndarray]], Mapping[str, object]]
+
+
+def to_wire_float32(name: str, value: object) -> np.ndarray:
+    """A model output as float32 for the wire.
+
+    float32 passes unchanged (bit for bit); float64 is rounded to nearest float32 (the
+    DeformerNet and grasp pipelines compute their outputs in float64). Anything else is a
+    ``model_error``.
+
+    Args:
+        name: Output array name for messages.
+        value: ``np.ndarray`` (any shape) of float32 or float64.
+
+    Returns:
+        The float32 array.
+
+    Raises:
+        WireError: ``model_error`` for other types or dtypes.
+    """
+    if not isinstance(value, np.ndarray) or value.dtype not in (np.float32, np.float64):
+        got = value.dtype if isinstance(value, np.ndarray) else type(value).__name__
+        raise wire.WireError(
+            "model_error",
+            f"{name}: expected a float32/float64 numpy array from the model, got {got}",
+        )
+    return value if value.dtype == np.float32 else value.astype(np.float32)
+
+
+def goal_compute(model: GoalModel) -> Compute:
+    """Request arrays ``{current_W, context_W}`` -> reply arrays ``{goal_W}``."""
+
+    def compute(arrays: Mapping[str, np.ndarray]) -> Mapping[str, object]:
+        return {
+            "goal_W": to_wire_float32(
+                "goal_W", model.predict(arrays["current_W"], arrays["context_W"])
+            )
+        }
+
+    return compute
+
+
+def action_compute(model: ActionModel) -> Compute:
+    """Request ``{current_W, goal_W, p_manip_W (A, 3)}`` -> reply
+    ``{delta_p_W (A, 3), delta_R_W (A, 3, 3)}``.
+
+    If the model has an int ``num_arms`` attribute, ``A`` must equal it (``bad_shape``).
+    """
+    num_arms = getattr(model, "num_arms", None)
+
+    def compute(arrays: Mapping[str, np.ndarray]) -> Mapping[str, object]:
+        p_manip_W = arrays["p_manip_W"]
+        if isinstance(num_arms, int) and p_manip_W.shape[0] != num_arms:
+            raise wire.WireError(
+                "bad_shape",
+                f"p_manip_W: expected ({num_arms}, 3) for this task's {num_arms}-arm model, got "
+                f"{tuple(p_manip_W.shape)}",
+            )
+        result = model.predict(arrays["current_W"], arrays["goal_W"], p_manip_W)
+        if not isinstance(result, tuple) or len(result) != 2:
+            raise wire.WireError(
+                "model_error", f"expected (delta_p_W, delta_R_W), got {type(result).__name__}"
+            )
+        delta_p_W, delta_R_W = result
+        if np.shape(delta_p_W)[:1] != p_manip_W.shape[:1]:
+            raise wire.WireError(
+                "model_error",
+                f"delta_p_W: expected {p_manip_W.shape[0]} arms, got shape {np.shape(delta_p_W)}",
+            )
+        return {
+            "delta_p_W": to_wire_float32("delta_p_W", delta_p_W),
+            "delta_R_W": to_wire_float32("delta_R_W", delta_R_W),
+        }
+
+    return compute
+
+
+def grasp_compute(model: GraspModel) -> Compute:
+    """Request ``{current_W, goal_W}`` -> reply ``{p_grasp_W (A, 3)}``."""
+
+    def compute(arrays: Mapping[str, np.ndarray]) -> Mapping[str, object]:
+        return {
+            "p_grasp_W": to_wire_float32(
+                "p_grasp_W", model.predict(arrays["current_W"], arrays["goal_W"])
+            )
+        }
+
+    return compute
+
+
+COMPUTE_FACTORIES: dict[str, Callable[[object], Compute]] = {
+    SERVICE_GOAL: goal_compute,
+    SERVICE_ACTION: action_compute,
+    SERVICE_GRASP_POINT: grasp_compute,
+}
+
+
+@dataclasses.dataclass
+class ServiceStats:
+    """Counters of one service (read them after the server stops, or accept races).
+
+    Attributes:
+        ok: Requests answered with a result.
+        errors: Error code -> number of error replies.
+    """
+
+    ok: int = 0
+    errors: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+
+
+class _Endpoint:
+    """The queryable, token and worker thread of one service."""
+
+    def __init__(self, session: zenoh.Session, task: str, service: str, compute: Compute) -> None:
+        self.service = service
+        self.key = service_key(task, service)
+        self.stats = ServiceStats()
+        self._compute = compute
+        self._queryable = session.declare_queryable(
+            f"{self.key}/**", zenoh.handlers.FifoChannel(QUEUE_CAPACITY), complete=True
+        )
+        self._thread = threading.Thread(target=self._run, name=f"defgoal-{service}", daemon=True)
+        self._thread.start()
+        self._token = session.liveliness().declare_token(liveliness_key(task, service))
+
+    def close(self, join_timeout_s: float) -> None:
+        """Withdraws the token, then the queryable (ending the worker's loop), then joins."""
+        self._token.undeclare()
+        self._queryable.undeclare()
+        self._thread.join(join_timeout_s)
+        if self._thread.is_alive():
+            _LOG.warning(
+                "%s worker still busy after %.1f s; leaving it (daemon)", self.key, join_timeout_s
+            )
+
+    def _run(self) -> None:
+        for query in self._queryable:
+            with query:
+                self._answer_guarded(query)
+
+    def _answer_guarded(self, query: zenoh.Query) -> None:
+        """Answers one query; no exception escapes, so the worker thread never dies."""
+        try:
+            self._answer(query)
+        except wire.WireError as error:
+            self._reply_error(query, error.code, error.detail, error.request_id)
+        except zenoh.ZError as error:  # the querier vanished or the session is closing
+            _LOG.warning("%s: could not send reply: %s", self.key, error)
+        except Exception as error:  # noqa: BLE001 - last-resort guard: log, answer, keep serving
+            _LOG.exception("%s: unexpected fault while answering", self.key)
+            self._reply_error(query, "internal_error", f"{type(error).__name__}: {error}", None)
+
+    def _answer(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        if key != self.key:
+            raise wire.WireError(
+                "bad_key",
+                f"expected exactly key {self.key!r} (no wildcards or extra chunks), got {key!r}",
+            )
+        payload = query.payload
+        data = b"" if payload is None else payload.to_bytes()
+        if not data:
+            raise wire.WireError(
+                "no_payload", f"expected a {wire.SCHEMA} {self.service} request payload, got none"
+            )
+        encoding = None if query.encoding is None else str(query.encoding)
+        request = wire.decode_request(self.service, data, encoding)
+        started_ns = time.perf_counter_ns()
+        outputs = self._run_model(request)
+        model_time_ns = time.perf_counter_ns() - started_ns
+        try:
+            reply = wire.encode_reply(self.service, outputs, request.request_id, model_time_ns)
+        except wire.WireError as error:
+            raise wire.WireError(
+                "model_error", f"model output invalid: {error}", request.request_id
+            ) from None
+        query.reply(self.key, reply, encoding=wire.ENCODING)
+        self.stats.ok += 1
+        _LOG.debug(
+            "%s: answered %s in %.2f ms (model)", self.key, request.request_id, model_time_ns / 1e6
+        )
+
+    def _run_model(self, request: wire.DecodedMessage) -> Mapping[str, object]:
+        try:
+            return self._compute(request.arrays)
+        except wire.WireError as error:
+            raise wire.WireError(error.code, error.detail, request.request_id) from None
+        except MODEL_EXCEPTIONS as error:
+            _LOG.warning("%s: model raised %s: %s", self.key, type(error).__name__, error)
+            raise wire.WireError(
+                "model_error", f"model raised {type(error).__name__}: {error}", request.request_id
+            ) from None
+
+    def _reply_error(
+        self, query: zenoh.Query, code: str, message: str, request_id: str | None
+    ) -> None:
+        self.stats.errors[code] += 1
+        _LOG.info("%s: rejected request (%s): %s", self.key, code, message)
+        try:
+            query.reply_err(
+                wire.error_payload(code, message, request_id), encoding=wire.ERROR_ENCODING
+            )
+        except zenoh.ZError as error:
+            _LOG.warning("%s: could not send error reply: %s", self.key, error)
+
+
+class ServiceServer:
+    """Serves the given services of one task on an open session.
+
+    Use as a context manager: entering declares queryables and liveliness tokens and starts
+    the workers; leaving withdraws them (tokens first) and joins the workers.
+
+    Args:
+        session: An open Zenoh session (not closed by the server).
+        task: One of ``TASKS``.
+        models: Service name (``goal``, ``action``, ``grasp_point``) to its pipeline.
+        join_timeout_s: How long closing waits for a worker that is mid-request.
+
+    Raises:
+        ValueError: On an unknown task or service, or no services at all.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        task: str,
+        models: Mapping[str, object],
+        *,
+        join_timeout_s: float = 5.0,
+    ) -> None:
+        if not models:
+            raise ValueError(f"models: expected at least one of {SERVICES}, got none")
+        for service in models:
+            check_task_and_service(task, service)
+        self.session = session
+        self.task = task
+        self._computes = {
+            service: COMPUTE_FACTORIES[service](model) for service, model in models.items()
+        }
+        self._join_timeout_s = join_timeout_s
+        self._endpoints: list[_Endpoint] = []
+
+    @property
+    def keys(self) -> dict[str, str]:
+        """Service name -> served key expression."""
+        return {service: service_key(self.task, service) for service in self._computes}
+
+    @property
+    def liveliness_keys(self) -> dict[str, str]:
+        """Service name -> liveliness token key."""
+        return {service: liveliness_key(self.task, service) for service in self._computes}
+
+    @property
+    def stats(self) -> dict[str, ServiceStats]:
+        """Service name -> counters (empty before :meth:`start`)."""
+        return {endpoint.service: endpoint.stats for endpoint in self._endpoints}
+
+    def start(self) -> None:
+        """Declares every queryable and token and starts the workers (idempotent)."""
+        if self._endpoints:
+            return
+        for service, compute in self._computes.items():
+            self._endpoints.append(_Endpoint(self.session, self.task, service, compute))
+            _LOG.info(
+                "serving %s (liveliness %s)",
+                service_key(self.task, service),
+                liveliness_key(self.task, service),
+            )
+
+    def stop(self) -> None:
+        """Withdraws every token and queryable and joins the workers (idempotent)."""
+        for endpoint in self._endpoints:
+            endpoint.close(self._join_timeout_s)
+            _LOG.info(
+                "stopped %s: %d ok, errors %s",
+                endpoint.key,
+                endpoint.stats.ok,
+                dict(endpoint.stats.errors),
+            )
+        self._endpoints = []
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+
+def serve_until(
+    session: zenoh.Session,
+    task: str,
+    models: Mapping[str, object],
+    stop: threading.Event,
+    *,
+    on_ready: Callable[[ServiceServer], None] | None = None,
+) -> dict[str, ServiceStats]:
+    """Serves until ``stop`` is set, then shuts down cleanly.
+
+    Args:
+        session: Open Zenoh session.
+        task: One of ``TASKS``.
+        models: Service name -> pipeline.
+        stop: Event that ends serving (set it from a signal handler or another thread).
+        on_ready: Called once every queryable and token is declared.
+
+    Returns:
+        Service name -> final counters.
+    """
+    with ServiceServer(session, task, models) as server:
+        if on_ready is not None:
+            on_ready(server)
+        while not stop.wait(0.25):  # short waits keep signal delivery prompt
+            pass
+        stats = server.stats
+    return stats
+
+
+def select_services(names: Sequence[str], *, action_with_grasp_point: bool = True) -> list[str]:
+    """Expands, validates and de-duplicates service names from the command line.
+
+    ``action`` stands for the servo stage: the action service and, unless
+    ``action_with_grasp_point`` is false, the grasp-point service next to it. Order is kept.
+
+    Args:
+        names: Names from ``SERVICES``, e.g. ``["goal", "action"]``.
+        action_with_grasp_point: Whether ``action`` also brings ``grasp_point``.
+
+    Returns:
+        The services to serve, e.g. ``["goal", "action", "grasp_point"]``.
+
+    Raises:
+        ValueError: If a name is not a service or none is given.
+    """
+    if not names:
+        raise ValueError(f"services: expected at least one of {SERVICES}, got none")
+    unknown = [name for name in names if name not in SERVICES]
+    if unknown:
+        raise ValueError(f"services: expected names from {SERVICES}, got unknown {unknown}")
+    expanded: list[str] = []
+    for name in names:
+        expanded.append(name)
+        if name == SERVICE_ACTION and action_with_grasp_point:
+            expanded.append(SERVICE_GRASP_POINT)
+    return list(dict.fromkeys(expanded))

@@ -1,0 +1,703 @@
+"""The ``defgoal/v1`` wire format: named float32 arrays in safetensors framing.
+
+This module is the single place that encodes, decodes and validates every message the
+goal, action and grasp-point services exchange. Servers and clients both call it, so a
+request the client accepts is exactly a request the server accepts. The byte layout is
+documented for implementers in other languages in ``services/README.md``.
+
+Layout of one message (all integers little-endian)::
+
+    [0, 8)            u64 header_len H
+    [8, 8 + H)        UTF-8 JSON object, right-padded with spaces (0x20)
+    [8 + H, end)      data region: the arrays' raw float32 bytes, C order, back to back
+
+The JSON object maps each array name to ``{"dtype": "F32", "shape": [...],
+"data_offsets": [begin, end]}`` (offsets relative to the data region, contiguous, no gaps)
+and holds ``"__metadata__"``: a string-to-string map with ``schema`` (``"defgoal/v1"``),
+``kind`` (e.g. ``"goal_request"``), ``unit.<array>`` per array, an optional
+``request_id`` and, in replies, ``model_time_ns``. Keys starting with ``x-`` are free for
+extensions. Every violation raises :class:`WireError` whose ``code`` is one of
+:data:`ERROR_CODES` and whose message says what was expected and what was got.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import struct
+from collections.abc import Mapping
+
+import numpy as np
+
+from defgoal_sys.constants import CLOUD_SIZE, SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT
+
+SCHEMA = "defgoal/v1"
+# Zenoh encoding of every successful message (requests and replies).
+ENCODING = "application/octet-stream;defgoal/v1+safetensors"
+# Zenoh encoding of error replies: UTF-8 JSON {"error", "message", "schema", "request_id"}.
+ERROR_ENCODING = "application/json"
+# Request encodings a server accepts besides ENCODING (clients that set none send
+# "zenoh/bytes"); the payload's own "schema" field is authoritative.
+ACCEPTED_PLAIN_ENCODINGS = frozenset({"zenoh/bytes", "application/octet-stream"})
+
+MAX_POINTS = 100_000  # upper bound on N, M, K (points per cloud)
+MIN_POINTS = 1
+MAX_ARMS = 2  # rows of per-arm arrays: 1 (single arm) or 2 (bimanual)
+MAX_HEADER_BYTES = 16_384
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024  # 4 MiB; two 100k-point clouds take 2.4 MB
+MAX_REQUEST_ID_CHARS = 64
+ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| entry and |det R - 1| for rotation arrays
+
+UNIT_METRE = "m"
+UNIT_ONE = "1"  # dimensionless (rotation matrices)
+
+_DTYPE_F32 = "F32"
+_LE_F32 = np.dtype("<f4")
+_REQUEST_ID_PATTERN = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")
+_METADATA = "__metadata__"
+_META_SCHEMA = "schema"
+_META_KIND = "kind"
+_META_REQUEST_ID = "request_id"
+_META_MODEL_TIME = "model_time_ns"
+_META_UNIT_PREFIX = "unit."
+_META_EXTENSION_PREFIX = "x-"
+
+ERROR_CODES = (
+    "bad_key",  # query key is not the service's exact key (extra chunks, wildcards)
+    "no_payload",  # query carried no payload
+    "oversize",  # payload larger than MAX_PAYLOAD_BYTES
+    "bad_encoding",  # Zenoh encoding is neither ENCODING nor a plain bytes encoding
+    "malformed",  # not a safetensors message (bad header length, not JSON, bad entry)
+    "truncated",  # fewer bytes than the header describes
+    "bad_schema",  # schema is not "defgoal/v1"
+    "bad_kind",  # kind does not match the service (e.g. action_request sent to goal)
+    "bad_metadata",  # unknown metadata key, bad request_id, non-string value
+    "missing_array",  # a required array is absent
+    "unknown_array",  # an array the message kind does not define
+    "bad_dtype",  # dtype other than F32
+    "bad_shape",  # wrong rank, wrong trailing dims, inconsistent per-arm rows
+    "bad_count",  # point/arm count outside its allowed range
+    "bad_units",  # unit.<array> missing or different from the documented unit
+    "non_finite",  # NaN or inf in an array
+    "bad_rotation",  # a rotation array is not orthonormal with det +1
+    "model_error",  # the model raised or returned something invalid
+    "internal_error",  # an unexpected server fault (logged server-side)
+)
+
+
+class WireError(ValueError):
+    """A message violates the ``defgoal/v1`` wire format.
+
+    Attributes:
+        code: One of :data:`ERROR_CODES`.
+        request_id: The request id if it could be read before the error, else ``None``.
+    """
+
+    def __init__(self, code: str, message: str, request_id: str | None = None) -> None:
+        if code not in ERROR_CODES:
+            raise ValueError(f"WireError code: expected one of {ERROR_CODES}, got {code!r}")
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.detail = message
+        self.request_id = request_id
+
+
+@dataclasses.dataclass(frozen=True)
+class ArraySpec:
+    """One named array of a message.
+
+    Attributes:
+        name: Array name on the wire (frame suffix ``_W`` = world frame).
+        trailing_shape: Dimensions after the leading row axis, e.g. ``(3,)`` for ``(N, 3)``.
+        unit: Unit string required in ``unit.<name>`` metadata.
+        min_rows: Smallest allowed leading dimension.
+        max_rows: Largest allowed leading dimension.
+        rows_label: Symbol of the leading dimension in messages (``N``, ``M``, ``A``...).
+        same_rows_as: Name of an earlier array whose leading dimension this one must equal.
+        rotation: Whether each ``(3, 3)`` block must be a rotation matrix.
+    """
+
+    name: str
+    trailing_shape: tuple[int, ...]
+    unit: str
+    min_rows: int
+    max_rows: int
+    rows_label: str
+    same_rows_as: str | None = None
+    rotation: bool = False
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.min_rows <= self.max_rows:
+            raise ValueError(
+                f"ArraySpec {self.name}: expected 1 <= min_rows <= max_rows, got "
+                f"{self.min_rows}, {self.max_rows}"
+            )
+
+    @property
+    def shape_text(self) -> str:
+        """Human-readable expected shape, e.g. ``(N, 3)``."""
+        return "(" + ", ".join([self.rows_label, *map(str, self.trailing_shape)]) + ")"
+
+
+@dataclasses.dataclass(frozen=True)
+class MessageSpec:
+    """The arrays of one message kind, in wire order.
+
+    Attributes:
+        kind: Value of the ``kind`` metadata field.
+        arrays: The array specs; every one is required and no other array is allowed.
+    """
+
+    kind: str
+    arrays: tuple[ArraySpec, ...]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Array names in wire order."""
+        return tuple(spec.name for spec in self.arrays)
+
+
+def _cloud(name: str, label: str) -> ArraySpec:
+    return ArraySpec(name, (3,), UNIT_METRE, MIN_POINTS, MAX_POINTS, label)
+
+
+def _per_arm(name: str, trailing: tuple[int, ...], unit: str, **kwargs: object) -> ArraySpec:
+    return ArraySpec(name, trailing, unit, 1, MAX_ARMS, "A", **kwargs)
+
+
+REQUEST_SPECS: dict[str, MessageSpec] = {
+    SERVICE_GOAL: MessageSpec("goal_request", (_cloud("current_W", "N"), _cloud("context_W", "M"))),
+    SERVICE_ACTION: MessageSpec(
+        "action_request",
+        (_cloud("current_W", "N"), _cloud("goal_W", "K"), _per_arm("p_manip_W", (3,), UNIT_METRE)),
+    ),
+    SERVICE_GRASP_POINT: MessageSpec(
+        "grasp_point_request", (_cloud("current_W", "N"), _cloud("goal_W", "K"))
+    ),
+}
+REPLY_SPECS: dict[str, MessageSpec] = {
+    SERVICE_GOAL: MessageSpec(
+        "goal_reply", (ArraySpec("goal_W", (3,), UNIT_METRE, CLOUD_SIZE, CLOUD_SIZE, "512"),)
+    ),
+    SERVICE_ACTION: MessageSpec(
+        "action_reply",
+        (
+            _per_arm("delta_p_W", (3,), UNIT_METRE),
+            _per_arm("delta_R_W", (3, 3), UNIT_ONE, same_rows_as="delta_p_W", rotation=True),
+        ),
+    ),
+    SERVICE_GRASP_POINT: MessageSpec(
+        "grasp_point_reply", (_per_arm("p_grasp_W", (3,), UNIT_METRE),)
+    ),
+}
+
+
+def _spec_for(specs: Mapping[str, MessageSpec], service: str) -> MessageSpec:
+    if service not in specs:
+        raise ValueError(f"service: expected one of {sorted(specs)}, got {service!r}")
+    return specs[service]
+
+
+# --------------------------------------------------------------------------- encoding
+
+
+def encode_message(
+    spec: MessageSpec,
+    arrays: Mapping[str, object],
+    *,
+    request_id: str | None = None,
+    extra_metadata: Mapping[str, str] | None = None,
+) -> bytes:
+    """Validates ``arrays`` against ``spec`` and serialises them.
+
+    Args:
+        spec: The message kind to produce.
+        arrays: Name to array-like; each converted to ``float32`` only if it already is
+            float32 (other dtypes raise, so no silent precision change happens).
+        request_id: Optional id echoed by the peer (``[A-Za-z0-9._:-]``, 1-64 chars).
+        extra_metadata: Additional metadata (``model_time_ns`` or ``x-*`` keys).
+
+    Returns:
+        The message bytes.
+
+    Raises:
+        WireError: If any array or metadata value violates the spec.
+    """
+    checked = validate_arrays(spec, arrays, request_id=request_id)
+    metadata = {_META_SCHEMA: SCHEMA, _META_KIND: spec.kind}
+    if request_id is not None:
+        _check_request_id(request_id)
+        metadata[_META_REQUEST_ID] = request_id
+    for array_spec in spec.arrays:
+        metadata[_META_UNIT_PREFIX + array_spec.name] = array_spec.unit
+    for key, value in (extra_metadata or {}).items():
+        _check_metadata_entry(key, value, request_id)
+        metadata[key] = value
+    header: dict[str, object] = {_METADATA: metadata}
+    chunks: list[bytes] = []
+    offset = 0
+    for array_spec in spec.arrays:
+        raw = np.ascontiguousarray(checked[array_spec.name], dtype=_LE_F32).tobytes()
+        header[array_spec.name] = {
+            "dtype": _DTYPE_F32,
+            "shape": list(checked[array_spec.name].shape),
+            "data_offsets": [offset, offset + len(raw)],
+        }
+        chunks.append(raw)
+        offset += len(raw)
+    header_bytes = json.dumps(header, separators=(",", ":")).encode("utf-8")
+    header_bytes += b" " * (-(8 + len(header_bytes)) % 8)
+    return b"".join([struct.pack("<Q", len(header_bytes)), header_bytes, *chunks])
+
+
+def encode_request(
+    service: str, arrays: Mapping[str, object], request_id: str | None = None
+) -> bytes:
+    """Encodes a request for ``service`` (``goal``, ``action`` or ``grasp_point``).
+
+    Args:
+        service: Service name.
+        arrays: Request arrays, see :data:`REQUEST_SPECS` (e.g. ``current_W (N, 3)``).
+        request_id: Optional request id.
+
+    Returns:
+        Message bytes.
+
+    Raises:
+        WireError: If the arrays are invalid.
+        ValueError: If ``service`` is unknown.
+    """
+    return encode_message(_spec_for(REQUEST_SPECS, service), arrays, request_id=request_id)
+
+
+def encode_reply(
+    service: str,
+    arrays: Mapping[str, object],
+    request_id: str | None = None,
+    model_time_ns: int | None = None,
+) -> bytes:
+    """Encodes a reply of ``service``; ``model_time_ns`` is the model's own run time.
+
+    Args:
+        service: Service name.
+        arrays: Reply arrays, see :data:`REPLY_SPECS` (e.g. ``goal_W (512, 3)``).
+        request_id: Id of the request being answered.
+        model_time_ns: Model inference time in nanoseconds (informational).
+
+    Returns:
+        Message bytes.
+
+    Raises:
+        WireError: If the arrays are invalid (servers report this as ``model_error``).
+    """
+    extra = {} if model_time_ns is None else {_META_MODEL_TIME: str(int(model_time_ns))}
+    return encode_message(
+        _spec_for(REPLY_SPECS, service), arrays, request_id=request_id, extra_metadata=extra
+    )
+
+
+def error_payload(code: str, message: str, request_id: str | None = None) -> bytes:
+    """UTF-8 JSON error body ``{"error", "message", "schema", "request_id"}``.
+
+    Args:
+        code: One of :data:`ERROR_CODES`.
+        message: What was wrong (expected vs. got).
+        request_id: Request id if known.
+
+    Returns:
+        The JSON bytes.
+    """
+    body = {"error": code, "message": message, "schema": SCHEMA, "request_id": request_id}
+    return json.dumps(body).encode("utf-8")
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodedMessage:
+    """A validated message.
+
+    Attributes:
+        arrays: Name to a writable, C-contiguous float32 array (a copy of the wire bytes).
+        request_id: The ``request_id`` metadata value, or ``None``.
+        metadata: The whole ``__metadata__`` map.
+    """
+
+    arrays: dict[str, np.ndarray]
+    request_id: str | None
+    metadata: dict[str, str]
+
+    @property
+    def model_time_ns(self) -> int | None:
+        """The reply's ``model_time_ns`` metadata as an int, if present."""
+        value = self.metadata.get(_META_MODEL_TIME)
+        return None if value is None else int(value)
+
+
+def decode_message(
+    spec: MessageSpec, payload: bytes, encoding: str | None = None
+) -> DecodedMessage:
+    """Parses and fully validates one message of kind ``spec``.
+
+    Checks, in order: size limit, encoding, framing (header length, JSON), metadata
+    (schema, kind, request id, units, unknown keys), array names (missing, unknown),
+    per-array dtype and shape, data offsets (truncation, gaps), counts, finiteness,
+    rotations.
+
+    Args:
+        spec: Expected message kind.
+        payload: Raw message bytes.
+        encoding: The Zenoh encoding string that came with the payload, or ``None``.
+
+    Returns:
+        The decoded message.
+
+    Raises:
+        WireError: On the first violation found.
+    """
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise WireError(
+            "oversize", f"expected at most {MAX_PAYLOAD_BYTES} bytes, got {len(payload)} bytes"
+        )
+    _check_encoding(encoding)
+    header, data_start = _parse_header(payload)
+    metadata = _parse_metadata(header)
+    request_id = metadata.get(_META_REQUEST_ID)
+    _check_metadata(spec, metadata, request_id)
+    _check_names(spec, header, request_id)
+    _check_units(spec, metadata, request_id)
+    entries = {name: _parse_entry(name, header[name], request_id) for name in spec.names}
+    _check_offsets(spec, entries, len(payload) - data_start, request_id)
+    arrays = {}
+    for array_spec in spec.arrays:
+        shape, (begin, _end) = entries[array_spec.name]
+        flat = np.frombuffer(
+            payload, dtype=_LE_F32, count=math.prod(shape), offset=data_start + begin
+        )
+        arrays[array_spec.name] = flat.reshape(shape).astype(np.float32, copy=True)
+    checked = validate_arrays(spec, arrays, request_id=request_id)
+    return DecodedMessage(arrays=checked, request_id=request_id, metadata=metadata)
+
+
+def decode_request(service: str, payload: bytes, encoding: str | None = None) -> DecodedMessage:
+    """Decodes a request to ``service``; see :func:`decode_message`."""
+    return decode_message(_spec_for(REQUEST_SPECS, service), payload, encoding)
+
+
+def decode_reply(service: str, payload: bytes, encoding: str | None = None) -> DecodedMessage:
+    """Decodes a reply from ``service``; see :func:`decode_message`."""
+    return decode_message(_spec_for(REPLY_SPECS, service), payload, encoding)
+
+
+def _check_encoding(encoding: str | None) -> None:
+    if encoding is None or encoding == ENCODING or encoding in ACCEPTED_PLAIN_ENCODINGS:
+        return
+    if encoding.startswith("application/octet-stream;defgoal/"):
+        raise WireError("bad_schema", f"expected encoding {ENCODING!r}, got {encoding!r}")
+    raise WireError(
+        "bad_encoding",
+        f"expected encoding {ENCODING!r} (or plain bytes), got {encoding!r}",
+    )
+
+
+def _parse_header(payload: bytes) -> tuple[dict, int]:
+    """Returns the header JSON object and the data region's start offset."""
+    if len(payload) < 8:
+        raise WireError(
+            "truncated", f"expected at least 8 bytes (u64 header length), got {len(payload)}"
+        )
+    (header_len,) = struct.unpack_from("<Q", payload, 0)
+    if header_len < 2 or header_len > MAX_HEADER_BYTES:
+        raise WireError(
+            "malformed",
+            f"expected header length in [2, {MAX_HEADER_BYTES}] bytes, got {header_len} "
+            "(not a defgoal/v1 safetensors message?)",
+        )
+    if 8 + header_len > len(payload):
+        raise WireError(
+            "truncated",
+            f"header length says {header_len} bytes but only {len(payload) - 8} follow",
+        )
+    try:
+        header = json.loads(payload[8 : 8 + header_len].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise WireError(
+            "malformed", f"expected a UTF-8 JSON header, got undecodable bytes ({error})"
+        ) from None
+    if not isinstance(header, dict):
+        raise WireError("malformed", f"expected a JSON object header, got {type(header).__name__}")
+    return header, 8 + header_len
+
+
+def _parse_metadata(header: Mapping[str, object]) -> dict[str, str]:
+    metadata = header.get(_METADATA)
+    if not isinstance(metadata, dict):
+        raise WireError(
+            "bad_schema",
+            f"expected a __metadata__ object with schema {SCHEMA!r}, got {type(metadata).__name__}",
+        )
+    schema = metadata.get(_META_SCHEMA)
+    if schema != SCHEMA:
+        raise WireError("bad_schema", f"expected schema {SCHEMA!r}, got {schema!r}")
+    for key, value in metadata.items():
+        if not isinstance(value, str):
+            raise WireError(
+                "bad_metadata",
+                f"metadata {key!r}: expected a string value, got {type(value).__name__}",
+            )
+    return metadata
+
+
+def _check_request_id(request_id: object) -> None:
+    if not isinstance(request_id, str) or not _REQUEST_ID_PATTERN.match(request_id):
+        raise WireError(
+            "bad_metadata",
+            f"request_id: expected 1-{MAX_REQUEST_ID_CHARS} chars of [A-Za-z0-9._:-], "
+            f"got {request_id!r}",
+        )
+
+
+def _check_metadata_entry(key: str, value: object, request_id: str | None) -> None:
+    if not isinstance(value, str):
+        raise WireError(
+            "bad_metadata",
+            f"metadata {key!r}: expected str, got {type(value).__name__}",
+            request_id,
+        )
+    if key == _META_MODEL_TIME:
+        if not value.isdigit():
+            raise WireError(
+                "bad_metadata", f"{key}: expected decimal digits, got {value!r}", request_id
+            )
+    elif not key.startswith(_META_EXTENSION_PREFIX):
+        raise WireError(
+            "bad_metadata",
+            f"unknown metadata key {key!r}: expected schema, kind, request_id, unit.<array>, "
+            f"{_META_MODEL_TIME} or x-*",
+            request_id,
+        )
+
+
+def _check_metadata(spec: MessageSpec, metadata: Mapping[str, str], request_id: str | None) -> None:
+    if request_id is not None:
+        _check_request_id(request_id)
+    kind = metadata.get(_META_KIND)
+    if kind != spec.kind:
+        raise WireError("bad_kind", f"expected kind {spec.kind!r}, got {kind!r}", request_id)
+    unit_keys = {_META_UNIT_PREFIX + name for name in spec.names}
+    for key, value in metadata.items():
+        if key in (_META_SCHEMA, _META_KIND, _META_REQUEST_ID) or key in unit_keys:
+            continue
+        if key.startswith(_META_UNIT_PREFIX):
+            raise WireError(
+                "unknown_array",
+                f"unit given for {key[len(_META_UNIT_PREFIX) :]!r}; "
+                f"expected arrays {list(spec.names)}",
+                request_id,
+            )
+        _check_metadata_entry(key, value, request_id)
+
+
+def _check_units(spec: MessageSpec, metadata: Mapping[str, str], request_id: str | None) -> None:
+    for array_spec in spec.arrays:
+        unit = metadata.get(_META_UNIT_PREFIX + array_spec.name)
+        if unit != array_spec.unit:
+            raise WireError(
+                "bad_units",
+                f"unit.{array_spec.name}: expected {array_spec.unit!r}, got {unit!r}",
+                request_id,
+            )
+
+
+def _check_names(spec: MessageSpec, header: Mapping[str, object], request_id: str | None) -> None:
+    present = [key for key in header if key != _METADATA]
+    missing = [name for name in spec.names if name not in header]
+    unknown = sorted(set(present) - set(spec.names))
+    if missing:
+        raise WireError(
+            "missing_array",
+            f"{spec.kind}: expected arrays {list(spec.names)}, missing {missing} (got {present})",
+            request_id,
+        )
+    if unknown:
+        raise WireError(
+            "unknown_array",
+            f"{spec.kind}: expected only arrays {list(spec.names)}, got unknown {unknown}",
+            request_id,
+        )
+
+
+def _parse_entry(
+    name: str, entry: object, request_id: str | None
+) -> tuple[tuple[int, ...], tuple[int, int]]:
+    """Returns ``(shape, (begin, end))`` of one header entry after structural checks."""
+    if not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "data_offsets"}:
+        got = sorted(entry) if isinstance(entry, dict) else type(entry).__name__
+        raise WireError(
+            "malformed",
+            f"{name}: expected keys ['data_offsets', 'dtype', 'shape'], got {got}",
+            request_id,
+        )
+    if entry["dtype"] != _DTYPE_F32:
+        raise WireError(
+            "bad_dtype",
+            f"{name}: expected dtype 'F32' (float32 little-endian), got {entry['dtype']!r}",
+            request_id,
+        )
+    shape, offsets = entry["shape"], entry["data_offsets"]
+    if not _is_int_list(shape, None):
+        raise WireError(
+            "malformed", f"{name}: expected shape as a list of ints >= 0, got {shape!r}", request_id
+        )
+    if not _is_int_list(offsets, 2) or offsets[0] > offsets[1]:
+        raise WireError(
+            "malformed",
+            f"{name}: expected data_offsets [begin, end] with begin <= end, got {offsets!r}",
+            request_id,
+        )
+    expected_bytes = 4 * math.prod(shape)
+    if offsets[1] - offsets[0] != expected_bytes:
+        raise WireError(
+            "malformed",
+            f"{name}: shape {shape} needs {expected_bytes} bytes, data_offsets span "
+            f"{offsets[1] - offsets[0]}",
+            request_id,
+        )
+    return tuple(shape), (offsets[0], offsets[1])
+
+
+def _is_int_list(value: object, length: int | None) -> bool:
+    if not isinstance(value, list) or (length is not None and len(value) != length):
+        return False
+    return all(isinstance(item, int) and not isinstance(item, bool) and item >= 0 for item in value)
+
+
+def _check_offsets(
+    spec: MessageSpec,
+    entries: Mapping[str, tuple[tuple[int, ...], tuple[int, int]]],
+    data_len: int,
+    request_id: str | None,
+) -> None:
+    spans = sorted(span for _shape, span in entries.values())
+    cursor = 0
+    for begin, end in spans:
+        if begin != cursor:
+            raise WireError(
+                "malformed",
+                f"data_offsets: expected arrays back to back from 0, got a span starting "
+                f"at {begin} where {cursor} was expected",
+                request_id,
+            )
+        cursor = end
+    if cursor > data_len:
+        raise WireError(
+            "truncated",
+            f"{spec.kind}: header describes {cursor} data bytes, only {data_len} present",
+            request_id,
+        )
+    if cursor < data_len:
+        raise WireError(
+            "malformed",
+            f"{spec.kind}: header describes {cursor} data bytes, got {data_len} (trailing bytes)",
+            request_id,
+        )
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def validate_arrays(
+    spec: MessageSpec, arrays: Mapping[str, object], *, request_id: str | None = None
+) -> dict[str, np.ndarray]:
+    """Checks names, dtype, shape, counts, finiteness and rotations of ``arrays``.
+
+    Shared by encoding (client-side validation, server-side model-output checks) and
+    decoding (server-side request validation).
+
+    Args:
+        spec: The message kind.
+        arrays: Name to array-like. Only ``float32`` arrays are accepted; use
+            ``np.asarray(x, dtype=np.float32)`` to convert deliberately.
+        request_id: Request id to attach to errors.
+
+    Returns:
+        Name to the same data as C-contiguous float32 ``np.ndarray`` (inputs not modified).
+
+    Raises:
+        WireError: ``missing_array``, ``unknown_array``, ``bad_dtype``, ``bad_shape``,
+            ``bad_count``, ``non_finite`` or ``bad_rotation``.
+    """
+    if not isinstance(arrays, Mapping):
+        raise WireError(
+            "malformed", f"expected a mapping of array names to arrays, got {type(arrays).__name__}"
+        )
+    _check_names(spec, arrays, request_id)
+    result: dict[str, np.ndarray] = {}
+    for array_spec in spec.arrays:
+        array = _as_float32(array_spec.name, arrays[array_spec.name], request_id)
+        _check_shape(array_spec, array, result, request_id)
+        if not np.isfinite(array).all():
+            bad = int(np.count_nonzero(~np.isfinite(array)))
+            raise WireError(
+                "non_finite",
+                f"{array_spec.name}: expected finite values, got {bad} NaN/inf entries",
+                request_id,
+            )
+        if array_spec.rotation:
+            _check_rotations(array_spec.name, array, request_id)
+        result[array_spec.name] = np.ascontiguousarray(array)
+    return result
+
+
+def _as_float32(name: str, value: object, request_id: str | None) -> np.ndarray:
+    if hasattr(value, "detach") and hasattr(value, "numpy"):  # torch.Tensor without importing torch
+        value = value.detach().cpu().numpy()
+    array = np.asarray(value)
+    if array.dtype != np.float32:
+        raise WireError(
+            "bad_dtype", f"{name}: expected dtype float32, got {array.dtype}", request_id
+        )
+    return array
+
+
+def _check_shape(
+    spec: ArraySpec, array: np.ndarray, earlier: Mapping[str, np.ndarray], request_id: str | None
+) -> None:
+    if array.ndim != 1 + len(spec.trailing_shape) or array.shape[1:] != spec.trailing_shape:
+        raise WireError(
+            "bad_shape",
+            f"{spec.name}: expected shape {spec.shape_text}, got {tuple(array.shape)}",
+            request_id,
+        )
+    rows = array.shape[0]
+    if not spec.min_rows <= rows <= spec.max_rows:
+        raise WireError(
+            "bad_count",
+            f"{spec.name}: expected {spec.min_rows} <= {spec.rows_label} <= {spec.max_rows} "
+            f"rows, got {rows}",
+            request_id,
+        )
+    if spec.same_rows_as is not None and rows != earlier[spec.same_rows_as].shape[0]:
+        raise WireError(
+            "bad_shape",
+            f"{spec.name}: expected {earlier[spec.same_rows_as].shape[0]} rows like "
+            f"{spec.same_rows_as}, got {rows}",
+            request_id,
+        )
+
+
+def _check_rotations(name: str, rotations: np.ndarray, request_id: str | None) -> None:
+    """Requires each ``(3, 3)`` block of ``rotations (A, 3, 3)`` to be a proper rotation."""
+    as_double = rotations.astype(np.float64)
+    gram_error = np.abs(np.einsum("aji,ajk->aik", as_double, as_double) - np.eye(3)).max()
+    det_error = np.abs(np.linalg.det(as_double) - 1.0).max()
+    if gram_error > ROTATION_TOLERANCE or det_error > ROTATION_TOLERANCE:
+        raise WireError(
+            "bad_rotation",
+            f"{name}: expected rotation matrices (|R^T R - I| and |det R - 1| <= "
+            f"{ROTATION_TOLERANCE}), got errors {gram_error:.3g} and {det_error:.3g}",
+            request_id,
+        )

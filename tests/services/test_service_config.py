@@ -1,0 +1,124 @@
+"""Session configuration: the shipped defaults are loopback-only with multicast scouting and
+gossip off, overrides apply in order, bad input is rejected, and a real session opened from
+the defaults is reachable on 127.0.0.1 but not on the machine's other addresses."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from defgoal_sys.services.config import (
+    DEFAULT_CONFIG_FILES,
+    ZenohConfigError,
+    build_config,
+    describe_config,
+    parse_override,
+)
+
+
+def _non_loopback_ipv4() -> str | None:
+    """An IPv4 address of this machine other than 127.x, if it has one."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(("192.0.2.1", 9))  # TEST-NET address; nothing is sent for UDP connect
+            address = probe.getsockname()[0]
+        except OSError:
+            return None
+    return None if address.startswith("127.") or address == "0.0.0.0" else address
+
+
+def _tcp_accepts(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.settimeout(1.0)
+        return probe.connect_ex((host, port)) == 0
+
+
+def test_shipped_files_are_loopback_only_without_scouting() -> None:
+    service = describe_config(build_config("service"))
+    assert service["mode"] == "peer"
+    assert service["listen"] == ["tcp/127.0.0.1:7447"]
+    assert service["multicast_scouting"] is False
+    assert service["gossip"] is False
+    max_message = build_config("service").get_json("transport/link/rx/max_message_size")
+    assert json.loads(max_message) == 16 * 1024 * 1024
+    client = describe_config(build_config("client"))
+    assert client["listen"] == []
+    assert client["connect"] == ["tcp/127.0.0.1:7447"]
+    assert client["multicast_scouting"] is False
+    assert client["gossip"] is False
+    # Zenoh's own default would listen on every interface with scouting on: the files matter.
+    assert describe_config(zenoh.Config())["multicast_scouting"] is True
+    for path in DEFAULT_CONFIG_FILES.values():
+        assert path.suffix == ".json5" and path.is_file()
+
+
+def test_overrides_apply_in_order(tmp_path: Path) -> None:
+    config = build_config(
+        "service",
+        listen=["tcp/127.0.0.1:7999"],
+        connect=["tcp/127.0.0.1:7998"],
+        overrides={"scouting/gossip/enabled": "true", "listen/endpoints": '["tcp/127.0.0.1:7997"]'},
+    )
+    summary = describe_config(config)
+    assert summary["listen"] == ["tcp/127.0.0.1:7997"]
+    assert summary["connect"] == ["tcp/127.0.0.1:7998"]
+    assert summary["gossip"] is True
+    custom = tmp_path / "mine.json5"
+    custom.write_text(
+        '// comment\n{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7996"] } }\n'
+    )
+    assert describe_config(build_config("service", config_file=custom))["listen"] == [
+        "tcp/127.0.0.1:7996"
+    ]
+    assert parse_override("scouting/multicast/enabled:false") == (
+        "scouting/multicast/enabled",
+        "false",
+    )
+
+
+def test_bad_configuration_is_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ZenohConfigError, match="expected an existing json5 file"):
+        build_config("service", config_file=tmp_path / "missing.json5")
+    broken = tmp_path / "broken.json5"
+    broken.write_text("{ mode: ")
+    with pytest.raises(ZenohConfigError, match="expected valid Zenoh json5"):
+        build_config("service", config_file=broken)
+    with pytest.raises(ZenohConfigError, match="expected an endpoint"):
+        build_config("service", listen=["127.0.0.1:7447"])
+    with pytest.raises(ZenohConfigError, match="expected a list of endpoints"):
+        build_config("client", connect="tcp/127.0.0.1:7447")
+    with pytest.raises(ZenohConfigError, match="rejected by Zenoh"):
+        build_config("service", overrides={"mode": '"emperor"'})
+    with pytest.raises(ZenohConfigError, match="expected KEY:VALUE"):
+        parse_override("scouting/gossip/enabled")
+    with pytest.raises(ZenohConfigError, match="role"):
+        build_config("router")
+
+
+def test_default_session_listens_on_loopback_only(port: int) -> None:
+    with zenoh.open(build_config("service", listen=[f"tcp/127.0.0.1:{port}"])):
+        time.sleep(0.05)
+        assert _tcp_accepts("127.0.0.1", port)
+        other = _non_loopback_ipv4()
+        if other is not None:
+            assert not _tcp_accepts(other, port), f"service port reachable on {other}"
+    assert not _tcp_accepts("127.0.0.1", port)
+
+
+def test_client_session_opens_no_listener(port: int) -> None:
+    service_config = build_config("service", listen=[f"tcp/127.0.0.1:{port}"])
+    client_config = build_config("client", connect=[f"tcp/127.0.0.1:{port}"])
+    with zenoh.open(service_config) as service, zenoh.open(client_config) as client:
+        deadline = time.monotonic() + 5.0
+        while not client.info.peers_zid() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert service.info.zid() in client.info.peers_zid()
+        # A client has no locators of its own: every link it holds is one it dialled.
+        links = client.info.links()
+        assert links, "expected one link to the service"
+        assert all(str(link.dst).endswith(f":{port}") for link in links)

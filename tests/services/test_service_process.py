@@ -1,0 +1,210 @@
+"""The real command line, ``python -m defgoal_sys.services``, as a subprocess: it announces
+what it serves, answers bit-exactly, a SIGKILL is noticed by the client within 1 s, a
+restarted service is found again, and SIGINT/SIGTERM shut it down cleanly."""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from defgoal_sys.client import (
+    GoalClient,
+    ServiceTimeoutError,
+    ServiceUnavailableError,
+    list_services,
+)
+from defgoal_sys.services.config import build_config
+
+REPO = Path(__file__).resolve().parents[2]
+TASK = "retraction"
+START_TIMEOUT_S = 90.0
+
+
+def _read_json_line(process: subprocess.Popen, timeout_s: float) -> dict:
+    """The next stdout line of ``process`` parsed as JSON, waiting at most ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([process.stdout], [], [], 0.1)
+        if ready:
+            line = process.stdout.readline()
+            if line:
+                return json.loads(line)
+        if process.poll() is not None:
+            raise AssertionError(f"service exited early with status {process.returncode}")
+    raise AssertionError(f"no JSON line from the service within {timeout_s} s")
+
+
+class ServiceProcess:
+    """One ``python -m defgoal_sys.services`` subprocess, logs to a file."""
+
+    def __init__(self, args: list[str], log_path: Path) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, "ab")  # noqa: SIM115 - closed in stop()
+        environment = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "defgoal_sys.services", *args],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=self._log,
+            text=True,
+            env=environment,
+        )
+
+    def wait_ready(self) -> dict:
+        line = _read_json_line(self.process, START_TIMEOUT_S)
+        assert line["event"] == "ready", line
+        return line
+
+    def stop(self, how: int = signal.SIGKILL) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(how)
+        status = self.process.wait(timeout=30)
+        self._log.close()
+        return status
+
+
+@pytest.fixture()
+def processes(tmp_path: Path) -> Iterator[list[ServiceProcess]]:
+    started: list[ServiceProcess] = []
+    yield started
+    for service in started:
+        service.stop(signal.SIGKILL)
+
+
+def _goal_args(port: int) -> list[str]:
+    return [
+        "goal",
+        "--task",
+        TASK,
+        "--allow-untrained",
+        "--threads",
+        "1",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+    ]
+
+
+def _first_unavailable_after(client: GoalClient, current: np.ndarray, context: np.ndarray) -> float:
+    """Seconds until a call raises ServiceUnavailableError (time-outs on the way allowed)."""
+    started = time.monotonic()
+    while time.monotonic() - started < 5.0:
+        try:
+            client.predict(current, context, timeout=0.2)
+        except ServiceUnavailableError:
+            return time.monotonic() - started
+        except ServiceTimeoutError:
+            continue
+    raise AssertionError("the client still reached a service 5 s after SIGKILL")
+
+
+def test_kill_restart_and_clean_shutdown(
+    port: int, tmp_path: Path, processes: list[ServiceProcess], pipelines: dict, clouds: dict
+) -> None:
+    current, context = clouds["current_W"], clouds["context_W"]
+    expected = pipelines["goal"].predict(current, context)
+    first = ServiceProcess(_goal_args(port), tmp_path / "first.log")
+    processes.append(first)
+    ready = first.wait_ready()
+    assert ready["keys"] == {"goal": "defgoal/retraction/goal"}
+    assert ready["liveliness"] == {"goal": "defgoal/@live/retraction/goal"}
+    assert ready["listen"] == [f"tcp/127.0.0.1:{port}"]
+
+    with GoalClient(
+        build_config("client", connect=[f"tcp/127.0.0.1:{port}"]), TASK, timeout=30.0
+    ) as client:
+        client.wait_until_available(timeout=30.0)
+        assert np.array_equal(client.predict(current, context), expected)
+        assert [live.service for live in list_services(client.session, timeout=0.5)] == ["goal"]
+
+        first.stop(signal.SIGKILL)
+        noticed_s = _first_unavailable_after(client, current, context)
+        print(f"unavailable after SIGKILL: {noticed_s * 1e3:.1f} ms")
+        assert noticed_s < 1.0
+        deadline = time.monotonic() + 5.0
+        while list_services(client.session, timeout=0.2) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert list_services(client.session, timeout=0.2) == []
+
+        second = ServiceProcess(_goal_args(port), tmp_path / "second.log")
+        processes.append(second)
+        second.wait_ready()
+        client.wait_until_available(timeout=30.0)
+        assert np.array_equal(client.predict(current, context), expected)
+
+        assert second.stop(signal.SIGTERM) == 0
+        stopped = _read_json_line(second.process, 5.0)
+        assert stopped["event"] == "stopped"
+        assert stopped["stats"]["goal"]["ok"] == 1
+        with pytest.raises(ServiceUnavailableError):
+            client.predict(current, context, timeout=1.0)
+    assert "received SIGTERM" in (tmp_path / "second.log").read_text()
+
+
+def test_sigint_shuts_down_cleanly_and_all_services_start(
+    port: int, tmp_path: Path, processes: list[ServiceProcess]
+) -> None:
+    service = ServiceProcess(
+        [
+            "goal",
+            "action",  # brings grasp_point along
+            "goal",
+            "--task",
+            "wrapping",
+            "--untrained",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        tmp_path / "all.log",
+    )
+    processes.append(service)
+    ready = service.wait_ready()
+    assert ready["keys"] == {
+        "goal": "defgoal/wrapping/goal",
+        "action": "defgoal/wrapping/action",
+        "grasp_point": "defgoal/wrapping/grasp_point",
+    }
+    assert service.stop(signal.SIGINT) == 0
+    assert _read_json_line(service.process, 5.0)["event"] == "stopped"
+    log = (tmp_path / "all.log").read_text()
+    assert "UNTRAINED" in log and "received SIGINT" in log
+
+
+def test_port_in_use_exits_3(port: int, tmp_path: Path) -> None:
+    with zenoh.open(build_config("service", listen=[f"tcp/127.0.0.1:{port}"])):
+        service = ServiceProcess(_goal_args(port), tmp_path / "busy.log")
+        status = service.process.wait(timeout=60)
+        service.stop()
+    assert status == 3
+    assert "Address already in use" in (tmp_path / "busy.log").read_text()
+
+
+def test_missing_checkpoint_exits_2(port: int, tmp_path: Path) -> None:
+    empty = tmp_path / "no_checkpoints"
+    empty.mkdir()
+    args = [
+        "action",
+        "--task",
+        TASK,
+        "--checkpoint-dir",
+        str(empty),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+    ]
+    service = ServiceProcess(args, tmp_path / "missing.log")
+    assert service.process.wait(timeout=120) == 2
+    service.stop()
+    assert (
+        f"expected a checkpoint at {empty / 'retraction_deformernet.pt'}"
+        in (tmp_path / "missing.log").read_text()
+    )
