@@ -149,7 +149,11 @@ def _add_grasp_constraint(plant: MultibodyPlant, tissue: TissueHandles, handles:
 
     The reference tissue mesh is at its world pose, and the jaw body at its initial pose
     ``X_W_body0`` (the episode starts with the jaw closed on the manipulation point).
+    On a coarse mesh the radius grows, if needed, to reach the nearest vertex, so the
+    jaw always holds some tissue.
     """
+    nearest = float(np.min(np.linalg.norm(tissue.reference_vertices_W - X_W_tip0.translation(), axis=1)))
+    radius_m = max(radius_m, 1.05 * nearest + 1e-4)
     body = handles.tool_tip_frame.body()
     X_B_tip = X_W_body0.inverse() @ X_W_tip0
     plant.mutable_deformable_model().AddFixedConstraint(

@@ -22,6 +22,7 @@ import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
+from defgoal_sys.client import ClientError
 from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram, TaskDiagram
 from defgoal_sys.scenario import Scenario
 from defgoal_sys.tasks.retraction import RetractionParams, sample_retraction_params, success_percentage
@@ -219,11 +220,13 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
             check_tissue_state(task, plant.GetMyContextFromRoot(context))
     except Divergence as error:
         diverged, reason = True, f"diverged: {error}"
+    except ClientError as error:  # A remote policy failed: the episode ends, the physics was fine.
+        reason = f"policy_error: {type(error).__name__}: {error}"
     except RuntimeError as error:  # Drake's SAP solver reports non-convergence this way.
         diverged, reason = True, f"diverged: solver failure ({str(error).splitlines()[0][:200]})"
     sim_wall = time.perf_counter() - sim_start
     vertices = tissue_vertices(task, context)
-    if diverged:
+    if diverged or reason.startswith("policy_error"):
         final_cloud = np.zeros((0, 3), np.float32)
         mesh_success = float("nan")
         cloud_success = float("nan")

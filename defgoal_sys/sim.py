@@ -41,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--zenoh-config", default=None, help="--policy zenoh: client json5 config")
     parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
                         help="--policy zenoh: endpoint to connect to (e.g. tcp/127.0.0.1:7447)")
+    parser.add_argument("--zenoh-timeout", type=float, default=10.0,
+                        help="--policy zenoh: seconds to wait for each reply (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
     parser.add_argument("--scenario", default=None, help="scenario YAML (default: diagrams/<task>.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
@@ -114,15 +116,18 @@ def _run(args, scenario, policy: str, meshcat, progress):
     from defgoal_sys.client import ActionClient, ClientError, GoalClient, GraspClient, open_client_session
 
     with open_client_session(args.zenoh_config, connect=args.zenoh_connect) as session:
-        clients = [GoalClient(session, args.task), ActionClient(session, args.task), GraspClient(session, args.task)]
+        clients = [cls(session, args.task, timeout=args.zenoh_timeout) for cls in (GoalClient, ActionClient, GraspClient)]
         try:
             for client in clients:
                 client.wait_until_available(timeout=10.0)
         except ClientError as error:
             raise PolicyUnavailable(f"Zenoh services for {args.task!r} not reachable: {error}") from error
-        return run_learned_retraction(
-            scenario, args.seed, goal_predictor=clients[0], servo=clients[1], grasp_selector=clients[2],
-            policy_name="zenoh", oracle_goal_W=oracle, meshcat=meshcat, progress=progress)[0]
+        try:
+            return run_learned_retraction(
+                scenario, args.seed, goal_predictor=clients[0], servo=clients[1], grasp_selector=clients[2],
+                policy_name="zenoh", oracle_goal_W=oracle, meshcat=meshcat, progress=progress)[0]
+        except ClientError as error:  # Before the loop starts (sensing, goal, grasp).
+            raise PolicyUnavailable(f"Zenoh service failed: {error}") from error
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -120,7 +120,8 @@ class ShapeServo(LeafSystem):
             elif steps >= self._max_steps:
                 done, reason = 1.0, DONE_STEP_BUDGET
             else:
-                delta_p, delta_R = self._policy.predict(current, goal, X_WE.translation()[None, :])
+                p_manip = X_WE.translation()[None, :].astype(np.float32)
+                delta_p, delta_R = self._policy.predict(current, goal, p_manip)
                 delta_p = np.asarray(delta_p, float)[0]
                 if steps >= self._min_steps and np.all(np.abs(delta_p) <= self._small_step):
                     done, reason = 1.0, DONE_SMALL_STEP

@@ -1,0 +1,57 @@
+"""``python -m defgoal_sys.sim retraction --policy zenoh``: the closed loop across processes."""
+
+import json
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture()
+def service_endpoint():
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "defgoal_sys.services", "goal", "action", "--task", "retraction",
+         "--allow-untrained", "--threads", "1", "--listen", endpoint],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        yield endpoint
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=10)
+
+
+def test_sim_runs_the_loop_with_goals_and_actions_from_the_services(service_endpoint):
+    command = [sys.executable, "-m", "defgoal_sys.sim", "retraction", "--policy", "zenoh", "--seed", "2",
+               "--zenoh-connect", service_endpoint, "--json", "--no-progress",
+               "--set", "tissue.divisions=[6,5,1]", "--set", "kidney.resolution=6", "--set", "servo.max_steps=3"]
+    start = time.monotonic()
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    result = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert result["policy"] == "zenoh"
+    assert result["goal_source"] == "predicted"
+    assert not result["diverged"], result["reason"]
+    assert 1 <= result["steps"] <= 3 or result["reason"] == "small_step"
+    assert time.monotonic() - start < 300
+
+
+def test_sim_reports_missing_services_clearly():
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    command = [sys.executable, "-m", "defgoal_sys.sim", "retraction", "--policy", "zenoh", "--zenoh-connect",
+               endpoint, "--no-progress", "--set", "tissue.divisions=[6,5,1]"]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
+    assert completed.returncode == 2
+    assert "not reachable" in completed.stderr
