@@ -1,0 +1,14 @@
+"""Demonstration datasets: record type, on-disk format, reader, split and collection.
+
+Modules:
+    record: :class:`~defgoal_sys.data.record.DemoRecord`, the validated demo record.
+    hdf5_format: one demo per HDF5 file (robomimic-style layout), encode/read.
+    atomic_io: atomic file writes and line-atomic JSONL logs.
+    dataset: the dataset directory (``meta.json``, logs) and
+        :class:`~defgoal_sys.data.dataset.DemoDataset`.
+    split: train seeds, the 100 held-out test seeds, random training subsets.
+    workers: per-seed job and the local-process / Ray back-ends.
+    collector: the resumable collection loop behind ``python -m defgoal_sys.collect``.
+
+See ``docs/dataset.md`` for the format.
+"""

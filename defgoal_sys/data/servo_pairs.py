@@ -1,0 +1,282 @@
+"""Training arrays for DeformerNet (random-action servo records) and the dense predictor.
+
+**DeformerNet** (:func:`servo_training_arrays`). A servo record (task
+``servo_retraction``, written by ``defgoal_sys.tasks.retraction:run_servo_demonstration``)
+holds ``T`` waypoint clouds; cloud ``i`` was taken with the tool tip at the world pose
+``X_WT[i] = extras["recorded_tool_poses_W"][i]`` (``(T, 4, 4)``). Every ordered pair
+``i < j`` is one sample:
+
+* current cloud = waypoint cloud ``i``, goal cloud = waypoint cloud ``j`` (both resampled
+  to ``num_points`` with the runtime rule, :func:`defgoal_sys.nets.processor.downsample_indices`);
+* manipulation point = tool position ``p_i`` (the grasped point at cloud ``i``), metres;
+* translation = ``p_j - p_i``, world frame, **metres** (the training loop converts to mm);
+* rotation = ``R_j R_i^T``, world frame (``R_WT_next = rotation @ R_WT``).
+
+**Dense predictor** (:func:`grasp_training_arrays`). From the retraction *demonstrations*:
+current = initial object cloud, goal = final object cloud, grasp point =
+``extras["grasp_point_W"]`` (``(3,)``, metres); the per-point labels are derived from the
+grasp point by the training loop (its 50 nearest current points).
+
+Arrays are single-arm (``A = 1``) and keyed by the :mod:`defgoal_sys.constants` batch keys.
+"""
+
+from __future__ import annotations
+
+import logging
+import numbers
+from collections.abc import Iterable
+
+import numpy as np
+
+from defgoal_sys.constants import (
+    BATCH_CURRENT,
+    BATCH_GOAL,
+    BATCH_MANIPULATION_POINT,
+    BATCH_ROTATION,
+    BATCH_SEEDS,
+    BATCH_TRANSLATION,
+    SERVO_CLOUD_SIZE,
+)
+from defgoal_sys.data.dataset import DemoDataset
+from defgoal_sys.data.record import DemoRecord
+from defgoal_sys.nets.processor import downsample_indices
+
+_LOG = logging.getLogger(__name__)
+
+TOOL_POSES_KEY = "recorded_tool_poses_W"
+GRASP_POINT_KEY = "grasp_point_W"
+# Tolerance on |R^T R - I| and on the homogeneous row of a stored (float32) tool pose.
+POSE_TOLERANCE = 1e-3
+
+
+class ServoPairsError(ValueError):
+    """A servo or demo record cannot be turned into training arrays (expected vs got)."""
+
+
+def _check_count(value: object, name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ServoPairsError(f"{name}: expected an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ServoPairsError(f"{name}: expected an int >= {minimum}, got {value}")
+    return int(value)
+
+
+def _project_to_rotation(matrices: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrices (SVD projection) of ``(..., 3, 3)`` float64 matrices."""
+    u, _, vt = np.linalg.svd(matrices)
+    det = np.linalg.det(u @ vt)
+    u = u.copy()
+    u[..., :, 2] *= det[..., None]
+    return u @ vt
+
+
+def tool_poses_of(record: DemoRecord) -> np.ndarray:
+    """The validated tool poses of a servo record.
+
+    Args:
+        record: A servo record with ``T`` waypoint clouds.
+
+    Returns:
+        ``(T, 4, 4)`` float64 homogeneous world poses of the tool tip; the rotation blocks
+        are projected onto SO(3) (stored poses are float32).
+
+    Raises:
+        ServoPairsError: If the extra is missing, has a shape other than
+            ``(num_waypoints, 4, 4)``, or holds something that is not a rigid transform.
+    """
+    if TOOL_POSES_KEY not in record.extras:
+        raise ServoPairsError(
+            f"record seed {record.seed}: expected extras[{TOOL_POSES_KEY!r}] (servo data), got "
+            f"extras {sorted(record.extras)}"
+        )
+    poses = np.asarray(record.extras[TOOL_POSES_KEY], dtype=np.float64)
+    expected = (record.num_waypoints, 4, 4)
+    if poses.shape != expected:
+        raise ServoPairsError(
+            f"record seed {record.seed}: expected {TOOL_POSES_KEY} of shape {expected} (one pose "
+            f"per waypoint cloud), got {poses.shape}"
+        )
+    rotations = poses[:, :3, :3]
+    orthogonality = np.abs(np.swapaxes(rotations, 1, 2) @ rotations - np.eye(3)).max(initial=0.0)
+    bottom = np.abs(poses[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
+    if orthogonality > POSE_TOLERANCE or bottom > POSE_TOLERANCE or (np.linalg.det(rotations) <= 0).any():
+        raise ServoPairsError(
+            f"record seed {record.seed}: expected rigid transforms in {TOOL_POSES_KEY} "
+            f"(|R^T R - I| and |last row - [0 0 0 1]| <= {POSE_TOLERANCE}, det R > 0), got "
+            f"deviations {orthogonality:.3g} and {bottom:.3g}"
+        )
+    result = poses.copy()
+    result[:, :3, :3] = _project_to_rotation(rotations)
+    return result
+
+
+def pair_indices(num_waypoints: int, max_pairs: int | None = None, seed: int = 0) -> np.ndarray:
+    """The ``(i, j)``, ``i < j`` waypoint pairs used as samples.
+
+    Args:
+        num_waypoints: ``T >= 0``.
+        max_pairs: Keep at most this many pairs, drawn uniformly without replacement with
+            ``numpy.random.default_rng(seed)``; ``None`` keeps all ``T (T - 1) / 2``.
+        seed: Seed of the draw.
+
+    Returns:
+        ``(P, 2)`` int64 array, rows sorted lexicographically.
+    """
+    count = _check_count(num_waypoints, "num_waypoints", 0)
+    first, second = np.triu_indices(count, k=1)
+    pairs = np.stack([first, second], axis=1).astype(np.int64)
+    if max_pairs is not None and len(pairs) > _check_count(max_pairs, "max_pairs", 1):
+        chosen = np.sort(np.random.default_rng(seed).choice(len(pairs), size=max_pairs, replace=False))
+        pairs = pairs[chosen]
+    return pairs
+
+
+def _resampled(cloud: np.ndarray, num_points: int) -> np.ndarray:
+    """``(M, 3)`` -> ``(num_points, 3)`` float32 by the runtime downsampling rule."""
+    return np.ascontiguousarray(cloud[downsample_indices(cloud, num_points)], dtype=np.float32)
+
+
+def servo_pairs_from_record(
+    record: DemoRecord,
+    *,
+    num_points: int = SERVO_CLOUD_SIZE,
+    max_pairs: int | None = None,
+    pair_seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """DeformerNet samples of one servo record (see the module docstring).
+
+    Args:
+        record: Servo record with ``T`` waypoint clouds and ``extras[TOOL_POSES_KEY]``.
+        num_points: Points per cloud ``N``.
+        max_pairs: Cap on the pairs taken from this record (random subset), or ``None``.
+        pair_seed: Seed of the pair draw (combined with the record's seed).
+
+    Returns:
+        ``BATCH_CURRENT``/``BATCH_GOAL`` ``(P, N, 3)`` float32 m,
+        ``BATCH_MANIPULATION_POINT`` ``(P, 1, 3)`` float32 m, ``BATCH_TRANSLATION``
+        ``(P, 1, 3)`` float32 m, ``BATCH_ROTATION`` ``(P, 1, 3, 3)`` float32 and
+        ``BATCH_SEEDS`` ``(P,)`` int64 (the record's seed); ``P`` may be 0.
+
+    Raises:
+        ServoPairsError: On missing or malformed tool poses or a bad argument.
+    """
+    num_points = _check_count(num_points, "num_points", 1)
+    poses = tool_poses_of(record)
+    pairs = pair_indices(record.num_waypoints, max_pairs, seed=_pair_seed(pair_seed, record.seed))
+    clouds = [_resampled(cloud, num_points) for cloud in record.waypoint_clouds]
+    first, second = pairs[:, 0], pairs[:, 1]
+    positions = poses[:, :3, 3]
+    rotations = poses[:, :3, :3]
+    relative = _project_to_rotation(rotations[second] @ np.swapaxes(rotations[first], 1, 2))
+    empty_clouds = np.zeros((0, num_points, 3), np.float32)
+    return {
+        BATCH_CURRENT: np.stack([clouds[i] for i in first]) if len(pairs) else empty_clouds,
+        BATCH_GOAL: np.stack([clouds[j] for j in second]) if len(pairs) else empty_clouds.copy(),
+        BATCH_MANIPULATION_POINT: positions[first][:, None, :].astype(np.float32),
+        BATCH_TRANSLATION: (positions[second] - positions[first])[:, None, :].astype(np.float32),
+        BATCH_ROTATION: relative.reshape(-1, 1, 3, 3).astype(np.float32),
+        BATCH_SEEDS: np.full(len(pairs), record.seed, dtype=np.int64),
+    }
+
+
+def _pair_seed(pair_seed: int, record_seed: int) -> int:
+    """A per-record seed for the pair draw (stable, independent of record order)."""
+    _check_count(pair_seed, "pair_seed", 0)
+    return int(np.random.SeedSequence([pair_seed, record_seed]).generate_state(1)[0])
+
+
+def _concatenate(parts: list[dict[str, np.ndarray]], what: str) -> dict[str, np.ndarray]:
+    """Concatenates per-record sample dicts; raises if there are no samples at all."""
+    total = sum(len(part[BATCH_SEEDS]) for part in parts)
+    if total == 0:
+        raise ServoPairsError(f"{what}: expected at least one training sample, got 0")
+    return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
+
+
+def _chosen_seeds(dataset: DemoDataset, seeds: Iterable[int] | None) -> list[int]:
+    chosen = list(dataset.seeds if seeds is None else seeds)
+    if not chosen:
+        raise ServoPairsError(f"{dataset.path}: expected at least one record, got none")
+    unknown = [seed for seed in chosen if seed not in dataset]
+    if unknown:
+        raise ServoPairsError(f"seeds: expected seeds present in {dataset.path}, got unknown {unknown[:10]}")
+    return chosen
+
+
+def servo_training_arrays(
+    dataset: DemoDataset,
+    seeds: Iterable[int] | None = None,
+    *,
+    num_points: int = SERVO_CLOUD_SIZE,
+    max_pairs_per_record: int | None = None,
+    pair_seed: int = 0,
+) -> dict[str, np.ndarray]:
+    """DeformerNet training arrays of several servo records (concatenated in seed order).
+
+    Args:
+        dataset: Servo dataset (e.g. ``data/servo_train``).
+        seeds: Records to use (default: all readable ones).
+        num_points: Points per cloud ``N`` (1024 shipped).
+        max_pairs_per_record: Cap on the pairs per record, or ``None`` for all pairs.
+        pair_seed: Seed of the per-record pair draws.
+
+    Returns:
+        The keys of :func:`servo_pairs_from_record` with ``S`` = total pairs;
+        ``BATCH_SEEDS`` gives each sample's record seed.
+
+    Raises:
+        ServoPairsError: If no seeds are given, a seed is unknown, a record is malformed
+            or the records yield no pair (each needs >= 2 waypoint clouds).
+    """
+    parts = []
+    for seed in _chosen_seeds(dataset, seeds):
+        record = dataset.get(seed)
+        if record.num_waypoints < 2:
+            _LOG.warning("servo record %d has %d waypoint clouds: no pairs", seed, record.num_waypoints)
+        parts.append(
+            servo_pairs_from_record(
+                record, num_points=num_points, max_pairs=max_pairs_per_record, pair_seed=pair_seed
+            )
+        )
+    return _concatenate(parts, f"servo records in {dataset.path}")
+
+
+def grasp_training_arrays(
+    dataset: DemoDataset, seeds: Iterable[int] | None = None, *, num_points: int = SERVO_CLOUD_SIZE
+) -> dict[str, np.ndarray]:
+    """Dense-predictor training arrays from demonstrations (see the module docstring).
+
+    Args:
+        dataset: Demonstration dataset (e.g. ``data/retraction_train``).
+        seeds: Demos to use, in output order (default: all readable ones).
+        num_points: Points per cloud ``N`` (1024 shipped).
+
+    Returns:
+        ``BATCH_CURRENT``/``BATCH_GOAL`` ``(S, N, 3)`` float32 m (initial and final
+        clouds), ``BATCH_MANIPULATION_POINT`` ``(S, 1, 3)`` float32 m (demonstrated grasp
+        points) and ``BATCH_SEEDS`` ``(S,)`` int64.
+
+    Raises:
+        ServoPairsError: If no seeds are given, a seed is unknown or a demo lacks a finite
+            ``(3,)`` ``extras["grasp_point_W"]``.
+    """
+    num_points = _check_count(num_points, "num_points", 1)
+    current, goal, grasp = [], [], []
+    chosen = _chosen_seeds(dataset, seeds)
+    for seed in chosen:
+        record = dataset.get(seed)
+        point = record.extras.get(GRASP_POINT_KEY)
+        if point is None or np.shape(point) != (3,) or not np.isfinite(point).all():
+            got = "missing" if point is None else f"shape {np.shape(point)}"
+            raise ServoPairsError(
+                f"demo seed {seed}: expected a finite (3,) extras[{GRASP_POINT_KEY!r}], got {got}"
+            )
+        current.append(_resampled(record.initial_object_cloud, num_points))
+        goal.append(_resampled(record.final_object_cloud, num_points))
+        grasp.append(np.asarray(point, dtype=np.float32).reshape(1, 3))
+    return {
+        BATCH_CURRENT: np.stack(current),
+        BATCH_GOAL: np.stack(goal),
+        BATCH_MANIPULATION_POINT: np.stack(grasp),
+        BATCH_SEEDS: np.asarray(chosen, dtype=np.int64),
+    }
