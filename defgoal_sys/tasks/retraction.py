@@ -373,7 +373,7 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
         overrides: Dotted scenario keys -> values.
 
     Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord` (task ``servo_retraction``).
+        A :class:`defgoal_sys.data.record.DemoRecord` (task ``servo``).
 
     Raises:
         RuntimeError: If the simulation diverged.
@@ -404,7 +404,7 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
     clouds = [artifacts.waypoint_clouds[index] for index in keep]
     poses = artifacts.recorded_tool_poses_W[keep]
     return DemoRecord(
-        task="servo_retraction", seed=int(seed),
+        task="servo", seed=int(seed),
         initial_object_cloud=artifacts.initial_object_cloud, context_cloud=artifacts.context_cloud,
         final_object_cloud=artifacts.final_object_cloud, waypoint_clouds=tuple(clouds),
         success_percentage=float(result.success_percentage), success=True,
