@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/sim_speed.py [--sim-time 2.0] [--seeds 3] [--quick]
 
-For each tissue resolution (tetrahedra count) with kidney contact on and off it builds the
+For each tissue resolution (tetrahedra count) with kidney contact on and off (and, for the
+largest mesh, with 2 FEM threads and with dt 0.04 s) it builds the
 scene, runs the scripted demonstrator for ``--sim-time`` simulated seconds and reports
 the median over seeds of wall seconds per simulated second (the FEM + contact solve,
 control and IK included; build time excluded), plus the median time of one render +
@@ -27,9 +28,11 @@ from defgoal_sys.tasks.retraction import sample_retraction_params
 RESOLUTIONS = ([6, 5, 1], [8, 6, 2], [10, 8, 2], [12, 9, 2])
 
 
-def measure(divisions: list[int], contact: bool, seed: int, sim_time_s: float) -> dict:
+def measure(divisions: list[int], contact: bool, seed: int, sim_time_s: float, *, time_step_s: float = 0.02,
+            fem_threads: int = 1) -> dict:
     """Times one configuration on one seed."""
-    scenario = load_scenario(task="retraction", overrides={"tissue.divisions": divisions, "contact": contact})
+    scenario = load_scenario(task="retraction", overrides={
+        "tissue.divisions": divisions, "contact": contact, "time_step_s": time_step_s, "fem_threads": fem_threads})
     params = sample_retraction_params(scenario, seed)
     with episode_workdir() as workdir:
         task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir)
@@ -64,24 +67,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="two smallest resolutions only")
     args = parser.parse_args(argv)
     resolutions = RESOLUTIONS[:2] if args.quick else RESOLUTIONS
+    configurations = [(divisions, contact, 0.02, 1) for divisions in resolutions for contact in (False, True)]
+    if not args.quick:
+        # The >= 1,000-tetrahedra scene with the two levers that matter: FEM threads and dt.
+        configurations += [(RESOLUTIONS[-1], True, 0.02, 2), (RESOLUTIONS[-1], True, 0.04, 1),
+                           (RESOLUTIONS[-1], True, 0.04, 2)]
     baseline = None
-    for divisions in resolutions:
-        for contact in (False, True):
-            runs = [measure(divisions, contact, seed, args.sim_time) for seed in range(args.seeds)]
-            line = {
-                "bench": "sim_speed", "divisions": divisions, "n_tetrahedra": runs[0]["n_tetrahedra"],
-                "contact": contact, "time_step_s": load_scenario(task="retraction").time_step_s,
-                "sim_time_s": args.sim_time, "seeds": args.seeds,
-                "median_wall_s_per_sim_s": statistics.median(r["sim_wall_per_sim_s"] for r in runs),
-                "max_wall_s_per_sim_s": max(r["sim_wall_per_sim_s"] for r in runs),
-                "median_render_cloud_ms": statistics.median(r["render_cloud_ms"] for r in runs),
-                "all_finite": all(r["finite"] for r in runs),
-            }
-            if baseline is None:
-                baseline = line["median_wall_s_per_sim_s"]
-                line["baseline"] = True
-            line["ratio_vs_baseline"] = line["median_wall_s_per_sim_s"] / baseline
-            print(json.dumps(line), flush=True)
+    for divisions, contact, time_step_s, threads in configurations:
+        runs = [measure(divisions, contact, seed, args.sim_time, time_step_s=time_step_s, fem_threads=threads)
+                for seed in range(args.seeds)]
+        line = {
+            "bench": "sim_speed", "divisions": divisions, "n_tetrahedra": runs[0]["n_tetrahedra"],
+            "contact": contact, "time_step_s": time_step_s, "fem_threads": threads,
+            "sim_time_s": args.sim_time, "seeds": args.seeds,
+            "median_wall_s_per_sim_s": statistics.median(r["sim_wall_per_sim_s"] for r in runs),
+            "max_wall_s_per_sim_s": max(r["sim_wall_per_sim_s"] for r in runs),
+            "median_render_cloud_ms": statistics.median(r["render_cloud_ms"] for r in runs),
+            "all_finite": all(r["finite"] for r in runs),
+        }
+        if baseline is None:
+            baseline = line["median_wall_s_per_sim_s"]
+            line["baseline"] = True
+        line["ratio_vs_baseline"] = line["median_wall_s_per_sim_s"] / baseline
+        print(json.dumps(line), flush=True)
     return 0
 
 

@@ -15,6 +15,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from pydrake.common import Parallelism
 from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Rgba, Role, Sphere
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.multibody.inverse_kinematics import (
@@ -239,6 +240,9 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
     X_W_body0 = ik_handles.tool_tip_frame.body().EvalPoseInWorld(ik_context)
     if attach_grasp:
         _add_grasp_constraint(plant, tissue, psm, X_W_tip0, X_W_body0, scenario.psm.grasp_radius_m)
+    if scenario.fem_threads > 1:
+        # Drake marks this setter internal; it parallelises the FEM assembly and solve.
+        plant.mutable_deformable_model()._set_parallelism(Parallelism(scenario.fem_threads))
     plant.Finalize()
     RelabelModelPerception(plant, scene_graph, psm.model_instance, LABEL_ROBOT)
 

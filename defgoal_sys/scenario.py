@@ -165,6 +165,8 @@ class Scenario:
     cloud_max_points: int = 2048
     # False removes the kidney's and base's collision geometry (benchmarks: FEM cost alone).
     contact: bool = True
+    # Threads for the FEM solve of the tissue (1 when several episodes run in parallel).
+    fem_threads: int = 1
     kidney: KidneyConfig = dataclasses.field(default_factory=KidneyConfig)
     tissue: TissueConfig = dataclasses.field(default_factory=TissueConfig)
     psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
@@ -331,6 +333,8 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("discrete_contact_approximation", scenario.discrete_contact_approximation,
               f"one of {CONTACT_APPROXIMATIONS}")
     _check_vector("gravity_m_s2", scenario.gravity_m_s2, 3)
+    if not 1 <= scenario.fem_threads <= 64:
+        _fail("fem_threads", scenario.fem_threads, "an integer in [1, 64]")
     if scenario.cloud_max_points < 16:
         _fail("cloud_max_points", scenario.cloud_max_points, "an integer >= 16")
     _validate_kidney(scenario.kidney)
