@@ -1,0 +1,458 @@
+"""DeformerNet: (current cloud, goal cloud, manipulation points) -> end-effector pose delta.
+
+Architecture: two PointConv encoder towers with separate weights. The current-cloud tower
+takes ``num_arms`` extra per-point channels: channel ``a`` is 1 on the
+``MANIPULATION_POINT_NEIGHBOURS`` (50) current points nearest to arm ``a``'s manipulation
+point and 0 elsewhere. The goal tower sees bare coordinates. The 512-d concatenation goes
+through a head FC 512-256-128-64 (Linear + GroupNorm(1, C) + ReLU each) and a final Linear
+to ``9 * num_arms`` numbers: per arm a translation (3) and a 6-D rotation (two 3-vectors,
+turned into a rotation matrix by Gram-Schmidt, :func:`gram_schmidt_6d_to_matrix`).
+
+Action units and frames:
+
+* network translation output: **millimetres, world frame** (the clouds are only centred on
+  the current cloud's mean, never rotated or scaled, so directions and lengths are world
+  ones); :class:`ServoPipeline` converts to **metres**;
+* rotation: ``delta_R_W = R_WE_final * R_WE_current^T``, a world-frame rotation matrix;
+* input clouds: centred on the current cloud's mean and divided by a *fixed* length
+  ``input_scale_m`` (5 cm by default), never by a per-sample scale, so that the mm output
+  stays tied to the metric size of the object while the network sees coordinates of order
+  one (the kernel bandwidths 0.1/0.2/0.4 are in these units: 5/10/20 mm).
+
+Loss (:func:`deformernet_loss`): MSE of the translation in mm^2 plus ``rotation_weight``
+times the mean geodesic angle in radians between predicted and true rotations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from defgoal_sys.constants import MANIPULATION_POINT_NEIGHBOURS, SERVO_CLOUD_SIZE
+from defgoal_sys.nets.config import (
+    ConfigDictMixin,
+    PointConvLayerConfig,
+    check_float,
+    check_int,
+    check_int_tuple,
+    default_encoder_layers,
+    scaled_encoder_layers,
+    validate_encoder_layers,
+)
+from defgoal_sys.nets.errors import ConfigError, NetInputError
+from defgoal_sys.nets.layers import (
+    materialise_and_initialise,
+    meta_construction,
+    mlp_stack,
+)
+from defgoal_sys.nets.pointconv import PointConvEncoder
+from defgoal_sys.nets.processor import (
+    CloudNormalizer,
+    downsample_indices,
+    validate_raw_cloud,
+)
+from defgoal_sys.ops.errors import PointCloudError, check_points
+from defgoal_sys.ops.knn import knn_points
+
+MM_PER_M = 1000.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DeformerNetConfig(ConfigDictMixin):
+    """DeformerNet sizes and training hyper-parameters.
+
+    Attributes:
+        num_arms: 1 (single arm) or 2 (bimanual).
+        num_points: Points per current and goal cloud ``N`` (1024 shipped).
+        encoder_layers: PointConv layers of each tower.
+        head_hidden: FC widths of the head (512-256-128-64).
+        manipulation_neighbours: Current points flagged per manipulation point (50).
+        input_scale_m: Fixed length (m) the centred clouds are divided by.
+        translation_unit_mm: The head's raw translation outputs are multiplied by this
+            (mm), so that unit-sized outputs of a freshly initialised head already span
+            typical steps of a centimetre; the network's translation output is in mm.
+        rotation_weight: Weight ``w`` of the geodesic-angle term (mm^2 per rad), or ``None``
+            to calibrate it from the training labels so that the position term of a
+            zero-translation prediction is 10x the rotation term of an identity prediction.
+        learning_rate: Adam learning rate (3e-4: with 1e-3 the small synthetic sets often
+            collapsed to a constant prediction for hundreds of steps).
+        weight_decay: Adam weight decay.
+        batch_size: Samples per training step.
+        seed: Parameter-initialisation seed.
+        grad_clip_norm: Max global gradient norm, or ``None``.
+    """
+
+    num_arms: int = 1
+    num_points: int = SERVO_CLOUD_SIZE
+    encoder_layers: tuple[PointConvLayerConfig, ...] = dataclasses.field(
+        default_factory=default_encoder_layers
+    )
+    head_hidden: tuple[int, ...] = (512, 256, 128, 64)
+    manipulation_neighbours: int = MANIPULATION_POINT_NEIGHBOURS
+    input_scale_m: float = 0.05
+    translation_unit_mm: float = 10.0
+    rotation_weight: float | None = None
+    learning_rate: float = 3e-4
+    weight_decay: float = 0.0
+    batch_size: int = 8
+    seed: int = 0
+    grad_clip_norm: float | None = None
+
+    _TUPLE_FIELDS = ("head_hidden",)
+
+    def __post_init__(self) -> None:
+        check_int(self.num_arms, "num_arms", minimum=1)
+        if self.num_arms not in (1, 2):
+            raise ConfigError(f"num_arms: expected 1 or 2, got {self.num_arms}")
+        check_int(self.num_points, "num_points", minimum=1)
+        validate_encoder_layers(self.encoder_layers, self.num_points)
+        check_int_tuple(self.head_hidden, "head_hidden", allow_empty=True)
+        check_int(self.manipulation_neighbours, "manipulation_neighbours", minimum=1)
+        if self.manipulation_neighbours > self.num_points:
+            raise ConfigError(
+                f"manipulation_neighbours: expected <= num_points = {self.num_points}, got "
+                f"{self.manipulation_neighbours}"
+            )
+        check_float(self.input_scale_m, "input_scale_m", strictly_positive=True)
+        check_float(self.translation_unit_mm, "translation_unit_mm", strictly_positive=True)
+        if self.rotation_weight is not None:
+            check_float(self.rotation_weight, "rotation_weight", minimum=0.0)
+        check_float(self.learning_rate, "learning_rate", strictly_positive=True)
+        check_float(self.weight_decay, "weight_decay", minimum=0.0)
+        check_int(self.batch_size, "batch_size", minimum=1)
+        check_int(self.seed, "seed", minimum=0)
+        if self.grad_clip_norm is not None:
+            check_float(self.grad_clip_norm, "grad_clip_norm", strictly_positive=True)
+
+    @classmethod
+    def for_num_points(cls, num_points: int, **overrides: object) -> DeformerNetConfig:
+        """A config whose encoder is scaled to ``num_points`` (for tests).
+
+        Raises:
+            ConfigError: On invalid values.
+        """
+        if "encoder_layers" in overrides:
+            raise ConfigError("for_num_points: expected no encoder_layers override, got one")
+        return cls(num_points=num_points, encoder_layers=scaled_encoder_layers(num_points), **overrides)
+
+
+class DeformerNetOutput(NamedTuple):
+    """DeformerNet prediction for ``B`` samples and ``A`` arms.
+
+    Attributes:
+        translation_mm: ``(B, A, 3)`` end-effector translation delta, mm, world frame.
+        rotation_6d: ``(B, A, 6)`` raw 6-D rotation (first two matrix columns, unnormalised).
+        rotation: ``(B, A, 3, 3)`` rotation delta ``R_final R_current^T`` (world frame).
+    """
+
+    translation_mm: torch.Tensor
+    rotation_6d: torch.Tensor
+    rotation: torch.Tensor
+
+
+def gram_schmidt_6d_to_matrix(six_d: torch.Tensor) -> torch.Tensor:
+    """Turns 6-D rotation representations into rotation matrices by Gram-Schmidt.
+
+    The input's first three numbers are the first column direction ``a1`` and the last three
+    a second direction ``a2``: ``b1 = a1 / |a1|``, ``b2`` = ``a2`` minus its ``b1`` part,
+    normalised, ``b3 = b1 x b2``; the result has columns ``[b1 b2 b3]`` (orthonormal,
+    determinant +1).
+
+    Args:
+        six_d: ``(..., 6)`` float tensor with finite values.
+
+    Returns:
+        ``(..., 3, 3)`` rotation matrices, same dtype.
+
+    Raises:
+        NetInputError: If the last dimension is not 6 or values are not finite.
+    """
+    if not isinstance(six_d, torch.Tensor) or six_d.ndim < 1 or six_d.shape[-1] != 6:
+        got = tuple(six_d.shape) if isinstance(six_d, torch.Tensor) else type(six_d).__name__
+        raise NetInputError(f"six_d: expected a tensor of shape (..., 6), got {got}")
+    if not bool(torch.isfinite(six_d).all()):
+        raise NetInputError("six_d: expected finite values, got NaN or inf")
+    eps = torch.finfo(six_d.dtype).eps
+    first, second = six_d[..., :3], six_d[..., 3:]
+    b1 = first / first.norm(dim=-1, keepdim=True).clamp_min(eps)
+    second = second - (b1 * second).sum(dim=-1, keepdim=True) * b1
+    b2 = second / second.norm(dim=-1, keepdim=True).clamp_min(eps)
+    b3 = torch.linalg.cross(b1, b2, dim=-1)
+    return torch.stack([b1, b2, b3], dim=-1)
+
+
+def geodesic_angle(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
+    """Rotation angle (radians) of ``first^T second`` for batches of rotation matrices.
+
+    Uses ``atan2(|v|, trace - 1)`` with ``v`` the skew part's axis vector (``|v| = 2 sin``,
+    ``trace - 1 = 2 cos``), which is accurate near 0 and pi; a tiny floor under the square
+    root keeps the gradient finite at identical rotations.
+
+    Args:
+        first: ``(..., 3, 3)`` rotation matrices.
+        second: ``(..., 3, 3)`` rotation matrices.
+
+    Returns:
+        ``(...)`` angles in ``[0, pi]`` radians.
+    """
+    relative = first.transpose(-1, -2) @ second
+    axis = torch.stack(
+        [
+            relative[..., 2, 1] - relative[..., 1, 2],
+            relative[..., 0, 2] - relative[..., 2, 0],
+            relative[..., 1, 0] - relative[..., 0, 1],
+        ],
+        dim=-1,
+    )
+    sin_twice = (axis.square().sum(-1) + 1e-12).sqrt()
+    cos_twice = relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0
+    return torch.atan2(sin_twice, cos_twice)
+
+
+def manipulation_channels(
+    cloud: torch.Tensor, manipulation_points: torch.Tensor, num_neighbours: int
+) -> torch.Tensor:
+    """Binary per-point flags marking the points nearest to each manipulation point.
+
+    Args:
+        cloud: ``(B, N, 3)`` float cloud.
+        manipulation_points: ``(B, A, 3)`` manipulation points, same frame and dtype.
+        num_neighbours: Points flagged per manipulation point (``<= N``).
+
+    Returns:
+        ``(B, N, A)`` tensor of ``cloud``'s dtype: 1 on the ``num_neighbours`` nearest
+        points to manipulation point ``a`` in channel ``a``, else 0.
+    """
+    with torch.no_grad():
+        _, index = knn_points(manipulation_points, cloud, num_neighbours)  # (B, A, K)
+        flags = torch.zeros(cloud.shape[0], manipulation_points.shape[1], cloud.shape[1], dtype=cloud.dtype)
+        flags.scatter_(2, index, 1.0)
+    return flags.transpose(1, 2).contiguous()
+
+
+class DeformerNet(nn.Module):
+    """Shape-servo policy ``pi(P_c, P_g, p_m) = A`` (see the module docstring).
+
+    Args:
+        config: Network configuration.
+    """
+
+    def __init__(self, config: DeformerNetConfig) -> None:
+        super().__init__()
+        if not isinstance(config, DeformerNetConfig):
+            raise ConfigError(f"config: expected DeformerNetConfig, got {type(config).__name__}")
+        self.config = config
+        with meta_construction():
+            self.current_encoder = PointConvEncoder(config.encoder_layers, config.num_arms)
+            self.goal_encoder = PointConvEncoder(config.encoder_layers)
+            width = self.current_encoder.out_channels + self.goal_encoder.out_channels
+            self.head = mlp_stack(width, config.head_hidden)
+            last = config.head_hidden[-1] if config.head_hidden else width
+            self.head_out = nn.Linear(last, 9 * config.num_arms)
+        materialise_and_initialise(self, config.seed)
+
+    def forward(
+        self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor
+    ) -> DeformerNetOutput:
+        """Predicts per-arm pose deltas.
+
+        Args:
+            current: ``(B, N, 3)`` float32 current clouds (centred, in units of
+                ``input_scale_m``).
+            goal: ``(B, N, 3)`` float32 goal clouds (same frame).
+            manipulation: ``(B, N, A)`` float32 manipulation-point flags
+                (:func:`manipulation_channels`).
+
+        Returns:
+            :class:`DeformerNetOutput` with translation in mm.
+
+        Raises:
+            PointCloudError: On wrong cloud shapes/dtypes or non-finite values.
+            NetInputError: On a wrong manipulation-channel tensor.
+        """
+        num_points, num_arms = self.config.num_points, self.config.num_arms
+        for name, cloud in (("current", current), ("goal", goal)):
+            check_points(cloud, name, expected_batch_size=current.shape[0] if name == "goal" else None)
+            if cloud.shape[1] != num_points or cloud.dtype != torch.float32:
+                raise PointCloudError(
+                    f"{name}: expected (B, {num_points}, 3) float32, got {tuple(cloud.shape)} {cloud.dtype}"
+                )
+        expected = (current.shape[0], num_points, num_arms)
+        if not isinstance(manipulation, torch.Tensor) or tuple(manipulation.shape) != expected:
+            got = (
+                tuple(manipulation.shape)
+                if isinstance(manipulation, torch.Tensor)
+                else type(manipulation).__name__
+            )
+            raise NetInputError(f"manipulation: expected shape {expected}, got {got}")
+        features = torch.cat(
+            [self.current_encoder(current, manipulation.to(current.dtype)), self.goal_encoder(goal)],
+            dim=-1,
+        )
+        raw = self.head_out(self.head(features)).view(-1, num_arms, 9)
+        rotation_6d = raw[..., 3:]
+        return DeformerNetOutput(
+            translation_mm=raw[..., :3] * self.config.translation_unit_mm,
+            rotation_6d=rotation_6d,
+            rotation=gram_schmidt_6d_to_matrix(rotation_6d),
+        )
+
+
+def deformernet_loss(
+    output: DeformerNetOutput,
+    target_translation_mm: torch.Tensor,
+    target_rotation: torch.Tensor,
+    rotation_weight: float,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """MSE(translation, mm^2) + ``rotation_weight`` * mean geodesic angle (rad).
+
+    Args:
+        output: Network output for ``B`` samples, ``A`` arms.
+        target_translation_mm: ``(B, A, 3)`` true translation deltas, mm, world frame.
+        target_rotation: ``(B, A, 3, 3)`` true rotation deltas.
+        rotation_weight: Weight ``w`` (mm^2 per rad).
+
+    Returns:
+        Scalar loss and floats ``loss``, ``position_mse_mm2``, ``rotation_rad``.
+    """
+    position = (output.translation_mm - target_translation_mm).square().mean()
+    rotation = geodesic_angle(output.rotation, target_rotation).mean()
+    loss = position + rotation_weight * rotation
+    parts = {
+        "loss": float(loss.detach()),
+        "position_mse_mm2": float(position.detach()),
+        "rotation_rad": float(rotation.detach()),
+    }
+    return loss, parts
+
+
+def calibrate_rotation_weight(translation_mm: torch.Tensor, rotation: torch.Tensor) -> float:
+    """Rotation weight making the position term ~10x the rotation term at the start.
+
+    ``w = MSE(0, t) / (10 * mean angle(I, R))``: the position loss of predicting no motion
+    over ten times the rotation loss of predicting no rotation. Falls back to 1.0 when the
+    labels hold no rotation.
+
+    Args:
+        translation_mm: ``(S, A, 3)`` translation labels, mm.
+        rotation: ``(S, A, 3, 3)`` rotation labels.
+
+    Returns:
+        The weight (mm^2 per rad), > 0.
+    """
+    position_term = float(translation_mm.double().square().mean())
+    identity = torch.eye(3, dtype=torch.float64).expand_as(rotation)
+    rotation_term = float(geodesic_angle(identity, rotation.double()).mean())
+    if rotation_term <= 1e-5 or position_term <= 0.0:  # 1e-6 rad is the angle floor
+        return 1.0
+    return position_term / (10.0 * rotation_term)
+
+
+def validate_manipulation_points(points: object, num_arms: int, name: str) -> np.ndarray:
+    """Checks ``(num_arms, 3)`` float32/float64 finite manipulation points (metres).
+
+    Returns:
+        The points as float64.
+
+    Raises:
+        PointCloudError: On a wrong type, shape, dtype or non-finite value.
+    """
+    if not isinstance(points, np.ndarray) or points.dtype not in (np.float32, np.float64):
+        got = points.dtype if isinstance(points, np.ndarray) else type(points).__name__
+        raise PointCloudError(f"{name}: expected a numpy float32/float64 array, got {got}")
+    if points.shape != (num_arms, 3):
+        raise PointCloudError(f"{name}: expected shape ({num_arms}, 3), got {points.shape}")
+    if not np.isfinite(points).all():
+        raise PointCloudError(f"{name}: expected finite coordinates, got NaN or inf")
+    return points.astype(np.float64)
+
+
+class ServoPipeline:
+    """DeformerNet + processor: raw world-frame inputs in, world-frame pose delta out.
+
+    Per call: validation, downsampling of both clouds to ``num_points`` (FPS), centring on
+    the current cloud's mean and division by ``input_scale_m``, manipulation-point flags, the network under
+    ``torch.inference_mode()`` in eval mode, mm -> m conversion and a float64
+    re-orthonormalisation of the rotation.
+
+    Args:
+        model: A trained :class:`DeformerNet` (put in eval mode, not copied).
+    """
+
+    def __init__(self, model: DeformerNet) -> None:
+        if not isinstance(model, DeformerNet):
+            raise TypeError(f"model: expected DeformerNet, got {type(model).__name__}")
+        self.model = model.eval()
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike[str]) -> ServoPipeline:
+        """Loads a DeformerNet checkpoint.
+
+        Raises:
+            CheckpointError: If the file is not a valid DeformerNet checkpoint.
+        """
+        from defgoal_sys.nets.checkpoint import load_checkpoint
+
+        model, _, _ = load_checkpoint(path, "deformernet")
+        return cls(model)
+
+    @property
+    def num_arms(self) -> int:
+        """Number of arms ``A``."""
+        return self.model.config.num_arms
+
+    def prepare(
+        self, current_W: np.ndarray, goal_W: np.ndarray, p_manip_W: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Validation, downsampling, centring and flags (no network).
+
+        Returns:
+            ``current (1, N, 3)``, ``goal (1, N, 3)`` float32 centred clouds (units of
+            ``input_scale_m``) and ``flags (1, N, A)``.
+
+        Raises:
+            PointCloudError: On invalid inputs.
+        """
+        num_points = self.model.config.num_points
+        validate_raw_cloud(current_W, "current_W")
+        validate_raw_cloud(goal_W, "goal_W")
+        manip = validate_manipulation_points(p_manip_W, self.num_arms, "p_manip_W")
+        current = torch.from_numpy(current_W[downsample_indices(current_W, num_points)])[None]
+        goal = torch.from_numpy(goal_W[downsample_indices(goal_W, num_points)])[None]
+        normalizer = CloudNormalizer.from_current(current, fixed_scale_m=self.model.config.input_scale_m)
+        current_c = normalizer.normalize(current)
+        manip_c = normalizer.normalize(torch.from_numpy(manip)[None]).to(torch.float32)
+        flags = manipulation_channels(current_c, manip_c, self.model.config.manipulation_neighbours)
+        return current_c, normalizer.normalize(goal), flags
+
+    def predict(
+        self, current_W: np.ndarray, goal_W: np.ndarray, p_manip_W: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Predicts the end-effector pose delta of every arm.
+
+        Args:
+            current_W: ``(M_c, 3)`` float32 current object cloud, metres, world frame.
+            goal_W: ``(M_g, 3)`` float32 goal cloud, metres, world frame.
+            p_manip_W: ``(A, 3)`` float32/float64 manipulation (grasp) points, metres.
+
+        Returns:
+            ``delta_p_W (A, 3)`` float64 translation in **metres**, world frame, and
+            ``delta_R_W (A, 3, 3)`` float64 rotation matrices (orthonormal to float64
+            precision, det +1), ``R_WE_next = delta_R_W @ R_WE``.
+
+        Raises:
+            PointCloudError: On invalid inputs.
+        """
+        current, goal, flags = self.prepare(current_W, goal_W, p_manip_W)
+        if self.model.training:
+            self.model.eval()
+        with torch.inference_mode():
+            output = self.model(current, goal, flags)
+        delta_p_W = output.translation_mm[0].double().numpy() / MM_PER_M
+        rotation = gram_schmidt_6d_to_matrix(output.rotation_6d[0].double())
+        return delta_p_W, rotation.numpy()

@@ -1,0 +1,775 @@
+"""Training loops for DefGoalNet, DeformerNet and the dense predictor.
+
+All three share one loop (:func:`run_training`): minibatches drawn from in-memory arrays
+with a private ``torch.Generator`` (seeded, saved in checkpoints), Adam, optional gradient
+clipping, tqdm progress, ``logging`` summaries every ``log_every`` steps, periodic
+validation, and checkpoints that hold the optimizer and generator state, so that a run
+resumed from step ``s`` continues exactly as the uninterrupted run would (bit-identical on
+the same machine and thread count).
+
+Training data are dicts of arrays keyed by the :mod:`defgoal_sys.constants` batch keys,
+world frame, metres, already downsampled (FPS) to the network's ``num_points``:
+
+* DefGoalNet: ``BATCH_CURRENT``, ``BATCH_CONTEXT``, ``BATCH_GOAL``, each ``(S, N, 3)``;
+  every sample is normalised by its own current cloud (see
+  :mod:`defgoal_sys.nets.processor`) once, before training.
+* DeformerNet: ``BATCH_CURRENT``, ``BATCH_GOAL`` ``(S, N, 3)``,
+  ``BATCH_MANIPULATION_POINT`` ``(S, A, 3)``, ``BATCH_TRANSLATION`` ``(S, A, 3)`` in
+  **metres** (converted to mm for the network), ``BATCH_ROTATION`` ``(S, A, 3, 3)``.
+* Dense predictor: ``BATCH_CURRENT``, ``BATCH_GOAL`` ``(S, N, 3)`` and either
+  ``BATCH_MANIPULATION_POINT`` ``(S, A, 3)`` (demonstrated grasp points; labels derived) or
+  ``BATCH_GRASP_LABEL`` ``(S, N)`` int labels.
+
+The history returned is a list of dicts, one per logging step: ``step``, the window means
+of the loss parts (prefixed ``train_``) and, where validation ran, ``val_*`` metrics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from defgoal_sys.constants import (
+    BATCH_CONTEXT,
+    BATCH_CURRENT,
+    BATCH_GOAL,
+    BATCH_GRASP_LABEL,
+    BATCH_MANIPULATION_POINT,
+    BATCH_ROTATION,
+    BATCH_TRANSLATION,
+)
+from defgoal_sys.nets.checkpoint import load_checkpoint, save_checkpoint
+from defgoal_sys.nets.config import check_int
+from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
+from defgoal_sys.nets.deformernet import (
+    MM_PER_M,
+    DeformerNet,
+    DeformerNetConfig,
+    calibrate_rotation_weight,
+    deformernet_loss,
+    geodesic_angle,
+    manipulation_channels,
+)
+from defgoal_sys.nets.dense_predictor import (
+    DensePredictor,
+    DensePredictorConfig,
+    arm_probabilities,
+    dense_predictor_loss,
+    grasp_labels,
+    select_grasp_points,
+)
+from defgoal_sys.nets.errors import ConfigError, NetInputError
+from defgoal_sys.nets.processor import CloudNormalizer
+from defgoal_sys.ops.chamfer import chamfer_distance
+
+_LOG = logging.getLogger(__name__)
+
+Batch = dict[str, torch.Tensor]
+History = list[dict[str, float]]
+# Offset between the init seed (config.seed) and the default batch-order seed.
+DATA_SEED_OFFSET = 1_000_003
+
+
+def as_float_tensor(value: object, name: str, shape_tail: tuple[int, ...], count: int | None) -> torch.Tensor:
+    """Converts an array to a float32 tensor after checking its shape and values.
+
+    Args:
+        value: NumPy array or tensor of shape ``(S, *shape_tail)``.
+        name: Key name for messages.
+        shape_tail: Required trailing shape.
+        count: Required ``S`` (``None``: any ``S >= 1``).
+
+    Returns:
+        A float32 tensor (a copy; the caller's array is never modified).
+
+    Raises:
+        NetInputError: On a wrong type, shape, dtype or non-finite value.
+    """
+    if isinstance(value, np.ndarray):
+        tensor = torch.from_numpy(np.array(value, copy=True))
+    elif isinstance(value, torch.Tensor):
+        tensor = value.detach().clone()
+    else:
+        raise NetInputError(f"{name}: expected a numpy array or tensor, got {type(value).__name__}")
+    expected = ("S" if count is None else count, *shape_tail)
+    if tensor.ndim != 1 + len(shape_tail) or tuple(tensor.shape[1:]) != shape_tail or tensor.shape[0] < 1:
+        raise NetInputError(f"{name}: expected shape {expected}, got {tuple(tensor.shape)}")
+    if count is not None and tensor.shape[0] != count:
+        raise NetInputError(
+            f"{name}: expected shape {expected} (same S as the other keys), got {tuple(tensor.shape)}"
+        )
+    if not tensor.is_floating_point():
+        raise NetInputError(f"{name}: expected a float dtype, got {tensor.dtype}")
+    if not bool(torch.isfinite(tensor).all()):
+        raise NetInputError(f"{name}: expected finite values, got NaN or inf")
+    return tensor.to(torch.float32)
+
+
+def _require_keys(data: Mapping[str, Any], keys: tuple[str, ...], what: str) -> None:
+    if not isinstance(data, Mapping):
+        raise NetInputError(f"{what}: expected a dict of arrays, got {type(data).__name__}")
+    missing = [key for key in keys if key not in data]
+    if missing:
+        raise NetInputError(f"{what}: expected keys {list(keys)}, missing {missing}")
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalDataset:
+    """DefGoalNet samples, normalised per sample by the current cloud.
+
+    Attributes:
+        current: ``(S, N, 3)`` normalised current clouds.
+        context: ``(S, N, 3)`` normalised context clouds.
+        goal: ``(S, N, 3)`` normalised goal clouds.
+        goal_world: ``(S, N, 3)`` goal clouds in metres (for validation metrics).
+        normalizer: Per-sample normaliser (batch size ``S``).
+    """
+
+    current: torch.Tensor
+    context: torch.Tensor
+    goal: torch.Tensor
+    goal_world: torch.Tensor
+    normalizer: CloudNormalizer
+
+    @classmethod
+    def from_arrays(cls, data: Mapping[str, Any], num_points: int, what: str = "data") -> GoalDataset:
+        """Validates and normalises a dict of world-frame arrays.
+
+        Args:
+            data: ``BATCH_CURRENT``/``BATCH_CONTEXT``/``BATCH_GOAL`` -> ``(S, N, 3)``.
+            num_points: Required ``N``.
+            what: Name for messages.
+
+        Raises:
+            NetInputError: On missing keys, wrong shapes or non-finite values.
+        """
+        _require_keys(data, (BATCH_CURRENT, BATCH_CONTEXT, BATCH_GOAL), what)
+        current = as_float_tensor(data[BATCH_CURRENT], f"{what}[{BATCH_CURRENT}]", (num_points, 3), None)
+        count = current.shape[0]
+        context = as_float_tensor(data[BATCH_CONTEXT], f"{what}[{BATCH_CONTEXT}]", (num_points, 3), count)
+        goal = as_float_tensor(data[BATCH_GOAL], f"{what}[{BATCH_GOAL}]", (num_points, 3), count)
+        normalizer = CloudNormalizer.from_current(current)
+        return cls(
+            current=normalizer.normalize(current),
+            context=normalizer.normalize(context),
+            goal=normalizer.normalize(goal),
+            goal_world=goal,
+            normalizer=normalizer,
+        )
+
+    def __len__(self) -> int:
+        return self.current.shape[0]
+
+    def batch(self, index: torch.Tensor) -> Batch:
+        """Samples at ``index`` ``(K,)``: dict of ``(K, N, 3)`` normalised tensors."""
+        return {
+            BATCH_CURRENT: self.current[index],
+            BATCH_CONTEXT: self.context[index],
+            BATCH_GOAL: self.goal[index],
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class ServoDataset:
+    """DeformerNet samples, centred per sample on the current cloud's mean and divided by
+    the fixed ``config.input_scale_m``.
+
+    Attributes:
+        current: ``(S, N, 3)`` centred, scaled current clouds.
+        goal: ``(S, N, 3)`` centred, scaled goal clouds.
+        flags: ``(S, N, A)`` manipulation-point flags.
+        translation_mm: ``(S, A, 3)`` labels, mm.
+        rotation: ``(S, A, 3, 3)`` labels.
+    """
+
+    current: torch.Tensor
+    goal: torch.Tensor
+    flags: torch.Tensor
+    translation_mm: torch.Tensor
+    rotation: torch.Tensor
+
+    @classmethod
+    def from_arrays(
+        cls, data: Mapping[str, Any], config: DeformerNetConfig, what: str = "data"
+    ) -> ServoDataset:
+        """Validates, centres and flags a dict of world-frame arrays (see module docstring).
+
+        Raises:
+            NetInputError: On missing keys, wrong shapes or non-finite values.
+        """
+        keys = (BATCH_CURRENT, BATCH_GOAL, BATCH_MANIPULATION_POINT, BATCH_TRANSLATION, BATCH_ROTATION)
+        _require_keys(data, keys, what)
+        n, a = config.num_points, config.num_arms
+        current = as_float_tensor(data[BATCH_CURRENT], f"{what}[{BATCH_CURRENT}]", (n, 3), None)
+        count = current.shape[0]
+        goal = as_float_tensor(data[BATCH_GOAL], f"{what}[{BATCH_GOAL}]", (n, 3), count)
+        manip = as_float_tensor(
+            data[BATCH_MANIPULATION_POINT], f"{what}[{BATCH_MANIPULATION_POINT}]", (a, 3), count
+        )
+        translation = as_float_tensor(data[BATCH_TRANSLATION], f"{what}[{BATCH_TRANSLATION}]", (a, 3), count)
+        rotation = as_float_tensor(data[BATCH_ROTATION], f"{what}[{BATCH_ROTATION}]", (a, 3, 3), count)
+        normalizer = CloudNormalizer.from_current(current, fixed_scale_m=config.input_scale_m)
+        current_c = normalizer.normalize(current)
+        flags = manipulation_channels(current_c, normalizer.normalize(manip), config.manipulation_neighbours)
+        return cls(
+            current=current_c,
+            goal=normalizer.normalize(goal),
+            flags=flags,
+            translation_mm=translation * MM_PER_M,
+            rotation=rotation,
+        )
+
+    def __len__(self) -> int:
+        return self.current.shape[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspDataset:
+    """Dense-predictor samples, normalised per sample by the current cloud.
+
+    Attributes:
+        current: ``(S, N, 3)`` normalised current clouds.
+        goal: ``(S, N, 3)`` normalised goal clouds.
+        labels: ``(S, N)`` int64 per-point classes.
+        current_world: ``(S, N, 3)`` current clouds, metres.
+        grasp_world: ``(S, A, 3)`` demonstrated grasp points in metres, or ``None`` when
+            labels were given directly.
+    """
+
+    current: torch.Tensor
+    goal: torch.Tensor
+    labels: torch.Tensor
+    current_world: torch.Tensor
+    grasp_world: torch.Tensor | None
+
+    @classmethod
+    def from_arrays(
+        cls, data: Mapping[str, Any], config: DensePredictorConfig, what: str = "data"
+    ) -> GraspDataset:
+        """Validates, normalises and labels a dict of world-frame arrays.
+
+        Raises:
+            NetInputError: On missing keys, wrong shapes, labels out of range or
+                non-finite values.
+        """
+        _require_keys(data, (BATCH_CURRENT, BATCH_GOAL), what)
+        n = config.num_points
+        current = as_float_tensor(data[BATCH_CURRENT], f"{what}[{BATCH_CURRENT}]", (n, 3), None)
+        count = current.shape[0]
+        goal = as_float_tensor(data[BATCH_GOAL], f"{what}[{BATCH_GOAL}]", (n, 3), count)
+        normalizer = CloudNormalizer.from_current(current)
+        grasp_world = None
+        if BATCH_MANIPULATION_POINT in data:
+            grasp_world = as_float_tensor(
+                data[BATCH_MANIPULATION_POINT],
+                f"{what}[{BATCH_MANIPULATION_POINT}]",
+                (config.num_arms, 3),
+                count,
+            )
+            labels = grasp_labels(current, grasp_world, config.grasp_neighbours)
+        elif BATCH_GRASP_LABEL in data:
+            labels = _as_labels(
+                data[BATCH_GRASP_LABEL], f"{what}[{BATCH_GRASP_LABEL}]", (count, n), config.num_classes
+            )
+        else:
+            raise NetInputError(
+                f"{what}: expected key {BATCH_MANIPULATION_POINT!r} or {BATCH_GRASP_LABEL!r}, got neither"
+            )
+        return cls(
+            current=normalizer.normalize(current),
+            goal=normalizer.normalize(goal),
+            labels=labels,
+            current_world=current,
+            grasp_world=grasp_world,
+        )
+
+    def __len__(self) -> int:
+        return self.current.shape[0]
+
+
+def _as_labels(value: object, name: str, shape: tuple[int, int], num_classes: int) -> torch.Tensor:
+    """Checks ``(S, N)`` integer labels in ``[0, num_classes)``; returns int64."""
+    tensor = torch.as_tensor(np.asarray(value)) if not isinstance(value, torch.Tensor) else value.detach()
+    if tuple(tensor.shape) != shape or tensor.is_floating_point() or tensor.dtype == torch.bool:
+        raise NetInputError(
+            f"{name}: expected integer labels of shape {shape}, got {tuple(tensor.shape)} {tensor.dtype}"
+        )
+    if tensor.numel() and (int(tensor.min()) < 0 or int(tensor.max()) >= num_classes):
+        raise NetInputError(
+            f"{name}: expected labels in [0, {num_classes}), got range "
+            f"[{int(tensor.min())}, {int(tensor.max())}]"
+        )
+    return tensor.to(torch.int64).clone()
+
+
+def sample_indices(num_samples: int, batch_size: int, generator: torch.Generator) -> torch.Tensor:
+    """Minibatch indices: distinct samples when ``batch_size <= num_samples``, else with
+    replacement.
+
+    Returns:
+        ``(batch_size,)`` int64 indices.
+    """
+    if batch_size <= num_samples:
+        return torch.randperm(num_samples, generator=generator)[:batch_size]
+    return torch.randint(num_samples, (batch_size,), generator=generator)
+
+
+@dataclasses.dataclass
+class TrainingSpec:
+    """What :func:`run_training` needs besides the model.
+
+    Attributes:
+        kind: Checkpoint kind of the model.
+        num_samples: Training-set size ``S``.
+        batch_size: Samples per step.
+        learning_rate: Adam learning rate.
+        weight_decay: Adam weight decay.
+        grad_clip_norm: Max gradient norm or ``None``.
+        step_loss: ``(model, index (K,)) -> (loss, parts)`` for one minibatch.
+        validate: ``model -> metrics`` (called in eval mode, no grad) or ``None``.
+        extra: Extra plain data saved in every checkpoint (e.g. the rotation weight).
+    """
+
+    kind: str
+    num_samples: int
+    batch_size: int
+    learning_rate: float
+    weight_decay: float
+    grad_clip_norm: float | None
+    step_loss: Callable[[nn.Module, torch.Tensor], tuple[torch.Tensor, dict[str, float]]]
+    validate: Callable[[nn.Module], dict[str, float]] | None
+    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class LoopOptions:
+    """Schedule options of :func:`run_training`.
+
+    Attributes:
+        steps: Total optimisation steps (a resumed run continues up to this count).
+        log_every: Steps between history entries / log lines.
+        val_every: Steps between validations (``None``: at every log step).
+        data_seed: Seed of the minibatch generator.
+        resume_from: Checkpoint written by an earlier run of the same config, or ``None``.
+        checkpoint_path: Where to write checkpoints, or ``None``.
+        checkpoint_every: Steps between checkpoints (``None``: only at the end).
+        progress: Whether to show a tqdm bar.
+    """
+
+    steps: int
+    log_every: int = 50
+    val_every: int | None = None
+    data_seed: int = 0
+    resume_from: str | os.PathLike[str] | None = None
+    checkpoint_path: str | os.PathLike[str] | None = None
+    checkpoint_every: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        check_int(self.steps, "steps", minimum=0)
+        check_int(self.log_every, "log_every", minimum=1)
+        if self.val_every is not None:
+            check_int(self.val_every, "val_every", minimum=1)
+        check_int(self.data_seed, "data_seed", minimum=0)
+        if self.checkpoint_every is not None:
+            check_int(self.checkpoint_every, "checkpoint_every", minimum=1)
+
+
+@dataclasses.dataclass
+class _LoopState:
+    model: nn.Module
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    step: int
+    history: History
+
+
+def _initial_state(model: nn.Module, spec: TrainingSpec, options: LoopOptions) -> _LoopState:
+    """Fresh optimizer and generator, or the state restored from ``resume_from``."""
+    # fused=True: one kernel per parameter for the whole Adam update (about 3x faster than
+    # the default per-op loop on the CPU); the same update rule.
+    optimizer = torch.optim.Adam(
+        model.parameters(), lr=spec.learning_rate, weight_decay=spec.weight_decay, fused=True
+    )
+    generator = torch.Generator().manual_seed(options.data_seed)
+    if options.resume_from is None:
+        return _LoopState(model, optimizer, generator, 0, [])
+    loaded, config, extra = load_checkpoint(options.resume_from, spec.kind)
+    if config != model.config:
+        raise ConfigError(
+            f"resume_from: expected a checkpoint of the same config, got {config} "
+            f"(training config {model.config})"
+        )
+    missing = [key for key in ("optimizer", "generator_state", "step", "history") if key not in extra]
+    if missing:
+        raise ConfigError(f"resume_from: expected a training checkpoint with {missing} in extra, got none")
+    model.load_state_dict(loaded.state_dict())
+    optimizer.load_state_dict(extra["optimizer"])
+    generator.set_state(extra["generator_state"])
+    _LOG.info("resumed %s training at step %d from %s", spec.kind, extra["step"], options.resume_from)
+    return _LoopState(model, optimizer, generator, int(extra["step"]), list(extra["history"]))
+
+
+def _save(state: _LoopState, spec: TrainingSpec, path: str | os.PathLike[str]) -> None:
+    extra = dict(spec.extra)
+    extra.update(
+        optimizer=state.optimizer.state_dict(),
+        generator_state=state.generator.get_state(),
+        step=state.step,
+        history=state.history,
+    )
+    save_checkpoint(path, state.model, state.model.config, extra=extra)
+
+
+def _train_step(state: _LoopState, spec: TrainingSpec) -> dict[str, float]:
+    state.model.train()
+    index = sample_indices(spec.num_samples, spec.batch_size, state.generator)
+    state.optimizer.zero_grad(set_to_none=True)
+    loss, parts = spec.step_loss(state.model, index)
+    if not math.isfinite(parts["loss"]):
+        raise FloatingPointError(f"training loss became {parts['loss']} at step {state.step + 1}")
+    loss.backward()
+    if spec.grad_clip_norm is not None:
+        nn.utils.clip_grad_norm_(state.model.parameters(), spec.grad_clip_norm)
+    state.optimizer.step()
+    state.step += 1
+    return parts
+
+
+def run_training(model: nn.Module, spec: TrainingSpec, options: LoopOptions) -> tuple[nn.Module, History]:
+    """The shared training loop (see the module docstring).
+
+    Args:
+        model: Freshly built network (its config holds the init seed).
+        spec: Loss, data size and optimiser settings.
+        options: Schedule, seeds, checkpointing and resumption.
+
+    Returns:
+        ``(model, history)``; the model is left in eval mode.
+
+    Raises:
+        ConfigError: If ``resume_from`` holds another config or no training state.
+        CheckpointError: If ``resume_from`` is not a valid checkpoint.
+        FloatingPointError: If the loss becomes NaN or infinite.
+    """
+    state = _initial_state(model, spec, options)
+    val_every = options.val_every or options.log_every
+    window: list[dict[str, float]] = []
+    bar = tqdm(
+        total=options.steps,
+        initial=min(state.step, options.steps),
+        disable=not options.progress,
+        desc=spec.kind,
+    )
+    try:
+        while state.step < options.steps:
+            window.append(_train_step(state, spec))
+            bar.update(1)
+            entry: dict[str, float] = {}
+            if state.step % options.log_every == 0 or state.step == options.steps:
+                entry = {"step": state.step}
+                entry.update({f"train_{k}": float(np.mean([p[k] for p in window])) for k in window[0]})
+                window = []
+            if spec.validate is not None and (state.step % val_every == 0 or state.step == options.steps):
+                model.eval()
+                with torch.no_grad():
+                    entry.update({"step": state.step, **spec.validate(model)})
+            if entry:
+                state.history.append(entry)
+                bar.set_postfix({k: f"{v:.4g}" for k, v in entry.items() if k != "step"})
+                _LOG.info("%s step %d: %s", spec.kind, state.step, {k: round(v, 6) for k, v in entry.items()})
+            if (
+                options.checkpoint_path is not None
+                and options.checkpoint_every
+                and state.step % options.checkpoint_every == 0
+            ):
+                _save(state, spec, options.checkpoint_path)
+    finally:
+        bar.close()
+    if options.checkpoint_path is not None:
+        _save(state, spec, options.checkpoint_path)
+    model.eval()
+    return model, state.history
+
+
+def goal_metrics(predicted_world: torch.Tensor, goal_world: torch.Tensor) -> dict[str, float]:
+    """Chamfer metrics of world-frame goal predictions.
+
+    Args:
+        predicted_world: ``(S, N, 3)`` predictions, metres.
+        goal_world: ``(S, N, 3)`` ground truth, metres.
+
+    Returns:
+        ``chamfer_m2`` (mean over samples of the paper's Chamfer, m^2) and ``mean_nn_mm``
+        (mean nearest-neighbour distance, mm).
+    """
+    distance = chamfer_distance(predicted_world.float(), goal_world.float())
+    return {
+        "chamfer_m2": float(distance.sum_sq_m2.mean()),
+        "mean_nn_mm": float(distance.mean_nn_m.mean()) * 1000.0,
+    }
+
+
+def predict_goal_dataset(model: DefGoalNet, data: GoalDataset, batch_size: int = 16) -> torch.Tensor:
+    """World-frame predictions for every sample of a :class:`GoalDataset`.
+
+    Returns:
+        ``(S, N, 3)`` float32 goal clouds, metres.
+    """
+    pieces = []
+    with torch.no_grad():
+        for start in range(0, len(data), batch_size):
+            index = torch.arange(start, min(start + batch_size, len(data)))
+            predicted = model(data.current[index], data.context[index])
+            pieces.append(data.normalizer.select(index).denormalize(predicted))
+    return torch.cat(pieces)
+
+
+def train_defgoalnet(
+    train_batch_source: Mapping[str, Any],
+    config: DefGoalNetConfig,
+    *,
+    steps: int,
+    val_data: Mapping[str, Any] | None = None,
+    log_every: int = 50,
+    val_every: int | None = None,
+    data_seed: int | None = None,
+    resume_from: str | os.PathLike[str] | None = None,
+    checkpoint_path: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    progress: bool = True,
+) -> tuple[DefGoalNet, History]:
+    """Trains DefGoalNet on in-memory demonstrations.
+
+    Args:
+        train_batch_source: ``BATCH_CURRENT``/``BATCH_CONTEXT``/``BATCH_GOAL`` ->
+            ``(S, N, 3)`` world-frame arrays (metres, ``N = config.num_points``).
+        config: Network and optimiser configuration (``config.seed`` seeds the init).
+        steps: Total optimisation steps.
+        val_data: Same layout, validated every ``val_every`` steps: ``val_chamfer_m2``
+            (m^2) and ``val_mean_nn_mm`` (mm), world frame.
+        log_every: Steps per history entry.
+        val_every: Steps per validation (default ``log_every``).
+        data_seed: Minibatch-order seed (default ``config.seed + DATA_SEED_OFFSET``).
+        resume_from: Checkpoint of an earlier run with the same config.
+        checkpoint_path: Where to save checkpoints (always at the end when given).
+        checkpoint_every: Steps between intermediate checkpoints.
+        progress: Show a tqdm bar.
+
+    Returns:
+        ``(model, history)``, model in eval mode.
+
+    Raises:
+        NetInputError: On malformed data.
+        ConfigError: On invalid options or a mismatching resume checkpoint.
+    """
+    if not isinstance(config, DefGoalNetConfig):
+        raise ConfigError(f"config: expected DefGoalNetConfig, got {type(config).__name__}")
+    train = GoalDataset.from_arrays(train_batch_source, config.num_points, "train_batch_source")
+    val = None if val_data is None else GoalDataset.from_arrays(val_data, config.num_points, "val_data")
+
+    def step_loss(model: nn.Module, index: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        batch = train.batch(index)
+        predicted = model(batch[BATCH_CURRENT], batch[BATCH_CONTEXT])
+        return defgoalnet_loss(predicted, batch[BATCH_GOAL], config.emd_weight)
+
+    def validate(model: nn.Module) -> dict[str, float]:
+        metrics = goal_metrics(predict_goal_dataset(model, val), val.goal_world)
+        return {f"val_{k}": v for k, v in metrics.items()}
+
+    spec = TrainingSpec(
+        kind="defgoalnet",
+        num_samples=len(train),
+        batch_size=config.batch_size,
+        learning_rate=config.learning_rate,
+        weight_decay=config.weight_decay,
+        grad_clip_norm=config.grad_clip_norm,
+        step_loss=step_loss,
+        validate=None if val is None else validate,
+        extra={"normalization": "current_mean_isotropic_std"},
+    )
+    options = _options(
+        config.seed,
+        steps,
+        log_every,
+        val_every,
+        data_seed,
+        resume_from,
+        checkpoint_path,
+        checkpoint_every,
+        progress,
+    )
+    return run_training(DefGoalNet(config), spec, options)
+
+
+def _options(
+    seed: int,
+    steps: int,
+    log_every: int,
+    val_every: int | None,
+    data_seed: int | None,
+    resume_from: Any,
+    checkpoint_path: Any,
+    checkpoint_every: int | None,
+    progress: bool,
+) -> LoopOptions:
+    return LoopOptions(
+        steps=steps,
+        log_every=log_every,
+        val_every=val_every,
+        data_seed=seed + DATA_SEED_OFFSET if data_seed is None else data_seed,
+        resume_from=resume_from,
+        checkpoint_path=checkpoint_path,
+        checkpoint_every=checkpoint_every,
+        progress=progress,
+    )
+
+
+def train_deformernet(
+    train_batch_source: Mapping[str, Any],
+    config: DeformerNetConfig,
+    *,
+    steps: int,
+    val_data: Mapping[str, Any] | None = None,
+    log_every: int = 50,
+    val_every: int | None = None,
+    data_seed: int | None = None,
+    resume_from: str | os.PathLike[str] | None = None,
+    checkpoint_path: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    progress: bool = True,
+) -> tuple[DeformerNet, History]:
+    """Trains DeformerNet (arguments as :func:`train_defgoalnet`; data layout in the module
+    docstring). The rotation weight is ``config.rotation_weight`` or, when ``None``,
+    calibrated on the training labels (:func:`calibrate_rotation_weight`) and stored in the
+    checkpoint's ``extra["rotation_weight"]``. Validation reports ``val_position_rmse_mm``
+    and ``val_rotation_error_rad``.
+    """
+    if not isinstance(config, DeformerNetConfig):
+        raise ConfigError(f"config: expected DeformerNetConfig, got {type(config).__name__}")
+    train = ServoDataset.from_arrays(train_batch_source, config, "train_batch_source")
+    val = None if val_data is None else ServoDataset.from_arrays(val_data, config, "val_data")
+    weight = config.rotation_weight
+    if weight is None:
+        weight = calibrate_rotation_weight(train.translation_mm, train.rotation)
+    _LOG.info("DeformerNet rotation weight %.4g mm^2/rad", weight)
+
+    def step_loss(model: nn.Module, index: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        output = model(train.current[index], train.goal[index], train.flags[index])
+        return deformernet_loss(output, train.translation_mm[index], train.rotation[index], weight)
+
+    def validate(model: nn.Module) -> dict[str, float]:
+        output = model(val.current, val.goal, val.flags)
+        position = (output.translation_mm - val.translation_mm).square().mean().sqrt()
+        angle = geodesic_angle(output.rotation, val.rotation).mean()
+        return {"val_position_rmse_mm": float(position), "val_rotation_error_rad": float(angle)}
+
+    spec = TrainingSpec(
+        kind="deformernet",
+        num_samples=len(train),
+        batch_size=config.batch_size,
+        learning_rate=config.learning_rate,
+        weight_decay=config.weight_decay,
+        grad_clip_norm=config.grad_clip_norm,
+        step_loss=step_loss,
+        validate=None if val is None else validate,
+        extra={"rotation_weight": float(weight), "translation_unit": "mm"},
+    )
+    options = _options(
+        config.seed,
+        steps,
+        log_every,
+        val_every,
+        data_seed,
+        resume_from,
+        checkpoint_path,
+        checkpoint_every,
+        progress,
+    )
+    return run_training(DeformerNet(config), spec, options)
+
+
+def train_dense_predictor(
+    train_batch_source: Mapping[str, Any],
+    config: DensePredictorConfig,
+    *,
+    steps: int,
+    val_data: Mapping[str, Any] | None = None,
+    log_every: int = 50,
+    val_every: int | None = None,
+    data_seed: int | None = None,
+    resume_from: str | os.PathLike[str] | None = None,
+    checkpoint_path: str | os.PathLike[str] | None = None,
+    checkpoint_every: int | None = None,
+    progress: bool = True,
+) -> tuple[DensePredictor, History]:
+    """Trains the dense grasp predictor (arguments as :func:`train_defgoalnet`; data layout
+    in the module docstring). Validation reports ``val_accuracy`` (per point) and, when
+    grasp points are known, ``val_grasp_error_mm`` (distance of the argmax point to the
+    demonstrated grasp point, mean over samples and arms).
+    """
+    if not isinstance(config, DensePredictorConfig):
+        raise ConfigError(f"config: expected DensePredictorConfig, got {type(config).__name__}")
+    train = GraspDataset.from_arrays(train_batch_source, config, "train_batch_source")
+    val = None if val_data is None else GraspDataset.from_arrays(val_data, config, "val_data")
+
+    class_weights = config.class_weights()
+
+    def step_loss(model: nn.Module, index: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        logits = model(train.current[index], train.goal[index])
+        return dense_predictor_loss(logits, train.labels[index], class_weights)
+
+    def validate(model: nn.Module) -> dict[str, float]:
+        logits = model(val.current, val.goal)
+        metrics = {"val_accuracy": dense_predictor_loss(logits, val.labels)[1]["accuracy"]}
+        if val.grasp_world is not None:
+            probabilities = arm_probabilities(logits, config.num_arms)
+            chosen = select_grasp_points(val.current_world, probabilities, "argmax", config.grasp_neighbours)
+            metrics["val_grasp_error_mm"] = float((chosen - val.grasp_world).norm(dim=-1).mean()) * 1000.0
+        return metrics
+
+    spec = TrainingSpec(
+        kind="dense_predictor",
+        num_samples=len(train),
+        batch_size=config.batch_size,
+        learning_rate=config.learning_rate,
+        weight_decay=config.weight_decay,
+        grad_clip_norm=config.grad_clip_norm,
+        step_loss=step_loss,
+        validate=None if val is None else validate,
+        extra={"normalization": "current_mean_isotropic_std"},
+    )
+    options = _options(
+        config.seed,
+        steps,
+        log_every,
+        val_every,
+        data_seed,
+        resume_from,
+        checkpoint_path,
+        checkpoint_every,
+        progress,
+    )
+    return run_training(DensePredictor(config), spec, options)
+
+
+_BASELINE_NAMES = ("MeanGoalBaseline", "NearestNeighbourDemoBaseline", "evaluate_goal_predictor")
+
+
+def __getattr__(name: str) -> Any:
+    """Re-exports the baselines (defined in :mod:`defgoal_sys.nets.baselines`, which imports
+    this module) as ``defgoal_sys.nets.training.MeanGoalBaseline`` etc."""
+    if name in _BASELINE_NAMES:
+        from defgoal_sys.nets import baselines
+
+        return getattr(baselines, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,132 @@
+"""DefGoalNet: shapes, input checks, the loss, and real training on a generated task.
+
+The shipped config uses 512 points per cloud; the training tests use 32-64 points (same
+architecture, encoder scaled by ``DefGoalNetConfig.for_num_points``) to stay fast on one
+thread.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
+from defgoal_sys.nets.baselines import (
+    MeanGoalBaseline,
+    NearestNeighbourDemoBaseline,
+    evaluate_goal_predictor,
+)
+from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
+from defgoal_sys.nets.errors import ConfigError, NetInputError
+from defgoal_sys.nets.processor import GoalPredictorPipeline
+from defgoal_sys.nets.synthetic import make_fold_dataset
+from defgoal_sys.nets.training import train_defgoalnet
+from defgoal_sys.ops.earth_movers_distance import earth_movers_distance
+from defgoal_sys.ops.errors import PointCloudError
+
+
+def _cloud(batch: int, points: int, seed: int) -> torch.Tensor:
+    return torch.randn(batch, points, 3, generator=torch.Generator().manual_seed(seed))
+
+
+def test_shipped_network_maps_512_point_clouds_to_a_512_point_goal():
+    model = DefGoalNet(DefGoalNetConfig()).eval()
+    with torch.no_grad():
+        goal = model(_cloud(2, 512, 0), _cloud(2, 512, 1))
+    assert goal.shape == (2, 512, 3) and goal.dtype == torch.float32
+    assert model.decoder_out.out_features == 3 * 512
+
+
+@pytest.mark.parametrize(
+    ("current", "context", "message"),
+    [
+        (_cloud(2, 48, 0), _cloud(2, 32, 1), r"current: expected \(B, 32, 3\) float32, got \(2, 48, 3\)"),
+        (
+            _cloud(2, 32, 0).double(),
+            _cloud(2, 32, 1),
+            r"current: expected \(B, 32, 3\) float32, got .* torch.float64",
+        ),
+        (_cloud(2, 32, 0), _cloud(3, 32, 1), r"context: expected batch size B = 2"),
+        (_cloud(1, 32, 0) * float("nan"), _cloud(1, 32, 1), r"current: expected finite coordinates"),
+        (torch.zeros(32, 3), _cloud(1, 32, 1), r"current: expected shape \(B, N, 3\), got \(32, 3\)"),
+    ],
+)
+def test_forward_rejects_bad_inputs(current, context, message):
+    model = DefGoalNet(DefGoalNetConfig.for_num_points(32))
+    with pytest.raises(PointCloudError, match=message):
+        model(current, context)
+
+
+def test_loss_is_chamfer_plus_weighted_sum_form_emd():
+    target = _cloud(2, 40, 0)
+    permuted = target[:, torch.randperm(40, generator=torch.Generator().manual_seed(1))]
+    loss, parts = defgoalnet_loss(permuted, target, emd_weight=2.0)
+    assert float(loss) == pytest.approx(0.0, abs=1e-9)
+    predicted = target + 0.1
+    loss, parts = defgoalnet_loss(predicted, target, emd_weight=2.0)
+    emd_sum = float(earth_movers_distance(predicted, target).mean()) * 40
+    assert parts["emd"] == pytest.approx(emd_sum, rel=1e-5)
+    assert parts["loss"] == pytest.approx(parts["chamfer"] + 2.0 * emd_sum, rel=1e-5)
+    _, no_emd = defgoalnet_loss(predicted, target, emd_weight=0.0)
+    assert no_emd["emd"] == 0.0 and no_emd["loss"] == pytest.approx(parts["chamfer"], rel=1e-6)
+
+
+def test_training_beats_the_mean_goal_baseline_on_held_out_samples():
+    train = make_fold_dataset(16, 64, seed=0)
+    test = make_fold_dataset(8, 64, seed=1)
+    config = DefGoalNetConfig.for_num_points(64, seed=0)
+    model, history = train_defgoalnet(train, config, steps=150, val_data=test, log_every=75, progress=False)
+    assert [entry["step"] for entry in history] == [75, 150]
+    assert history[-1]["train_loss"] < history[0]["train_loss"]
+    learned = evaluate_goal_predictor(GoalPredictorPipeline(model), test)
+    mean = evaluate_goal_predictor(MeanGoalBaseline.fit(train), test)
+    nearest = evaluate_goal_predictor(NearestNeighbourDemoBaseline.fit(train), test)
+    assert history[-1]["val_chamfer_m2"] == pytest.approx(learned["chamfer_m2"], rel=1e-3)
+    # Measured: ~0.015 m^2 learned, ~0.37 m^2 mean goal, ~0.015 m^2 nearest demo.
+    assert learned["chamfer_m2"] < 0.25 * mean["chamfer_m2"], (learned, mean, nearest)
+    assert learned["mean_nn_mm"] < 0.5 * mean["mean_nn_mm"]
+
+
+def test_training_is_deterministic_and_resumes_exactly(tmp_path):
+    data = make_fold_dataset(6, 32, seed=2)
+    config = DefGoalNetConfig.for_num_points(32, batch_size=4, seed=3)
+    straight, history = train_defgoalnet(data, config, steps=6, log_every=3, progress=False)
+    again, _ = train_defgoalnet(data, config, steps=6, log_every=3, progress=False)
+    checkpoint = tmp_path / "half.pt"
+    train_defgoalnet(data, config, steps=3, log_every=3, progress=False, checkpoint_path=checkpoint)
+    resumed, resumed_history = train_defgoalnet(
+        data, config, steps=6, log_every=3, progress=False, resume_from=checkpoint
+    )
+    for name, value in straight.state_dict().items():
+        assert torch.equal(value, again.state_dict()[name]), name
+        assert torch.equal(value, resumed.state_dict()[name]), name
+    assert resumed_history == history
+    other_seed, _ = train_defgoalnet(data, config, steps=6, log_every=3, progress=False, data_seed=11)
+    assert not torch.equal(other_seed.decoder_out.weight, straight.decoder_out.weight)
+    with pytest.raises(ConfigError, match="expected a checkpoint of the same config"):
+        train_defgoalnet(
+            data,
+            dataclasses.replace(config, learning_rate=0.5),
+            steps=6,
+            progress=False,
+            resume_from=checkpoint,
+        )
+
+
+def test_training_data_are_validated():
+    data = make_fold_dataset(2, 32, seed=0)
+    config = DefGoalNetConfig.for_num_points(32)
+    with pytest.raises(NetInputError, match=r"missing \['goal_cloud'\]"):
+        train_defgoalnet(
+            {k: data[k] for k in (BATCH_CURRENT, BATCH_CONTEXT)}, config, steps=1, progress=False
+        )
+    bad = dict(data)
+    bad[BATCH_GOAL] = data[BATCH_GOAL][:, :16]
+    with pytest.raises(NetInputError, match=r"goal_cloud\]: expected shape \(2, 32, 3\)"):
+        train_defgoalnet(bad, config, steps=1, progress=False)
+    bad[BATCH_GOAL] = np.full_like(data[BATCH_GOAL], np.inf)
+    with pytest.raises(NetInputError, match="expected finite values"):
+        train_defgoalnet(bad, config, steps=1, progress=False)
+    with pytest.raises(ConfigError, match="steps: expected an int >= 0"):
+        train_defgoalnet(data, config, steps=-1, progress=False)

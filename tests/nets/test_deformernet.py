@@ -1,0 +1,129 @@
+"""DeformerNet: rotation maths, manipulation flags, shapes, training and the servo pipeline."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from defgoal_sys.constants import BATCH_TRANSLATION
+from defgoal_sys.nets.deformernet import (
+    DeformerNet,
+    DeformerNetConfig,
+    ServoPipeline,
+    calibrate_rotation_weight,
+    geodesic_angle,
+    gram_schmidt_6d_to_matrix,
+    manipulation_channels,
+)
+from defgoal_sys.nets.errors import NetInputError
+from defgoal_sys.nets.synthetic import make_servo_dataset
+from defgoal_sys.nets.training import train_deformernet
+from defgoal_sys.ops.errors import PointCloudError
+
+
+def test_gram_schmidt_gives_proper_rotations():
+    six_d = torch.randn(1000, 6, generator=torch.Generator().manual_seed(0)) * 3.0
+    rotation = gram_schmidt_6d_to_matrix(six_d)
+    identity = torch.eye(3).expand(1000, 3, 3)
+    torch.testing.assert_close(rotation.transpose(1, 2) @ rotation, identity, atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(rotation), torch.ones(1000), atol=1e-5, rtol=0)
+    # The first column is the normalised first vector; the second lies in their plane.
+    torch.testing.assert_close(rotation[:, :, 0], six_d[:, :3] / six_d[:, :3].norm(dim=1, keepdim=True))
+    normal = torch.linalg.cross(six_d[:, :3], six_d[:, 3:], dim=1)
+    assert float((rotation[:, :, 1] * normal).sum(dim=1).abs().max()) < 1e-4
+    canonical = torch.tensor([[1.0, 0, 0, 0, 1, 0]])
+    assert torch.equal(gram_schmidt_6d_to_matrix(canonical)[0], torch.eye(3))
+
+
+def test_gram_schmidt_recovers_a_matrix_from_its_first_two_columns_and_checks_input():
+    matrices = torch.from_numpy(Rotation.random(50, random_state=1).as_matrix())
+    six_d = torch.cat([matrices[:, :, 0], matrices[:, :, 1]], dim=1)
+    torch.testing.assert_close(gram_schmidt_6d_to_matrix(six_d), matrices)
+    with pytest.raises(NetInputError, match=r"expected a tensor of shape \(\.\.\., 6\), got \(4, 5\)"):
+        gram_schmidt_6d_to_matrix(torch.zeros(4, 5))
+    with pytest.raises(NetInputError, match="expected finite values"):
+        gram_schmidt_6d_to_matrix(torch.full((2, 6), float("nan")))
+
+
+def test_geodesic_angle_matches_scipy_and_has_finite_gradient_at_zero():
+    first = Rotation.random(64, random_state=2)
+    second = Rotation.random(64, random_state=3)
+    expected = (first.inv() * second).magnitude()
+    got = geodesic_angle(torch.from_numpy(first.as_matrix()), torch.from_numpy(second.as_matrix()))
+    np.testing.assert_allclose(got.numpy(), expected, atol=1e-6)
+    six_d = torch.tensor([[1.0, 0, 0, 0, 1, 0]], requires_grad=True)
+    geodesic_angle(gram_schmidt_6d_to_matrix(six_d), torch.eye(3)[None]).sum().backward()
+    assert torch.isfinite(six_d.grad).all()
+
+
+def test_manipulation_channels_flag_the_nearest_points():
+    cloud = torch.arange(20.0).view(1, 20, 1).expand(1, 20, 3).contiguous()
+    points = torch.tensor([[[0.0, 0.0, 0.0], [19.0, 19.0, 19.0]]])
+    flags = manipulation_channels(cloud, points, 4)
+    assert flags.shape == (1, 20, 2)
+    assert flags[0, :, 0].nonzero().flatten().tolist() == [0, 1, 2, 3]
+    assert flags[0, :, 1].nonzero().flatten().tolist() == [16, 17, 18, 19]
+
+
+@pytest.mark.parametrize("num_arms", [1, 2])
+def test_forward_shapes_and_checks(num_arms):
+    config = DeformerNetConfig.for_num_points(64, num_arms=num_arms, manipulation_neighbours=8)
+    model = DeformerNet(config)
+    current = torch.randn(3, 64, 3, generator=torch.Generator().manual_seed(0))
+    output = model(current, current, torch.zeros(3, 64, num_arms))
+    assert output.translation_mm.shape == (3, num_arms, 3)
+    assert output.rotation_6d.shape == (3, num_arms, 6)
+    assert output.rotation.shape == (3, num_arms, 3, 3)
+    with pytest.raises(
+        NetInputError, match=rf"manipulation: expected shape \(3, 64, {num_arms}\), got \(3, 64, 3\)"
+    ):
+        model(current, current, torch.zeros(3, 64, 3))
+    with pytest.raises(PointCloudError, match="goal: expected batch size B = 3"):
+        model(current, current[:2], torch.zeros(3, 64, num_arms))
+
+
+def test_rotation_weight_calibration_sets_a_ten_to_one_ratio():
+    translation_mm = torch.full((10, 1, 3), 10.0)  # position term 100 mm^2
+    rotation = torch.from_numpy(Rotation.from_rotvec([[0.0, 0.0, 0.2]] * 10).as_matrix()).float()[:, None]
+    weight = calibrate_rotation_weight(translation_mm, rotation)
+    assert weight == pytest.approx(100.0 / (10 * 0.2), rel=1e-4)
+    assert calibrate_rotation_weight(translation_mm, torch.eye(3).expand(10, 1, 3, 3)) == 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_training_fits_a_tiny_servo_set_far_below_the_no_motion_baseline(seed):
+    config = DeformerNetConfig.for_num_points(32, manipulation_neighbours=8, seed=seed)
+    train = make_servo_dataset(8, 32, seed=seed)
+    model, history = train_deformernet(train, config, steps=120, val_data=train, log_every=40, progress=False)
+    first, last = history[0], history[-1]
+    assert last["train_loss"] < 0.3 * first["train_loss"], history
+    no_motion_rmse_mm = float(np.sqrt(np.mean(np.square(train[BATCH_TRANSLATION] * 1000.0))))
+    # Measured: ~0.3 mm after 120 steps against ~11 mm for predicting no motion.
+    assert last["val_position_rmse_mm"] < 0.2 * no_motion_rmse_mm, (history, no_motion_rmse_mm)
+    assert last["val_rotation_error_rad"] < 0.5 * first["val_rotation_error_rad"], history
+
+
+def test_servo_pipeline_units_frames_and_checks():
+    config = DeformerNetConfig.for_num_points(64, num_arms=2, manipulation_neighbours=8, seed=4)
+    pipeline = ServoPipeline(DeformerNet(config))
+    rng = np.random.default_rng(0)
+    current = (rng.normal(size=(200, 3)) * 0.05).astype(np.float32)
+    goal = current + np.float32(0.01)
+    manip = current[:2].astype(np.float64)
+    delta_p, delta_r = pipeline.predict(current, goal, manip)
+    assert delta_p.shape == (2, 3) and delta_p.dtype == np.float64
+    assert delta_r.shape == (2, 3, 3) and delta_r.dtype == np.float64
+    np.testing.assert_allclose(
+        delta_r @ delta_r.transpose(0, 2, 1), np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-12
+    )
+    np.testing.assert_allclose(np.linalg.det(delta_r), 1.0, atol=1e-12)
+    with torch.inference_mode():
+        raw = pipeline.model(*pipeline.prepare(current, goal, manip))
+    np.testing.assert_allclose(delta_p, raw.translation_mm[0].double().numpy() / 1000.0)
+    shift = np.array([0.5, -0.25, 0.125], dtype=np.float32)
+    moved_p, moved_r = pipeline.predict(current + shift, goal + shift, manip + shift)
+    np.testing.assert_allclose(moved_p, delta_p, atol=1e-6)  # a pure scene shift changes no action
+    with pytest.raises(PointCloudError, match=r"p_manip_W: expected shape \(2, 3\), got \(1, 3\)"):
+        pipeline.predict(current, goal, manip[:1])
+    with pytest.raises(PointCloudError, match="goal_W: expected dtype float32, got float64"):
+        pipeline.predict(current, goal.astype(np.float64), manip)

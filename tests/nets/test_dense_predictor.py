@@ -1,0 +1,116 @@
+"""Dense grasp predictor: labels, shapes, learning a synthetic grasp, and the pipeline."""
+
+import numpy as np
+import pytest
+import torch
+
+from defgoal_sys.constants import (
+    BATCH_CURRENT,
+    BATCH_GOAL,
+    BATCH_GRASP_LABEL,
+    BATCH_MANIPULATION_POINT,
+)
+from defgoal_sys.nets.dense_predictor import (
+    DensePredictor,
+    DensePredictorConfig,
+    GraspPipeline,
+    arm_probabilities,
+    grasp_labels,
+    select_grasp_points,
+)
+from defgoal_sys.nets.errors import NetInputError
+from defgoal_sys.nets.synthetic import make_grasp_dataset
+from defgoal_sys.nets.training import train_dense_predictor
+
+
+def _line_cloud(count: int) -> torch.Tensor:
+    return torch.arange(float(count)).view(1, count, 1).expand(1, count, 3).contiguous()
+
+
+def test_single_arm_labels_mark_the_nearest_points():
+    labels = grasp_labels(_line_cloud(30), torch.tensor([[[10.0, 10.0, 10.0]]]), 5)
+    assert labels.shape == (1, 30) and labels.dtype == torch.int64
+    assert labels[0].nonzero().flatten().tolist() == [8, 9, 10, 11, 12]
+
+
+def test_bimanual_labels_distinguish_arms_and_overlap():
+    grasps = torch.tensor([[[5.0, 5.0, 5.0], [8.0, 8.0, 8.0]]])
+    labels = grasp_labels(_line_cloud(20), grasps, 5)[0].tolist()
+    # arm 1 region 3..7, arm 2 region 6..10, both at 6 and 7.
+    assert labels[:12] == [0, 0, 0, 1, 1, 1, 3, 3, 2, 2, 2, 0]
+    with pytest.raises(NetInputError, match=r"grasp_points: expected \(B, 1 or 2, 3\), got \(1, 3, 3\)"):
+        grasp_labels(_line_cloud(20), torch.zeros(1, 3, 3), 5)
+
+
+def test_arm_probabilities_and_selection_modes():
+    logits = torch.full((1, 6, 4), -10.0)
+    logits[0, 1, 1] = 10.0  # arm 1 only
+    logits[0, 4, 3] = 10.0  # both arms
+    logits[0, 5, 2] = 10.0  # arm 2 only
+    probabilities = arm_probabilities(logits, 2)
+    assert probabilities.shape == (1, 6, 2)
+    cloud = _line_cloud(6)
+    argmax = select_grasp_points(cloud, probabilities, "argmax", 2)
+    assert argmax[0, 0].tolist() in ([1.0] * 3, [4.0] * 3)
+    weighted = select_grasp_points(cloud, probabilities, "weighted", 2)
+    assert weighted[0, 0].tolist() == pytest.approx([2.5] * 3, abs=1e-3)
+    assert weighted[0, 1].tolist() == pytest.approx([4.5] * 3, abs=1e-3)
+    with pytest.raises(NetInputError, match=r"mode: expected one of \('argmax', 'weighted'\), got 'mean'"):
+        select_grasp_points(cloud, probabilities, "mean", 2)
+
+
+@pytest.mark.parametrize(("num_arms", "classes"), [(1, 2), (2, 4)])
+def test_forward_shapes(num_arms, classes):
+    model = DensePredictor(DensePredictorConfig.for_num_points(64, num_arms=num_arms, grasp_neighbours=8))
+    cloud = torch.randn(3, 64, 3, generator=torch.Generator().manual_seed(0))
+    assert model(cloud, cloud).shape == (3, 64, classes)
+
+
+def test_shipped_size_forward():
+    model = DensePredictor(DensePredictorConfig()).eval()
+    cloud = torch.randn(1, 1024, 3, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        assert model(cloud, cloud).shape == (1, 1024, 2)
+
+
+def test_learns_a_synthetic_grasp_label():
+    config = DensePredictorConfig.for_num_points(64, grasp_neighbours=6, seed=0)
+    train = make_grasp_dataset(16, 64, seed=0)
+    test = make_grasp_dataset(6, 64, seed=1)
+    model, history = train_dense_predictor(
+        train, config, steps=90, val_data=test, log_every=45, progress=False
+    )
+    assert history[-1]["train_loss"] < 0.5 * history[0]["train_loss"], history
+    pipeline = GraspPipeline(model)
+    errors_mm, random_mm = [], []
+    rng = np.random.default_rng(0)
+    for current, goal, grasp in zip(
+        test[BATCH_CURRENT], test[BATCH_GOAL], test[BATCH_MANIPULATION_POINT], strict=True
+    ):
+        chosen = pipeline.predict(current, goal, mode="argmax")
+        assert chosen.shape == (1, 3) and chosen.dtype == np.float64
+        assert np.min(np.linalg.norm(current - chosen, axis=1)) < 1e-6  # a point of the cloud
+        errors_mm.append(1000 * np.linalg.norm(chosen[0] - grasp[0]))
+        random_mm.append(1000 * np.linalg.norm(current[rng.integers(len(current))] - grasp[0]))
+        weighted = pipeline.predict(current, goal, mode="weighted")
+        assert 1000 * np.linalg.norm(weighted[0] - grasp[0]) < 60.0
+    # Measured: ~3 mm median against ~90 mm for a random cloud point.
+    assert np.median(errors_mm) < 0.4 * np.median(random_mm), (errors_mm, random_mm)
+    assert history[-1]["val_grasp_error_mm"] == pytest.approx(np.mean(errors_mm), rel=1e-3)
+
+
+def test_labels_can_be_given_directly_and_are_checked():
+    config = DensePredictorConfig.for_num_points(32, grasp_neighbours=4)
+    data = make_grasp_dataset(2, 32, seed=0)
+    given = {BATCH_CURRENT: data[BATCH_CURRENT], BATCH_GOAL: data[BATCH_GOAL]}
+    given[BATCH_GRASP_LABEL] = np.zeros((2, 32), dtype=np.int64)
+    _, history = train_dense_predictor(given, config, steps=1, log_every=1, progress=False)
+    assert history[0]["step"] == 1
+    given[BATCH_GRASP_LABEL] = np.full((2, 32), 2, dtype=np.int64)
+    with pytest.raises(NetInputError, match=r"expected labels in \[0, 2\), got range \[2, 2\]"):
+        train_dense_predictor(given, config, steps=1, progress=False)
+    del given[BATCH_GRASP_LABEL]
+    with pytest.raises(
+        NetInputError, match="expected key 'manipulation_point' or 'grasp_label', got neither"
+    ):
+        train_dense_predictor(given, config, steps=1, progress=False)
