@@ -151,6 +151,9 @@ class ServoConfig:
     shape_tolerance_m: float = 0.002
     max_steps: int = 60
     min_steps: int = 3
+    # Stop when the goal distance has not improved by stall_tolerance_m in stall_steps.
+    stall_steps: int = 8
+    stall_tolerance_m: float = 0.001
     settle_time_s: float = 0.3
 
 
@@ -373,6 +376,8 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _check_positive(f"servo.{name}", getattr(servo, name))
     if servo.control_period_s < scenario.time_step_s:
         _fail("servo.control_period_s", servo.control_period_s, f">= time_step_s ({scenario.time_step_s})")
+    if servo.stall_steps < 0 or servo.stall_tolerance_m < 0:
+        _fail("servo.stall_steps/stall_tolerance_m", (servo.stall_steps, servo.stall_tolerance_m), ">= 0")
     if servo.max_steps < 1 or servo.min_steps < 0:
         _fail("servo.max_steps/min_steps", (servo.max_steps, servo.min_steps), "max_steps >= 1, min_steps >= 0")
     if servo.settle_time_s < 0:

@@ -74,4 +74,6 @@ servo:                        # learned closed loop (DeformerNet), replans every
   shape_tolerance_m: 0.002    # stop when the goal mean-NN distance is below
   max_steps: 60
   min_steps: 3
+  stall_steps: 8              # stop when the goal distance has not improved by
+  stall_tolerance_m: 0.001    #   1 mm in 8 steps
   settle_time_s: 0.3

@@ -13,8 +13,9 @@ RUNNING = 0.0
 DONE_SMALL_STEP = 1.0
 DONE_SHAPE_REACHED = 2.0
 DONE_STEP_BUDGET = 3.0
+DONE_STALLED = 4.0
 REASONS = {RUNNING: "running", DONE_SMALL_STEP: "small_step", DONE_SHAPE_REACHED: "shape_reached",
-           DONE_STEP_BUDGET: "step_budget"}
+           DONE_STEP_BUDGET: "step_budget", DONE_STALLED: "stalled"}
 
 
 def _chamfer_mean_nn_m(a: np.ndarray, b: np.ndarray) -> float:
@@ -47,14 +48,15 @@ class ShapeServo(LeafSystem):
     measured pose moved by the predicted delta, clipped to ``max_step_m`` /
     ``max_rotation_rad``. It terminates when every predicted translation component is at
     most ``small_step_m`` (FACTS: 6 mm), when the mean nearest-neighbour distance to the
-    goal is below ``shape_tolerance_m``, or after ``max_steps``; then it holds the pose.
-    ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
+    goal is below ``shape_tolerance_m``, when that distance has not improved by
+    ``stall_tolerance_m`` for ``stall_steps`` steps, or after ``max_steps``; then it holds
+    the pose. ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
     """
 
     def __init__(self, policy, *, control_period_s: float, max_step_m: float = 0.01,
                  max_rotation_rad: float = 0.05, small_step_m: float = 0.006,
                  shape_tolerance_m: float = 0.002, max_steps: int = 100, min_steps: int = 3,
-                 use_rotation: bool = False) -> None:
+                 stall_steps: int = 0, stall_tolerance_m: float = 0.001, use_rotation: bool = False) -> None:
         """Declares ports, state and the periodic update.
 
         Args:
@@ -66,6 +68,9 @@ class ShapeServo(LeafSystem):
             shape_tolerance_m: Terminate when the goal mean-NN distance is below.
             max_steps: Step budget.
             min_steps: Steps before the small-step test applies.
+            stall_steps: Terminate after this many steps without an improvement of the
+                goal distance by ``stall_tolerance_m`` (0 disables).
+            stall_tolerance_m: Improvement that counts as progress.
             use_rotation: Apply the predicted rotation (else hold the orientation).
         """
         super().__init__()
@@ -77,12 +82,16 @@ class ShapeServo(LeafSystem):
         self._max_steps = int(max_steps)
         self._min_steps = int(min_steps)
         self._use_rotation = bool(use_rotation)
+        self._stall_steps = int(stall_steps)
+        self._stall_tolerance = float(stall_tolerance_m)
         empty = AbstractValue.Make(np.zeros((0, 3), np.float32))
         self.DeclareAbstractInputPort("object_cloud_W", empty.Clone())
         self.DeclareAbstractInputPort("goal_cloud_W", empty.Clone())
         self.DeclareAbstractInputPort("X_WE_measured", AbstractValue.Make(RigidTransform()))
         self._command_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
         self._status_index = self.DeclareDiscreteState(4)
+        # [best goal distance so far (m), step at which it was reached].
+        self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0]))
         self.DeclareStateOutputPort("X_WE_desired", self._command_index)
         self.DeclareStateOutputPort("status", self._status_index)
         self.DeclareInitializationUnrestrictedUpdateEvent(self.Initialize)
@@ -114,9 +123,14 @@ class ShapeServo(LeafSystem):
         goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
         X_WE = RigidTransform(self.get_input_port(2).Eval(context))
         error = _chamfer_mean_nn_m(current, goal) if len(current) and len(goal) else float("nan")
+        best, best_step = context.get_discrete_state(self._progress_index).value()
+        if np.isfinite(error) and error < best - self._stall_tolerance:
+            best, best_step = error, steps
         if not done:
             if error < self._tolerance:
                 done, reason = 1.0, DONE_SHAPE_REACHED
+            elif self._stall_steps > 0 and steps - best_step >= self._stall_steps:
+                done, reason = 1.0, DONE_STALLED
             elif steps >= self._max_steps:
                 done, reason = 1.0, DONE_STEP_BUDGET
             else:
@@ -130,4 +144,5 @@ class ShapeServo(LeafSystem):
                     state.get_mutable_abstract_state(int(self._command_index)).set_value(command)
                     steps += 1.0
         state.get_mutable_discrete_state(int(self._status_index)).set_value([steps, done, reason, error])
+        state.get_mutable_discrete_state(int(self._progress_index)).set_value([best, best_step])
         return EventStatus.Succeeded()
