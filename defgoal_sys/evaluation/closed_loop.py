@@ -131,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     done = _read_done(episodes_path)
     servo = ServoPipeline.from_checkpoint(args.checkpoints / "retraction_deformernet.pt")
     grasp = GraspPipeline.from_checkpoint(args.checkpoints / "retraction_dense_predictor.pt")
-    todo = [(v, s) for v in variants for s in seeds if (v, s) not in done]
+    # Seed-major, so an interrupted run covers every variant on the same configurations.
+    todo = [(v, s) for s in seeds for v in variants if (v, s) not in done]
     LOGGER.info("%d episodes done, %d to run (%d variants x %d seeds)", len(done), len(todo), len(variants), len(seeds))
     goal_pipelines = {}
     for variant, seed in tqdm(todo, desc="evaluate retraction", unit="episode"):

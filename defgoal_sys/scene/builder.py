@@ -257,6 +257,18 @@ def camera_model(camera: CameraConfig) -> CameraModel:
     return CameraModel(name=camera.name, info=info, X_WC=X_WC)
 
 
+def _load_triton_before_mesa() -> None:
+    """Loads torch's compiler stack (and Triton's bundled LLVM) before the renderer.
+
+    The headless VTK renderer brings Mesa's llvmpipe, which loads the system LLVM. If
+    Triton's own LLVM is loaded after it, the process segfaults; torch imports Triton
+    lazily (e.g. the first time an optimizer is built), so a process that renders and
+    later trains would crash. Loading it first avoids the clash (measured: render then
+    ``import triton`` segfaults; the reverse order works).
+    """
+    import torch._dynamo  # noqa: F401  (imported for its side effect)
+
+
 def AddRenderer(scene_graph: SceneGraph) -> str:
     """Adds the headless VTK render engine (EGL) once.
 
@@ -267,6 +279,7 @@ def AddRenderer(scene_graph: SceneGraph) -> str:
         The renderer name.
     """
     if not scene_graph.HasRenderer(RENDERER_NAME):
+        _load_triton_before_mesa()
         scene_graph.AddRenderer(RENDERER_NAME, MakeRenderEngineVtk(RenderEngineVtkParams()))
     return RENDERER_NAME
 
