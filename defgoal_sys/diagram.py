@@ -289,6 +289,11 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
                                        MeshcatVisualizerParams(role=Role.kIllustration))
         AddMeshcatInspection(builder, meshcat, handles, tissue_rgba=TISSUE_RGBA, grasp_held=attach_grasp,
                              target_path_W=waypoints if policy_builder is None else None)
+    # The episode's observable signals, for runners, loggers and other diagrams.
+    builder.ExportOutput(extractor.GetOutputPort("object_cloud_W"), "object_cloud_W")
+    builder.ExportOutput(extractor.GetOutputPort("context_cloud_W"), "context_cloud_W")
+    builder.ExportOutput(plant.get_deformable_body_configuration_output_port(), "tissue_vertices_W")
+    builder.ExportOutput(plant.get_state_output_port(psm.model_instance), "psm_state")
     diagram = builder.Build()
     diagram.set_name(f"{scenario.task}_diagram")
     return TaskDiagram(diagram=diagram, plant=plant, scene_graph=scene_graph, tissue=tissue, psm=psm,

@@ -361,10 +361,14 @@ def test_live_page_shows_scene_and_green_goal(scenario, tmp_path):
 
 def test_sim_cli_records_and_waits_until_interrupted(tmp_path):
     html = tmp_path / "cli.html"
-    command = [sys.executable, "-m", "defgoal_sys.sim", "retraction", "--seed", "0", "--json", "--no-progress",
-               "--record", str(html), "--meshcat-wait", "--meshcat-port", "7400", *COARSE_CLI]
+    command = [sys.executable, "-m", "defgoal_sys.sim", "retraction", "--policy", "scripted", "--seed", "0",
+               "--json", "--no-progress", "--record", str(html), "--meshcat-wait", "--meshcat-port", "7400",
+               *COARSE_CLI]
+    # A suite started in the background inherits SIGINT ignored; give the child the
+    # default disposition so Ctrl-C (SIGINT) reaches it as it would from a terminal.
     process = subprocess.Popen(command, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                               env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         url, stderr_lines = None, []
         deadline = time.monotonic() + 120

@@ -47,8 +47,9 @@ def test_trained_servo_moves_tissue_toward_the_goal():
         scenario, 5, goal_predictor=pipelines["goal"], servo=pipelines["action"],
         grasp_selector=pipelines["grasp_point"], oracle_goal_W=demo.final_object_cloud)
     assert not result.diverged, result.reason
+    # Goal distance (mean NN, m) per replanning step; the rows before the first update are 0.
     errors = artifacts.policy_status[:, 3]
-    errors = errors[np.isfinite(errors)]
+    errors = errors[np.isfinite(errors) & (errors > 0)]
     assert len(errors) >= 3
     assert errors[-1] < 0.7 * errors[0]
     lower, upper = _limits()

@@ -66,6 +66,13 @@ def test_scene_runs_half_a_second_without_nan(built):
     assert np.all(np.isfinite(q))
     # The tissue rests: nothing flew off, the anchored edge stayed.
     assert np.abs(vertices - task.tissue.reference_vertices_W).max() < 0.05
+    # The diagram exports the clouds, the ground-truth mesh vertices and the PSM state.
+    diagram = task.diagram
+    configuration = diagram.GetOutputPort("tissue_vertices_W").Eval(context)
+    assert np.allclose(np.asarray(configuration.value(task.tissue.geometry_id)).reshape(-1, 3), vertices)
+    assert diagram.GetOutputPort("psm_state").Eval(context).shape == (14,)
+    assert diagram.GetOutputPort("object_cloud_W").Eval(context).shape[1] == 3
+    assert diagram.GetOutputPort("context_cloud_W").Eval(context).shape[1] == 3
 
 
 def test_segmentation_gives_tissue_only_and_unoccluded_kidney_only(coarse_scenario, tmp_path):
