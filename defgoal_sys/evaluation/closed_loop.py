@@ -86,7 +86,7 @@ def plot(rows: list[dict], variants: list[str], path: Path) -> None:
     figure, axis = plt.subplots(figsize=(1.6 * len(data) + 2, 4))
     axis.violinplot(data, showmedians=True)
     axis.set_xticks(range(1, len(data) + 1), labels, fontsize=8)
-    axis.set_ylabel("success percentage (% of tissue mesh vertices past the plane)")
+    axis.set_ylabel("success (% of tissue vertices past plane)")
     axis.set_ylim(-2, 102)
     axis.set_title("Retraction on held-out test configurations")
     figure.tight_layout()
