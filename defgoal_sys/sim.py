@@ -78,14 +78,21 @@ def _finish_meshcat(args, meshcat, recording, result) -> None:
     if args.json:
         print(result.to_json(), flush=True)
     if args.meshcat_wait and meshcat is not None:
-        import time
+        import signal
+        import threading
 
+        # Explicit handlers: a process started in the background may inherit SIGINT as
+        # ignored, and SIGTERM should end the wait cleanly too.
+        stop = threading.Event()
+        previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
         print(f"MeshCat: {meshcat.web_url()} (serving until Ctrl-C)", file=sys.stderr, flush=True)
         try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            LOGGER.info("MeshCat: stopped")
+            while not stop.wait(1.0):
+                pass
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        LOGGER.info("MeshCat: stopped")
 
 
 class PolicyUnavailable(RuntimeError):
