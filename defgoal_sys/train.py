@@ -238,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     servo.add_argument("--max-pairs-per-record", type=_positive_int, default=40)
     servo.add_argument("--rotation-weight", type=_positive_float, default=None,
                        help="loss = MSE(position, mm^2) + w * angle (rad); default: calibrated on the labels")
+    goal.add_argument("--train-seeds-from", type=Path, default=None,
+                      help="JSON of an earlier run (<out stem>.json): train on exactly its train_seeds")
     grasp = commands.add_parser("grasp", help="train the dense grasp predictor")
     _add_common(grasp, SERVO_CLOUD_SIZE)
     grasp.add_argument("--demos", type=_positive_int, required=True, help="training demos")
@@ -451,8 +453,31 @@ def _demo_selection(args: argparse.Namespace, dataset: DemoDataset) -> tuple[lis
     resumed = resumed_selection(args, match, ("train_seeds", "val_seeds"), pool)
     if resumed is not None:
         return resumed["train_seeds"], resumed["val_seeds"], pool
-    train_seeds = choose_training_seeds(pool, args.demos, args.subset_seed)
+    if getattr(args, "train_seeds_from", None) is not None:
+        train_seeds = seeds_from_run(args.train_seeds_from, args.demos, pool)
+    else:
+        train_seeds = choose_training_seeds(pool, args.demos, args.subset_seed)
     return train_seeds, choose_validation_seeds(pool, train_seeds, args.val_fraction, args.seed), pool
+
+
+def seeds_from_run(path: Path, demos: int, pool: list[int]) -> list[int]:
+    """The ``train_seeds`` recorded in an earlier run's summary JSON.
+
+    Raises:
+        TrainCliError: If the file is unreadable, holds no ``train_seeds`` list, holds a
+            number other than ``demos`` or seeds not among the successful demos.
+    """
+    try:
+        seeds = json.loads(path.read_text(encoding="utf-8")).get("train_seeds")
+    except (OSError, json.JSONDecodeError, AttributeError) as error:
+        raise TrainCliError(f"--train-seeds-from: expected a readable run JSON, got {path}: {error}") from error
+    if not isinstance(seeds, list) or len(seeds) != demos:
+        got = f"{len(seeds)} seeds" if isinstance(seeds, list) else type(seeds).__name__
+        raise TrainCliError(f"--train-seeds-from: expected a train_seeds list of --demos = {demos} seeds in {path}, got {got}")
+    missing = sorted(set(seeds) - set(pool))
+    if missing:
+        raise TrainCliError(f"--train-seeds-from: expected seeds among the successful demos of the dataset, got missing {missing[:10]}")
+    return sorted(check_train_seeds(seeds))
 
 
 def prepare_goal(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]]:
@@ -471,6 +496,7 @@ def prepare_goal(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]]
     val = dataset.goal_training_arrays(val_seeds, args.num_points) if val_seeds else None
     identity = _common_identity(args, config)
     identity.update(demos=args.demos, subset_seed=args.subset_seed, train_seeds=train_seeds, val_seeds=val_seeds,
+                    train_seeds_from=None if args.train_seeds_from is None else str(args.train_seeds_from),
                     **_augmentation_identity(args))
     run = _train_call(train_defgoalnet, train, val, config, schedule, not args.no_progress)
     info = {"available_train_demos": len(pool), "train_samples": len(train[BATCH_SEEDS]), "val_samples": len(val_seeds)}

@@ -229,11 +229,18 @@ def test_servo_rejects_records_without_tool_poses(datasets: dict[str, Path], tmp
     assert "expected extras['recorded_tool_poses_W']" in capsys.readouterr().err
 
 
-def test_select_best_ships_the_best_validated_weights(datasets: dict[str, Path], tmp_path: Path) -> None:
+def test_select_best_ships_the_best_validated_weights(datasets: dict[str, Path], tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture) -> None:
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps({"train_seeds": [1, 4, 5, 8, 9, 12, 13, 19]}))
     out = tmp_path / "best.pt"
-    args = ["--val-every", "2", "--log-every", "2", "--select-best", "--weights-dtype", "float32", "--lr", "3e-3"]
+    args = ["--val-every", "2", "--log-every", "2", "--select-best", "--weights-dtype", "float32", "--lr", "3e-3",
+            "--train-seeds-from", str(earlier)]
     assert main(_goal_args(datasets["train"], out, *args, steps=6)) == 0
     summary = json.loads(RunPaths.from_out(out).summary.read_text())
+    assert summary["train_seeds"] == [1, 4, 5, 8, 9, 12, 13, 19] and not set(summary["val_seeds"]) & {1, 4, 5, 8}
+    assert main(_goal_args(datasets["train"], tmp_path / "x.pt", "--train-seeds-from", str(earlier), demos=7)) == 2
+    assert "expected a train_seeds list of --demos = 7 seeds" in capsys.readouterr().err
     val = {e["step"]: e["val_mean_nn_mm"] for e in summary["history"] if "val_mean_nn_mm" in e}
     assert sorted(val) == [2, 4, 6]
     best_step = min(val, key=val.get)
