@@ -407,7 +407,7 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
         import torch
 
         goal_error = chamfer_distance(torch.from_numpy(goal)[None],
-                                      torch.from_numpy(np.asarray(reference_goal_W, np.float32))[None])
+                                      torch.from_numpy(np.array(reference_goal_W, np.float32))[None])
         result.extra["goal_chamfer_m2"] = float(goal_error.sum_sq_m2[0])
         result.extra["goal_mean_nn_mm"] = 1e3 * float(goal_error.mean_nn_m[0])
     artifacts.goal_cloud_W = goal

@@ -6,6 +6,9 @@ scene) and the scripted demonstrator itself, it runs the retraction episode on e
 test configuration and records the success percentage. Results are appended to
 ``OUT/episodes.jsonl`` one line per finished episode; a re-run skips finished
 ``(variant, seed)`` pairs, so an interrupted evaluation resumes where it stopped.
+Each row carries the weights digests of the models it ran (``models``: goal, servo and
+grasp ``weights_sha256``); a row whose digests differ from the checkpoints now in
+``--checkpoints`` (a retrained model) is stale: it is ignored and its episode run again.
 ``OUT/summary.json`` and ``OUT/success_violin.png`` are rewritten from whatever is done.
 """
 
@@ -26,17 +29,55 @@ LOGGER = logging.getLogger("defgoal_sys.evaluate.retraction")
 CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
 
 
-def _read_done(path: Path) -> dict[tuple[str, int], dict]:
+def _read_done(path: Path, fingerprints: dict[str, dict] | None = None) -> dict[tuple[str, int], dict]:
+    """Finished episodes of ``path`` by ``(variant, seed)``; later lines win.
+
+    Args:
+        path: The ``episodes.jsonl`` file.
+        fingerprints: Optional variant -> expected ``models`` digests; a row of a listed
+            variant with other digests (or none) is stale and left out.
+    """
     done: dict[tuple[str, int], dict] = {}
     if not path.is_file():
         return done
+    stale = 0
     for number, line in enumerate(path.read_text().splitlines(), start=1):
         try:
             row = json.loads(line)
-            done[(row["variant"], int(row["seed"]))] = row
+            key = (row["variant"], int(row["seed"]))
         except (json.JSONDecodeError, KeyError, TypeError, ValueError):
             LOGGER.warning("%s:%d: skipping an unreadable line (interrupted write?)", path, number)
+            continue
+        if fingerprints is not None and key[0] in fingerprints and row.get("models") != fingerprints[key[0]]:
+            stale += 1
+            continue
+        done[key] = row
+    if stale:
+        LOGGER.info("%s: %d episode(s) ran other model weights than the current checkpoints; re-running them",
+                    path, stale)
     return done
+
+
+def weights_digest_of(path: Path, kind: str) -> str:
+    """The weights digest of a checkpoint file (verified against its stored one)."""
+    from defgoal_sys.nets.checkpoint import read_checkpoint, weights_digest
+
+    return weights_digest(read_checkpoint(path, kind)["state_dict"])
+
+
+def variant_fingerprints(variants: list[str], goal_models: dict[str, Path], servo_path: Path,
+                         grasp_path: Path) -> dict[str, dict]:
+    """Variant -> ``{"goal", "servo", "grasp"}`` weights digests (None where unused)."""
+    servo = weights_digest_of(servo_path, "deformernet")
+    grasp = weights_digest_of(grasp_path, "dense_predictor")
+    fingerprints = {}
+    for variant in variants:
+        if variant == "scripted":
+            fingerprints[variant] = {"goal": None, "servo": None, "grasp": None}
+        else:
+            goal = None if variant == "oracle" else weights_digest_of(goal_models[variant], "defgoalnet")
+            fingerprints[variant] = {"goal": goal, "servo": servo, "grasp": grasp}
+    return fingerprints
 
 
 def _append(path: Path, row: dict) -> None:
@@ -128,9 +169,15 @@ def main(argv: list[str] | None = None) -> int:
     variants = args.variants or [*goal_models, "oracle", "scripted"]
     args.out.mkdir(parents=True, exist_ok=True)
     episodes_path = args.out / "episodes.jsonl"
-    done = _read_done(episodes_path)
-    servo = ServoPipeline.from_checkpoint(args.checkpoints / "retraction_deformernet.pt")
-    grasp = GraspPipeline.from_checkpoint(args.checkpoints / "retraction_dense_predictor.pt")
+    unknown = sorted(set(variants) - {*goal_models, "oracle", "scripted"})
+    if unknown:
+        parser.error(f"--variants: expected names among {[*goal_models, 'oracle', 'scripted']}, got {unknown}")
+    servo_path = args.checkpoints / "retraction_deformernet.pt"
+    grasp_path = args.checkpoints / "retraction_dense_predictor.pt"
+    fingerprints = variant_fingerprints(variants, goal_models, servo_path, grasp_path)
+    done = _read_done(episodes_path, fingerprints)
+    servo = ServoPipeline.from_checkpoint(servo_path)
+    grasp = GraspPipeline.from_checkpoint(grasp_path)
     # Seed-major, so an interrupted run covers every variant on the same configurations.
     todo = [(v, s) for s in seeds for v in variants if (v, s) not in done]
     LOGGER.info("%d episodes done, %d to run (%d variants x %d seeds)", len(done), len(todo), len(variants), len(seeds))
@@ -148,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                 scenario, seed, goal_predictor=goal_pipelines.get(variant), servo=servo, grasp_selector=grasp,
                 oracle_goal_W=reference if variant == "oracle" else None, reference_goal_W=reference)
             row = {"variant": variant, **json.loads(result.to_json())}
+        row["models"] = fingerprints[variant]
         _append(episodes_path, row)
         done[(variant, seed)] = row
     rows = list(done.values())
