@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         extractor = task.cloud_extractor
         ik = task.diagram.GetSubsystemByName("differential_ik")
         ik_context = ik.GetMyMutableContextFromRoot(context)
-        X_WE = RigidTransform(task.psm.tool_tip_frame.CalcPoseInWorld(task.plant.GetMyContextFromRoot(context)))
+        X_WE = RigidTransform(task.robot.tool_tip_frame.CalcPoseInWorld(task.plant.GetMyContextFromRoot(context)))
         for step in range(args.steps):
             context.SetTime(1e-3 * (step + 1))  # Invalidates the cached render.
             start = time.perf_counter()

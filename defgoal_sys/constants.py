@@ -25,6 +25,8 @@ SERVICE_ACTION = "action"
 SERVICE_GRASP_POINT = "grasp_point"
 
 TASKS = ("retraction", "wrapping", "hand_retraction")
+# Robots a scenario can hold the tool with (scenario key ``robot``).
+ROBOT_NAMES = ("psm", "baxter")
 
 # Demonstration-dataset field names (see defgoal_sys/data/ for the on-disk format).
 DEMO_INITIAL_CLOUD = "initial_object_cloud"

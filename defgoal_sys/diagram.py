@@ -2,13 +2,15 @@
 
 This is the one place the loop is wired::
 
-    plant (PSM, kidney, FEM tissue) --> cameras --> CloudExtractor --> policy systems
-        ^                                                                  | X_WE_desired
-        |  desired PSM state (SAP implicit PD)                             v
+    plant (robot, kidney, FEM tissue) --> cameras --> CloudExtractor --> policy systems
+        ^                                                                    | X_WE_desired
+        |  desired robot state (SAP implicit PD)                             v
         +---- StateInterpolator <-- DifferentialInverseKinematicsIntegrator
 
-The policy is either the scripted demonstrator or the learned systems (goal predictor,
-grasp selector, shape servo); both produce ``X_WE_desired`` for the PSM tool tip.
+The robot is the dVRK PSM or the Baxter (scenario key ``robot``; see
+:mod:`defgoal_sys.scene.robots`). The policy is either the scripted demonstrator or the
+learned systems (goal predictor, grasp selector, shape servo); both produce
+``X_WE_desired`` for the robot's tool tip.
 """
 
 import dataclasses
@@ -17,14 +19,12 @@ from pathlib import Path
 import numpy as np
 from pydrake.common import Parallelism
 from pydrake.geometry import Meshcat, MeshcatVisualizer, MeshcatVisualizerParams, Rgba, Role, Sphere
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.multibody.inverse_kinematics import (
     DifferentialInverseKinematicsIntegrator,
     DifferentialInverseKinematicsParameters,
-    InverseKinematics,
 )
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, MultibodyPlantConfig
-from pydrake.solvers import Solve
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import StateInterpolatorWithDiscreteDerivative
 
@@ -40,7 +40,7 @@ from defgoal_sys.scene.builder import (
     compliant_properties,
 )
 from defgoal_sys.scene.mesh_io import write_obj, write_tet_vtk
-from defgoal_sys.scene.psm import AddPsm, MakePsmIkPlant, PsmHandles
+from defgoal_sys.scene.robots import AddTaskRobot, IkError, TaskRobot
 from defgoal_sys.systems.cloud_extractor import CameraModel, CloudExtractor
 from defgoal_sys.systems.frame_pose import FramePose
 from defgoal_sys.systems.goal_predictor import GoalPredictor
@@ -61,10 +61,6 @@ KIDNEY_RGBA = Rgba(0.55, 0.12, 0.12, 1.0)
 BASE_SIZE_M = (0.40, 0.40, 0.04)
 
 
-class IkError(RuntimeError):
-    """No PSM configuration reaches the requested tool-tip position."""
-
-
 @dataclasses.dataclass
 class TaskDiagram:
     """A built episode diagram and the handles an episode runner needs.
@@ -74,12 +70,12 @@ class TaskDiagram:
         plant: The MultibodyPlant.
         scene_graph: Its SceneGraph.
         tissue: Tissue handles (body, geometry, reference vertices).
-        psm: The PSM handles in ``plant``.
+        robot: The robot (PSM or Baxter) in ``plant``, with its IK plant.
         layout: The task layout (kidney, tissue, plane, hinge).
         cameras: Camera models in port order.
         cloud_extractor: The CloudExtractor system.
         policy: The system writing ``X_WE_desired``.
-        q0: Initial PSM joint positions (7,).
+        q0: Initial robot joint positions (nq,): 7 for the PSM, 15 for the Baxter.
         grasp_point_W: (3,) the manipulation point the jaw holds.
         meshcat: The Meshcat instance, if visualised.
     """
@@ -88,7 +84,7 @@ class TaskDiagram:
     plant: MultibodyPlant
     scene_graph: object
     tissue: TissueHandles
-    psm: PsmHandles
+    robot: TaskRobot
     layout: RetractionLayout
     cameras: list[CameraModel]
     cloud_extractor: CloudExtractor
@@ -96,40 +92,6 @@ class TaskDiagram:
     q0: np.ndarray
     grasp_point_W: np.ndarray
     meshcat: Meshcat | None = None
-
-
-def solve_psm_configuration(ik_plant: MultibodyPlant, handles: PsmHandles, p_W: np.ndarray,
-                            *, tolerance_m: float = 1e-4) -> np.ndarray:
-    """Joint positions placing the tool tip at ``p_W``, wrist near neutral.
-
-    Args:
-        ik_plant: A finalized plant holding only the PSM.
-        handles: Its handles.
-        p_W: (3,) target tool-tip position, world frame.
-        tolerance_m: Allowed position error.
-
-    Returns:
-        (nq,) joint positions within limits.
-
-    Raises:
-        IkError: If no solution is found.
-    """
-    ik = InverseKinematics(ik_plant)
-    q = ik.q()
-    ik.AddPositionConstraint(handles.tool_tip_frame, np.zeros(3), ik_plant.world_frame(),
-                             np.asarray(p_W) - tolerance_m, np.asarray(p_W) + tolerance_m)
-    nominal = np.zeros(ik_plant.num_positions())
-    lower = ik_plant.GetPositionLowerLimits()
-    upper = ik_plant.GetPositionUpperLimits()
-    nominal = np.clip(nominal, lower, upper)
-    insertion = ik_plant.GetJointByName("outer_insertion", handles.model_instance).position_start()
-    nominal[insertion] = 0.5 * (lower[insertion] + upper[insertion])
-    ik.prog().AddQuadraticErrorCost(np.eye(len(q)), nominal, q)
-    ik.prog().SetInitialGuess(q, nominal)
-    result = Solve(ik.prog())
-    if not result.is_success():
-        raise IkError(f"PSM cannot reach tool-tip position {np.round(p_W, 4).tolist()} m")
-    return result.GetSolution(q)
 
 
 def _write_meshes(layout: RetractionLayout, mesh_dir: Path) -> dict[str, Path]:
@@ -144,7 +106,7 @@ def _write_meshes(layout: RetractionLayout, mesh_dir: Path) -> dict[str, Path]:
     return {key: Path(value) for key, value in paths.items()}
 
 
-def _add_grasp_constraint(plant: MultibodyPlant, tissue: TissueHandles, handles: PsmHandles,
+def _add_grasp_constraint(plant: MultibodyPlant, tissue: TissueHandles, robot: TaskRobot,
                           X_W_tip0: RigidTransform, X_W_body0: RigidTransform, radius_m: float) -> None:
     """Fixes the tissue vertices within ``radius_m`` of the tool tip to the jaw's body.
 
@@ -155,27 +117,27 @@ def _add_grasp_constraint(plant: MultibodyPlant, tissue: TissueHandles, handles:
     """
     nearest = float(np.min(np.linalg.norm(tissue.reference_vertices_W - X_W_tip0.translation(), axis=1)))
     radius_m = max(radius_m, 1.05 * nearest + 1e-4)
-    body = handles.tool_tip_frame.body()
+    body = robot.tool_tip_frame.body()
     X_B_tip = X_W_body0.inverse() @ X_W_tip0
     plant.mutable_deformable_model().AddFixedConstraint(
         tissue.body_id, body, X_W_body0.inverse(), Sphere(radius_m), X_B_tip)
 
 
-def _add_ik(builder: DiagramBuilder, ik_plant: MultibodyPlant, ik_handles: PsmHandles,
-            plant: MultibodyPlant, psm: PsmHandles, time_step_s: float, q0: np.ndarray):
+def _add_ik(builder: DiagramBuilder, robot: TaskRobot, plant: MultibodyPlant, time_step_s: float,
+            q0: np.ndarray):
+    ik_plant = robot.ik_plant
     parameters = DifferentialInverseKinematicsParameters(ik_plant.num_positions(), ik_plant.num_velocities())
     parameters.set_joint_position_limits((ik_plant.GetPositionLowerLimits(), ik_plant.GetPositionUpperLimits()))
-    velocity_limit = np.full(ik_plant.num_velocities(), 1.5)
-    parameters.set_joint_velocity_limits((-velocity_limit, velocity_limit))
+    parameters.set_joint_velocity_limits(robot.velocity_limits)
     parameters.set_nominal_joint_position(q0)
     parameters.set_end_effector_translational_velocity_limits([-0.2] * 3, [0.2] * 3)
     ik = builder.AddNamedSystem("differential_ik", DifferentialInverseKinematicsIntegrator(
-        ik_plant, ik_handles.tool_tip_frame, time_step_s, parameters))
+        ik_plant, robot.ik_tool_tip_frame, time_step_s, parameters))
     interpolator = builder.AddNamedSystem(
         "desired_state", StateInterpolatorWithDiscreteDerivative(
             ik_plant.num_positions(), time_step_s, suppress_initial_transient=True))
     builder.Connect(ik.get_output_port(), interpolator.get_input_port())
-    builder.Connect(interpolator.get_output_port(), plant.get_desired_state_input_port(psm.model_instance))
+    builder.Connect(interpolator.get_output_port(), plant.get_desired_state_input_port(robot.model_instance))
     return ik, interpolator
 
 
@@ -223,28 +185,25 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
                        tissue=scenario.tissue, label=LABEL_TISSUE, rgba=TISSUE_RGBA, friction=k.friction)
     plant.mutable_deformable_model().SetWallBoundaryCondition(
         tissue.body_id, layout.anchor_point_W, layout.anchor_normal_W)
-    X_W_rcm = RigidTransform(RotationMatrix(RollPitchYaw(np.radians(scenario.psm.rcm_rpy_deg))),
-                             np.asarray(scenario.psm.rcm_xyz_m, float))
-    psm = AddPsm(plant, X_W_rcm=X_W_rcm, model_name="psm", kp=scenario.psm.kp or None, kd=scenario.psm.kd or None)
-    ik_plant, ik_handles = MakePsmIkPlant(X_W_rcm)
+    robot = AddTaskRobot(plant, scenario)
     if grasp_point_W is None:
         top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]
         grasp_point_W = farthest_point_from_plane(top, layout)
     grasp_point_W = np.asarray(grasp_point_W, float)
-    # Without a grasp (the sensing pass) the tool waits just below the RCM, out of view.
-    p_W_tip_start = grasp_point_W if attach_grasp else X_W_rcm.translation() - np.array([0.0, 0.0, 0.03])
-    q0 = solve_psm_configuration(ik_plant, ik_handles, p_W_tip_start)
-    ik_context = ik_plant.CreateDefaultContext()
-    ik_plant.SetPositions(ik_context, q0)
-    X_W_tip0 = ik_handles.tool_tip_frame.CalcPoseInWorld(ik_context)
-    X_W_body0 = ik_handles.tool_tip_frame.body().EvalPoseInWorld(ik_context)
+    # Without a grasp (the sensing pass) the tool waits out of view.
+    p_W_tip_start = grasp_point_W if attach_grasp else robot.park_tip_W
+    q0 = robot.solve_configuration(p_W_tip_start)
+    ik_context = robot.ik_plant.CreateDefaultContext()
+    robot.ik_plant.SetPositions(ik_context, q0)
+    X_W_tip0 = robot.ik_tool_tip_frame.CalcPoseInWorld(ik_context)
+    X_W_body0 = robot.ik_tool_tip_frame.body().EvalPoseInWorld(ik_context)
     if attach_grasp:
-        _add_grasp_constraint(plant, tissue, psm, X_W_tip0, X_W_body0, scenario.psm.grasp_radius_m)
+        _add_grasp_constraint(plant, tissue, robot, X_W_tip0, X_W_body0, robot.grasp_radius_m)
     if scenario.fem_threads > 1:
         # Drake marks this setter internal; it parallelises the FEM assembly and solve.
         plant.mutable_deformable_model()._set_parallelism(Parallelism(scenario.fem_threads))
     plant.Finalize()
-    RelabelModelPerception(plant, scene_graph, psm.model_instance, LABEL_ROBOT)
+    RelabelModelPerception(plant, scene_graph, robot.model_instance, LABEL_ROBOT)
 
     cameras = []
     sensors = []
@@ -259,8 +218,8 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
         builder.Connect(sensor.depth_image_32F_output_port(), extractor.GetInputPort(f"depth_image_{model.name}"))
         builder.Connect(sensor.label_image_output_port(), extractor.GetInputPort(f"label_image_{model.name}"))
 
-    ik, _ = _add_ik(builder, ik_plant, ik_handles, plant, psm, scenario.time_step_s, q0)
-    handles = {"plant": plant, "scene_graph": scene_graph, "tissue": tissue, "psm": psm,
+    ik, _ = _add_ik(builder, robot, plant, scenario.time_step_s, q0)
+    handles = {"plant": plant, "scene_graph": scene_graph, "tissue": tissue, "robot": robot,
                "layout": layout, "cloud_extractor": extractor, "grasp_point_W": grasp_point_W,
                "X_W_tip0": X_W_tip0, "X_B_tip": X_W_body0.inverse() @ X_W_tip0, "scenario": scenario}
     if policy_builder is None:
@@ -293,10 +252,10 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
     builder.ExportOutput(extractor.GetOutputPort("object_cloud_W"), "object_cloud_W")
     builder.ExportOutput(extractor.GetOutputPort("context_cloud_W"), "context_cloud_W")
     builder.ExportOutput(plant.get_deformable_body_configuration_output_port(), "tissue_vertices_W")
-    builder.ExportOutput(plant.get_state_output_port(psm.model_instance), "psm_state")
+    builder.ExportOutput(plant.get_state_output_port(robot.model_instance), "robot_state")
     diagram = builder.Build()
     diagram.set_name(f"{scenario.task}_diagram")
-    return TaskDiagram(diagram=diagram, plant=plant, scene_graph=scene_graph, tissue=tissue, psm=psm,
+    return TaskDiagram(diagram=diagram, plant=plant, scene_graph=scene_graph, tissue=tissue, robot=robot,
                        layout=layout, cameras=cameras, cloud_extractor=extractor, policy=policy,
                        q0=q0, grasp_point_W=grasp_point_W, meshcat=meshcat)
 
@@ -317,7 +276,7 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
     def build(builder: DiagramBuilder, handles: dict):
         plant = handles["plant"]
         extractor = handles["cloud_extractor"]
-        body = handles["psm"].tool_tip_frame.body()
+        body = handles["robot"].tool_tip_frame.body()
         tool_pose = builder.AddNamedSystem("tool_tip_pose", FramePose(
             body_index=body.index(), X_BF=handles["X_B_tip"]))
         builder.Connect(plant.get_body_poses_output_port(), tool_pose.get_input_port(0))
@@ -339,14 +298,14 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
 
 
 def InitializeTaskContext(task: TaskDiagram, context) -> None:
-    """Sets the PSM and the IK integrator to the initial configuration ``q0``.
+    """Sets the robot and the IK integrator to the initial configuration ``q0``.
 
     Args:
         task: The built task diagram.
         context: The root context.
     """
     plant_context = task.plant.GetMyMutableContextFromRoot(context)
-    task.plant.SetPositions(plant_context, task.psm.model_instance, task.q0)
+    task.plant.SetPositions(plant_context, task.robot.model_instance, task.q0)
     ik = task.diagram.GetSubsystemByName("differential_ik")
     ik.SetPositions(ik.GetMyMutableContextFromRoot(context), task.q0)
     interpolator = task.diagram.GetSubsystemByName("desired_state")

@@ -104,7 +104,7 @@ class EpisodeArtifacts:
         recorded_tool_poses_W: (R, 4, 4) measured tool-tip poses at the recorded clouds
             (``waypoint_clouds[i]`` was taken at ``recorded_tool_poses_W[i]``).
         goal_cloud_W: (K, 3) the goal the policy servoed to (learned policies), else empty.
-        joint_positions: (S, 7) measured PSM joint positions per control step.
+        joint_positions: (S, nq) measured robot joint positions per control step (PSM 7, Baxter 15).
         policy_status: (S, D) the policy's ``status`` output per control step.
     """
 
@@ -203,7 +203,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
             simulator.AdvanceTo(context.get_time() + control_period_s)
             check_tissue_state(task, plant.GetMyContextFromRoot(context))
             trajectory.append(x_we_port.Eval(policy_context).translation().copy())
-            joints.append(plant.GetPositions(plant.GetMyContextFromRoot(context), task.psm.model_instance).copy())
+            joints.append(plant.GetPositions(plant.GetMyContextFromRoot(context), task.robot.model_instance).copy())
             statuses.append(np.array(status_port.Eval(policy_context), float))
             steps, done, why = status_fn(context)
             if progress is not None:
@@ -246,7 +246,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
         waypoint_clouds=waypoint_clouds, final_vertices_W=vertices, grasp_point_W=task.grasp_point_W.copy(),
         tool_tip_trajectory_W=np.array(trajectory).reshape(-1, 3),
-        recorded_tool_poses_W=np.array(tool_poses), joint_positions=np.array(joints).reshape(-1, 7),
+        recorded_tool_poses_W=np.array(tool_poses), joint_positions=np.array(joints).reshape(len(joints), task.q0.size),
         policy_status=np.array(statuses))
     return result, artifacts
 
@@ -254,7 +254,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
 def _tool_pose(task: TaskDiagram, context) -> np.ndarray:
     """(4, 4) measured tool-tip pose in world."""
     plant_context = task.plant.GetMyContextFromRoot(context)
-    return task.psm.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4()
+    return task.robot.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4()
 
 
 def scripted_status_fn(task: TaskDiagram):

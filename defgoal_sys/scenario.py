@@ -20,6 +20,8 @@ import numpy as np
 import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
+from defgoal_sys.constants import ROBOT_NAMES
+
 DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
 
 MATERIAL_MODELS = ("linear_corotated", "corotated", "neohookean", "linear")
@@ -114,6 +116,26 @@ class PsmConfig:
 
 
 @dataclasses.dataclass
+class BaxterConfig:
+    """Baxter placement (its torso link), PD gains and differential-IK limits.
+
+    The right arm holds the laparoscopic tool; the left arm and the jaw hold still.
+    """
+
+    torso_xyz_m: list[float] = dataclasses.field(default_factory=lambda: [-0.8, 0.3, 0.1])
+    torso_rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # Joint PD gains (N m/rad, N m s/rad); 0 = the Baxter model's per-joint defaults.
+    kp: float = 0.0
+    kd: float = 0.0
+    grasp_radius_m: float = 0.007
+    max_joint_speed_rad_s: float = 1.0
+    # The initial tool shaft points down within this angle (deg).
+    tool_down_tolerance_deg: float = 25.0
+    # Tool-tip position while the scene is sensed (out of the cameras' view).
+    park_xyz_m: list[float] = dataclasses.field(default_factory=lambda: [-0.3, 0.0, 0.35])
+
+
+@dataclasses.dataclass
 class CameraConfig:
     """A depth + label camera looking from ``xyz_m`` at ``target_xyz_m`` (world frame)."""
 
@@ -172,7 +194,10 @@ class Scenario:
     fem_threads: int = 1
     kidney: KidneyConfig = dataclasses.field(default_factory=KidneyConfig)
     tissue: TissueConfig = dataclasses.field(default_factory=TissueConfig)
+    # The robot holding the tool: "psm" (dVRK PSM) or "baxter" (right arm, laparoscopic tool).
+    robot: str = "psm"
     psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
+    baxter: BaxterConfig = dataclasses.field(default_factory=BaxterConfig)
     cameras: list[CameraConfig] = dataclasses.field(default_factory=lambda: [CameraConfig()])
     demonstrator: DemonstratorConfig = dataclasses.field(default_factory=DemonstratorConfig)
     servo: ServoConfig = dataclasses.field(default_factory=ServoConfig)
@@ -347,6 +372,9 @@ def validate_scenario(scenario: Scenario) -> Scenario:
     if not (scenario.psm.kp >= 0 and scenario.psm.kd >= 0):
         _fail("psm.kp/kd", (scenario.psm.kp, scenario.psm.kd), "gains >= 0 (0 = model defaults)")
     _check_positive("psm.grasp_radius_m", scenario.psm.grasp_radius_m)
+    if scenario.robot not in ROBOT_NAMES:
+        _fail("robot", scenario.robot, f"one of {ROBOT_NAMES}")
+    _validate_baxter(scenario.baxter)
     if not scenario.cameras:
         _fail("cameras", scenario.cameras, "at least one camera")
     names = [camera.name for camera in scenario.cameras]
@@ -426,6 +454,18 @@ def _load_typed(text: str, origin: str) -> Scenario:
         return yaml_load_typed(schema=Scenario, data=text)
     except (RuntimeError, TypeError, ValueError, AssertionError) as error:
         raise ScenarioError(f"{origin}: {error}") from error
+
+
+def _validate_baxter(baxter: BaxterConfig) -> None:
+    _check_vector("baxter.torso_xyz_m", baxter.torso_xyz_m, 3)
+    _check_vector("baxter.torso_rpy_deg", baxter.torso_rpy_deg, 3)
+    _check_vector("baxter.park_xyz_m", baxter.park_xyz_m, 3)
+    if not (baxter.kp >= 0 and baxter.kd >= 0):
+        _fail("baxter.kp/kd", (baxter.kp, baxter.kd), "gains >= 0 (0 = model defaults)")
+    _check_positive("baxter.grasp_radius_m", baxter.grasp_radius_m)
+    _check_positive("baxter.max_joint_speed_rad_s", baxter.max_joint_speed_rad_s)
+    if not 0.0 < baxter.tool_down_tolerance_deg <= 90.0:
+        _fail("baxter.tool_down_tolerance_deg", baxter.tool_down_tolerance_deg, "an angle in (0, 90]")
 
 
 def load_scenario(path: str | Path | None = None, *, task: str = "retraction",

@@ -650,7 +650,7 @@ def AddMeshcatInspection(builder, meshcat: Meshcat, handles: dict, *, tissue_rgb
     Args:
         builder: The task's DiagramBuilder.
         meshcat: The Meshcat (MeshcatVisualizer draws the plant in it separately).
-        handles: The diagram's handles: ``plant``, ``tissue``, ``psm``, ``layout``,
+        handles: The diagram's handles: ``plant``, ``tissue``, ``robot``, ``layout``,
             ``cloud_extractor``, ``grasp_point_W``.
         tissue_rgba: Colour of the recorded tissue surface.
         grasp_held: Whether the jaw holds the manipulation point (the sphere then follows
@@ -662,7 +662,7 @@ def AddMeshcatInspection(builder, meshcat: Meshcat, handles: dict, *, tissue_rgb
     Returns:
         The added systems and the camera pose.
     """
-    plant, psm, layout = handles["plant"], handles["psm"], handles["layout"]
+    plant, robot, layout = handles["plant"], handles["robot"], handles["layout"]
     extractor, tissue = handles["cloud_extractor"], handles["tissue"]
     recording = active_recording(meshcat)
     if recording is not None and recording.sequences:
@@ -679,7 +679,7 @@ def AddMeshcatInspection(builder, meshcat: Meshcat, handles: dict, *, tissue_rgb
         goal_port = builder.GetSubsystemByName(GOAL_PREDICTOR_NAME).GetOutputPort("goal_cloud_W")
         builder.Connect(goal_port, overlay.GetInputPort("goal_cloud_W"))
     if grasp_held:
-        tip = psm.tool_tip_frame
+        tip = robot.tool_tip_frame
         point = builder.AddNamedSystem("manipulation_point", PointOnBody(
             body_index=tip.body().index(), p_B=tip.GetFixedPoseInBodyFrame().translation()))
         builder.Connect(plant.get_body_poses_output_port(), point.get_input_port())

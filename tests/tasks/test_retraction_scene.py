@@ -62,7 +62,7 @@ def test_scene_runs_half_a_second_without_nan(built):
     simulator.AdvanceTo(0.5)
     vertices = tissue_vertices(task, context)
     assert np.all(np.isfinite(vertices))
-    q = task.plant.GetPositions(task.plant.GetMyContextFromRoot(context), task.psm.model_instance)
+    q = task.plant.GetPositions(task.plant.GetMyContextFromRoot(context), task.robot.model_instance)
     assert np.all(np.isfinite(q))
     # The tissue rests: nothing flew off, the anchored edge stayed.
     assert np.abs(vertices - task.tissue.reference_vertices_W).max() < 0.05
@@ -70,7 +70,7 @@ def test_scene_runs_half_a_second_without_nan(built):
     diagram = task.diagram
     configuration = diagram.GetOutputPort("tissue_vertices_W").Eval(context)
     assert np.allclose(np.asarray(configuration.value(task.tissue.geometry_id)).reshape(-1, 3), vertices)
-    assert diagram.GetOutputPort("psm_state").Eval(context).shape == (14,)
+    assert diagram.GetOutputPort("robot_state").Eval(context).shape == (14,)
     assert diagram.GetOutputPort("object_cloud_W").Eval(context).shape[1] == 3
     assert diagram.GetOutputPort("context_cloud_W").Eval(context).shape[1] == 3
 
