@@ -17,6 +17,7 @@ LABEL_TISSUE = 10
 LABEL_KIDNEY = 20
 LABEL_ROBOT = 30
 LABEL_CONTEXT_OTHER = 40
+LABEL_HAND = 50
 
 # Zenoh key expressions: f"{KEY_PREFIX}/{task}/{service}".
 KEY_PREFIX = "defgoal"

@@ -28,7 +28,7 @@ from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant, Multibody
 from pydrake.systems.framework import Diagram, DiagramBuilder
 from pydrake.systems.primitives import StateInterpolatorWithDiscreteDerivative
 
-from defgoal_sys.constants import LABEL_CONTEXT_OTHER, LABEL_KIDNEY, LABEL_ROBOT, LABEL_TISSUE
+from defgoal_sys.constants import LABEL_CONTEXT_OTHER, LABEL_HAND, LABEL_KIDNEY, LABEL_ROBOT, LABEL_TISSUE
 from defgoal_sys.scenario import Scenario
 from defgoal_sys.scene.builder import (
     AddBase,
@@ -50,11 +50,11 @@ from defgoal_sys.tasks.retraction import (
     RetractionLayout,
     RetractionParams,
     farthest_point_from_plane,
-    make_retraction_layout,
     retraction_waypoints,
     success_percentage,
     top_surface_vertices,
 )
+from defgoal_sys.tasks.scenes import make_task_layout
 
 TISSUE_RGBA = Rgba(0.93, 0.78, 0.45, 1.0)
 KIDNEY_RGBA = Rgba(0.55, 0.12, 0.12, 1.0)
@@ -71,13 +71,14 @@ class TaskDiagram:
         scene_graph: Its SceneGraph.
         tissue: Tissue handles (body, geometry, reference vertices).
         robot: The robot (PSM or Baxter) in ``plant``, with its IK plant.
-        layout: The task layout (kidney, tissue, plane, hinge).
+        layout: The task layout (kidney or hand, tissue, plane, hinge).
         cameras: Camera models in port order.
         cloud_extractor: The CloudExtractor system.
         policy: The system writing ``X_WE_desired``.
         q0: Initial robot joint positions (nq,): 7 for the PSM, 15 for the Baxter.
         grasp_point_W: (3,) the manipulation point the jaw holds.
         meshcat: The Meshcat instance, if visualised.
+        hand: The hand's :class:`defgoal_sys.scene.hand.HandHandles` (hand retraction).
     """
 
     diagram: Diagram
@@ -92,18 +93,35 @@ class TaskDiagram:
     q0: np.ndarray
     grasp_point_W: np.ndarray
     meshcat: Meshcat | None = None
+    hand: object | None = None
 
 
 def _write_meshes(layout: RetractionLayout, mesh_dir: Path) -> dict[str, Path]:
     mesh_dir.mkdir(parents=True, exist_ok=True)
-    kidney = layout.kidney_mesh
-    paths = {
-        "kidney_vtk": write_tet_vtk(mesh_dir / "kidney.vtk", kidney.vertices, kidney.tets),
-        "kidney_obj": write_obj(mesh_dir / "kidney.obj", kidney.vertices, kidney.surface_triangles),
-        "tissue_vtk": write_tet_vtk(mesh_dir / "tissue.vtk", layout.tissue_mesh_W.vertices,
-                                    layout.tissue_mesh_W.tets),
-    }
+    paths = {"tissue_vtk": write_tet_vtk(mesh_dir / "tissue.vtk", layout.tissue_mesh_W.vertices,
+                                         layout.tissue_mesh_W.tets)}
+    kidney = getattr(layout, "kidney_mesh", None)
+    if kidney is not None:
+        paths["kidney_vtk"] = write_tet_vtk(mesh_dir / "kidney.vtk", kidney.vertices, kidney.tets)
+        paths["kidney_obj"] = write_obj(mesh_dir / "kidney.obj", kidney.vertices, kidney.surface_triangles)
     return {key: Path(value) for key, value in paths.items()}
+
+
+def _add_context_object(plant: MultibodyPlant, layout, paths: dict[str, Path], rigid_properties):
+    """Adds the task's contextual object: the kidney (rigid, in contact) or the hand.
+
+    Returns:
+        ``(context_labels, hand_handles or None)``.
+    """
+    if getattr(layout, "kidney_mesh", None) is not None:
+        AddRigidMeshOrgan(plant, name="kidney", X_WO=layout.X_WK, contact_mesh_path=paths["kidney_vtk"],
+                          display_mesh_path=paths["kidney_obj"], properties=rigid_properties,
+                          rgba=KIDNEY_RGBA, label=LABEL_KIDNEY)
+        return (LABEL_KIDNEY,), None
+    from defgoal_sys.scene.hand import AddHand
+
+    hand = AddHand(plant, shape=layout.hand_shape, X_W_palm=layout.X_W_palm, label=LABEL_HAND)
+    return (LABEL_HAND,), hand
 
 
 def _add_grasp_constraint(plant: MultibodyPlant, tissue: TissueHandles, robot: TaskRobot,
@@ -145,11 +163,12 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
                           grasp_point_W: np.ndarray | None = None, meshcat: Meshcat | None = None,
                           policy_builder=None, attach_grasp: bool = True,
                           demonstrator_waypoints_W: np.ndarray | None = None) -> TaskDiagram:
-    """Builds the retraction episode diagram.
+    """Builds the episode diagram of a retraction task (kidney or hand-conditioned).
 
     Args:
         scenario: The scenario.
-        params: The sampled scene.
+        params: The sampled scene (:class:`RetractionParams` or
+            :class:`defgoal_sys.tasks.hand_retraction.HandRetractionParams`).
         mesh_dir: Directory for this episode's generated meshes.
         grasp_point_W: (3,) manipulation point; ``None`` = the demonstrator's rule (the
             tissue point farthest from the target plane).
@@ -165,7 +184,7 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
     Returns:
         The :class:`TaskDiagram`.
     """
-    layout = make_retraction_layout(scenario, params)
+    layout = make_task_layout(scenario, params)
     paths = _write_meshes(layout, Path(mesh_dir))
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(MultibodyPlantConfig(
@@ -177,9 +196,7 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
         hydroelastic_modulus_pa=k.hydroelastic_modulus_pa, dissipation_s_m=k.hunt_crossley_dissipation_s_m,
         friction=k.friction, margin_m=k.margin_m) if scenario.contact else None
     AddBase(plant, size_m=BASE_SIZE_M, label=LABEL_CONTEXT_OTHER, properties=rigid_properties)
-    AddRigidMeshOrgan(plant, name="kidney", X_WO=layout.X_WK, contact_mesh_path=paths["kidney_vtk"],
-                      display_mesh_path=paths["kidney_obj"], properties=rigid_properties,
-                      rgba=KIDNEY_RGBA, label=LABEL_KIDNEY)
+    context_labels, hand = _add_context_object(plant, layout, paths, rigid_properties)
     tissue = AddTissue(plant, name="tissue", mesh_path=paths["tissue_vtk"],
                        vertices_W=layout.tissue_mesh_W.vertices, num_tetrahedra=layout.tissue_mesh_W.num_tets,
                        tissue=scenario.tissue, label=LABEL_TISSUE, rgba=TISSUE_RGBA, friction=k.friction)
@@ -212,7 +229,7 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
         sensors.append(sensor)
         cameras.append(model)
     extractor = builder.AddNamedSystem("cloud_extractor", CloudExtractor(
-        cameras, object_labels=(LABEL_TISSUE,), context_labels=(LABEL_KIDNEY,),
+        cameras, object_labels=(LABEL_TISSUE,), context_labels=context_labels,
         max_points=scenario.cloud_max_points))
     for sensor, model in zip(sensors, cameras):
         builder.Connect(sensor.depth_image_32F_output_port(), extractor.GetInputPort(f"depth_image_{model.name}"))
@@ -257,7 +274,7 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
     diagram.set_name(f"{scenario.task}_diagram")
     return TaskDiagram(diagram=diagram, plant=plant, scene_graph=scene_graph, tissue=tissue, robot=robot,
                        layout=layout, cameras=cameras, cloud_extractor=extractor, policy=policy,
-                       q0=q0, grasp_point_W=grasp_point_W, meshcat=meshcat)
+                       q0=q0, grasp_point_W=grasp_point_W, meshcat=meshcat, hand=hand)
 
 
 def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: np.ndarray | None = None):
@@ -298,7 +315,7 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
 
 
 def InitializeTaskContext(task: TaskDiagram, context) -> None:
-    """Sets the robot and the IK integrator to the initial configuration ``q0``.
+    """Sets the robot and the IK integrator to ``q0`` (and poses and locks the hand, if any).
 
     Args:
         task: The built task diagram.
@@ -306,6 +323,10 @@ def InitializeTaskContext(task: TaskDiagram, context) -> None:
     """
     plant_context = task.plant.GetMyMutableContextFromRoot(context)
     task.plant.SetPositions(plant_context, task.robot.model_instance, task.q0)
+    if task.hand is not None:
+        from defgoal_sys.scene.hand import SetHandPose
+
+        SetHandPose(task.plant, plant_context, task.hand, task.layout.hand_pose)
     ik = task.diagram.GetSubsystemByName("differential_ik")
     ik.SetPositions(ik.GetMyMutableContextFromRoot(context), task.q0)
     interpolator = task.diagram.GetSubsystemByName("desired_state")

@@ -25,7 +25,8 @@ from pydrake.systems.analysis import Simulator
 from defgoal_sys.client import ClientError
 from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram, TaskDiagram
 from defgoal_sys.scenario import Scenario
-from defgoal_sys.tasks.retraction import RetractionParams, sample_retraction_params, success_percentage
+from defgoal_sys.tasks.retraction import RetractionParams, success_percentage
+from defgoal_sys.tasks.scenes import sample_task_params
 
 LOGGER = logging.getLogger(__name__)
 
@@ -237,7 +238,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     waypoint_clouds.append(final_cloud)
     tool_poses.append(_tool_pose(task, context))
     result = EpisodeResult(
-        task="retraction", policy=policy_name, seed=int(seed), success_percentage=mesh_success,
+        task=task.diagram.get_name().removesuffix("_diagram"), policy=policy_name, seed=int(seed), success_percentage=mesh_success,
         success_percentage_cloud=cloud_success, sim_time_s=float(context.get_time()),
         wall_time_s=0.0, n_tetrahedra=task.tissue.num_tetrahedra, diverged=diverged, reason=reason,
         steps=int(steps), sim_wall_time_s=sim_wall)
@@ -284,7 +285,7 @@ def run_scripted_retraction(scenario: Scenario, seed: int, *, meshcat: Meshcat |
         ``(result, artifacts, params)``.
     """
     start = time.perf_counter()
-    params = sample_retraction_params(scenario, seed)
+    params = sample_task_params(scenario, seed)
     with episode_workdir() as workdir:
         task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
         build_time = time.perf_counter() - start
@@ -377,7 +378,7 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     from defgoal_sys.ops.chamfer import chamfer_distance
 
     start = time.perf_counter()
-    params = sample_retraction_params(scenario, seed)
+    params = sample_task_params(scenario, seed)
     with episode_workdir() as workdir:
         object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
         goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,

@@ -116,6 +116,30 @@ class PsmConfig:
 
 
 @dataclasses.dataclass
+class HandSceneConfig:
+    """Hand-conditioned retraction (``task: hand_retraction``): flap and hand placement.
+
+    The flap's width, thickness, material, mesh and anchoring come from ``tissue``; the
+    rule constants (``clear_depth_m``, ``anchor_margin_m``) are documented in
+    :mod:`defgoal_sys.tasks.hand_retraction`. Unused by the other tasks.
+    """
+
+    tissue_length_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.10, 0.13))
+    offset_x_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.01, 0.01))
+    offset_y_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.01, 0.01))
+    # Fingertip along the free edge (share of the flap length, from its middle) and beyond it.
+    lateral_fraction: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.35, 0.35))
+    gap_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.005, 0.02))
+    # Heading relative to pointing straight at the anchored edge.
+    yaw_deg: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-25.0, 25.0))
+    curl: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.0, 0.6))
+    spread: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.0, 1.0))
+    thumb_abduction: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.0, 1.0))
+    clear_depth_m: float = 0.05
+    anchor_margin_m: float = 0.012
+
+
+@dataclasses.dataclass
 class BaxterConfig:
     """Baxter placement (its torso link), PD gains and differential-IK limits.
 
@@ -198,6 +222,7 @@ class Scenario:
     robot: str = "psm"
     psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
     baxter: BaxterConfig = dataclasses.field(default_factory=BaxterConfig)
+    hand_scene: HandSceneConfig = dataclasses.field(default_factory=HandSceneConfig)
     cameras: list[CameraConfig] = dataclasses.field(default_factory=lambda: [CameraConfig()])
     demonstrator: DemonstratorConfig = dataclasses.field(default_factory=DemonstratorConfig)
     servo: ServoConfig = dataclasses.field(default_factory=ServoConfig)
@@ -286,13 +311,21 @@ def _validate_camera(index: int, camera: CameraConfig, scenario: Scenario) -> No
     near, far = (camera.depth_range_m + [0.0, 0.0])[:2]
     if len(camera.depth_range_m) != 2 or not 0 < near < far:
         _fail(key + ".depth_range_m", camera.depth_range_m, "[near, far] with 0 < near < far")
-    # The kidney must be in view wherever the scenario may place it.
-    for corner in _kidney_extreme_centres(scenario.kidney):
+    # The kidney (the hand task: the flap's centre) must be in view wherever it may be.
+    for corner in _context_extreme_centres(scenario):
         pixel, depth = project_point(camera, corner)
         if not (near < depth < far and 0 <= pixel[0] < camera.width and 0 <= pixel[1] < camera.height):
             _fail(key, dataclasses.asdict(camera),
-                  f"a camera that sees the kidney (kidney centre {corner.round(3).tolist()} "
+                  f"a camera that sees the scene (kidney or flap centre {corner.round(3).tolist()} "
                   f"projects to pixel {np.round(pixel, 1).tolist()} at depth {depth:.3f} m)")
+
+
+def _context_extreme_centres(scenario: Scenario) -> list[np.ndarray]:
+    if scenario.task == "hand_retraction":
+        hand = scenario.hand_scene
+        return [np.array([x, y, 0.0]) for x in (hand.offset_x_m.min, hand.offset_x_m.max)
+                for y in (hand.offset_y_m.min, hand.offset_y_m.max)]
+    return _kidney_extreme_centres(scenario.kidney)
 
 
 def _kidney_extreme_centres(kidney: KidneyConfig) -> list[np.ndarray]:
@@ -375,6 +408,7 @@ def validate_scenario(scenario: Scenario) -> Scenario:
     if scenario.robot not in ROBOT_NAMES:
         _fail("robot", scenario.robot, f"one of {ROBOT_NAMES}")
     _validate_baxter(scenario.baxter)
+    _validate_hand_scene(scenario.hand_scene)
     if not scenario.cameras:
         _fail("cameras", scenario.cameras, "at least one camera")
     names = [camera.name for camera in scenario.cameras]
@@ -454,6 +488,19 @@ def _load_typed(text: str, origin: str) -> Scenario:
         return yaml_load_typed(schema=Scenario, data=text)
     except (RuntimeError, TypeError, ValueError, AssertionError) as error:
         raise ScenarioError(f"{origin}: {error}") from error
+
+
+def _validate_hand_scene(hand: HandSceneConfig) -> None:
+    _check_range("hand_scene.tissue_length_m", hand.tissue_length_m, positive=True)
+    _check_range("hand_scene.offset_x_m", hand.offset_x_m)
+    _check_range("hand_scene.offset_y_m", hand.offset_y_m)
+    _check_range("hand_scene.lateral_fraction", hand.lateral_fraction, lower=-0.5, upper=0.5)
+    _check_range("hand_scene.gap_m", hand.gap_m, lower=0.0)
+    _check_range("hand_scene.yaw_deg", hand.yaw_deg, lower=-60.0, upper=60.0)
+    for key in ("curl", "spread", "thumb_abduction"):
+        _check_range(f"hand_scene.{key}", getattr(hand, key), lower=0.0, upper=1.0)
+    _check_positive("hand_scene.clear_depth_m", hand.clear_depth_m)
+    _check_positive("hand_scene.anchor_margin_m", hand.anchor_margin_m)
 
 
 def _validate_baxter(baxter: BaxterConfig) -> None:

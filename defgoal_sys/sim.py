@@ -18,18 +18,20 @@ from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
 LOGGER = logging.getLogger("defgoal_sys.sim")
 POLICIES = ("learned", "scripted", "zenoh")
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
-CHECKPOINT_NAMES = ("{task}_defgoalnet.pt", "{task}_deformernet.pt", "{task}_dense_predictor.pt")
 
 
 def shipped_checkpoints_exist(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) -> bool:
     """Whether the learned pipeline's three checkpoints are present for ``task``."""
-    return all((checkpoint_dir / name.format(task=task)).is_file() for name in CHECKPOINT_NAMES)
+    from defgoal_sys.services.keys import SERVICES
+    from defgoal_sys.services.models import checkpoint_path
+
+    return all(checkpoint_path(task, service, checkpoint_dir).is_file() for service in SERVICES)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.sim", description=__doc__.splitlines()[0])
-    parser.add_argument("task", choices=("retraction",), help="task to run")
+    parser.add_argument("task", choices=("retraction", "hand_retraction"), help="task to run")
     parser.add_argument("--policy", choices=POLICIES, default=None,
                         help="who drives the PSM: the learned pipeline from the shipped checkpoints "
                              "(default when they exist), the scripted demonstrator, or the learned "

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.geometry import Box, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
-from pydrake.math import RigidTransform
+from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.primitives import ConstantVectorSource
 
 from defgoal_sys.systems.meshcat_overlay import (
@@ -210,21 +210,25 @@ def draw_target_plane(meshcat: Meshcat, layout, *, extent_points_W: np.ndarray,
                       rgba: Rgba = TARGET_PLANE_RGBA) -> None:
     """Draws the target plane as a thin translucent box over the points' extent.
 
-    The plane contains the kidney's long axis and the vertical; the box spans the
+    The plane is vertical (the kidney's long-axis plane, or the hand task's clearance
+    plane); the box spans the
     points' extent along that axis (plus a 2 cm margin) and rises from the base
     (``z = 0``) to 2 cm above their highest point.
 
     Args:
         meshcat: The Meshcat.
-        layout: The retraction layout (``X_WK``, ``plane_point_W``).
+        layout: The task layout (``plane_point_W``, ``plane_normal_W``).
         extent_points_W: (N, 3) points whose extent sizes the box (N >= 1).
         rgba: Colour and opacity.
     """
     points_W = validate_cloud("extent_points_W", extent_points_W).astype(float)
     if points_W.shape[0] == 0:
         raise VisualizationError("draw_target_plane: expected at least one extent point, got none")
-    R_WK = layout.X_WK.rotation()
-    x_K = R_WK.matrix()[:, 0]
+    # Box frame: x along the plane (horizontal), y along its normal, z up.
+    normal = np.asarray(layout.plane_normal_W, float)
+    x_K = np.cross([0.0, 0.0, 1.0], normal)
+    x_K /= np.linalg.norm(x_K)
+    R_WK = RotationMatrix(np.column_stack([x_K, np.cross([0.0, 0.0, 1.0], x_K), [0.0, 0.0, 1.0]]))
     along = (points_W - layout.plane_point_W) @ x_K
     low, high = float(along.min()) - 0.02, float(along.max()) + 0.02
     height = float(points_W[:, 2].max()) + 0.02

@@ -28,7 +28,7 @@ def test_default_retraction_scenario_loads():
         ({"time_step_s": 0.0}, "time_step_s", "positive"),
         ({"discrete_contact_approximation": "tamsi"}, "discrete_contact_approximation", "one of"),
         ({"cameras": [{"name": "away", "xyz_m": [0, 0, 0.3], "target_xyz_m": [0, 0, 1.0]}]},
-         "cameras[0]", "sees the kidney"),
+         "cameras[0]", "sees the scene"),
         ({"cameras": []}, "cameras", "at least one camera"),
         ({"demonstrator.sweep_deg": 400}, "demonstrator.sweep_deg", "(0, 170]"),
     ],

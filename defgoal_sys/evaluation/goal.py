@@ -1,6 +1,6 @@
 """``python -m defgoal_sys.evaluate goal``: DefGoalNet's goal error on the held-out test set.
 
-For every checkpoint ``retraction_defgoalnet_<demos>_<subset>.pt`` in ``--checkpoints`` it
+For every checkpoint ``<task>_defgoalnet_<demos>_<subset>.pt`` (``--task``, default ``retraction``) in ``--checkpoints`` it
 predicts the goal cloud of every test configuration in ``--test-data`` and compares it
 with the demonstrator's final cloud, beside the two baselines each model must beat, both
 built from **the same training subset** as the model (the seeds recorded in the
@@ -54,7 +54,9 @@ from defgoal_sys.ops.earth_movers_distance import earth_movers_distance
 
 _LOG = logging.getLogger("defgoal_sys.evaluate.goal")
 
-CHECKPOINT_PATTERN = re.compile(r"^retraction_defgoalnet_(\d+)_(\d+)\.pt$")
+def checkpoint_pattern(task: str) -> re.Pattern:
+    """File names ``<task>_defgoalnet_<demos>_<subset>.pt``."""
+    return re.compile(rf"^{re.escape(task)}_defgoalnet_(\d+)_(\d+)\.pt$")
 METHODS = ("defgoalnet", "mean_goal", "nn_demo")
 METHOD_LABELS = {"defgoalnet": "DefGoalNet", "mean_goal": "mean training goal", "nn_demo": "nearest-neighbour demo"}
 METRICS = ("chamfer_m2", "chamfer_mm", "emd_mm")
@@ -97,8 +99,8 @@ class GoalCheckpoint:
         return f"{self.demos}({self.subset})" if subsets_of_size > 1 or self.subset else str(self.demos)
 
 
-def find_checkpoints(directory: Path) -> list[GoalCheckpoint]:
-    """Checkpoints named ``retraction_defgoalnet_<demos>_<subset>.pt``, largest size first.
+def find_checkpoints(directory: Path, task: str = "retraction") -> list[GoalCheckpoint]:
+    """Checkpoints named ``<task>_defgoalnet_<demos>_<subset>.pt``, largest size first.
 
     Raises:
         GoalEvalError: If the directory is missing or holds none.
@@ -107,12 +109,12 @@ def find_checkpoints(directory: Path) -> list[GoalCheckpoint]:
         raise GoalEvalError(f"--checkpoints: expected an existing directory, got {directory}")
     found = []
     for path in directory.iterdir():
-        match = CHECKPOINT_PATTERN.match(path.name)
+        match = checkpoint_pattern(task).match(path.name)
         if match and path.is_file():
             found.append(GoalCheckpoint(path, int(match.group(1)), int(match.group(2))))
     if not found:
         raise GoalEvalError(
-            f"--checkpoints: expected files retraction_defgoalnet_<demos>_<subset>.pt in {directory}, got none"
+            f"--checkpoints: expected files {task}_defgoalnet_<demos>_<subset>.pt in {directory}, got none"
         )
     return sorted(found, key=lambda c: (-c.demos, c.subset))
 
@@ -336,7 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     """Arguments of ``python -m defgoal_sys.evaluate goal``."""
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.evaluate goal", description=__doc__.splitlines()[0])
     parser.add_argument("--test-data", type=Path, required=True, help="held-out test dataset directory")
-    parser.add_argument("--checkpoints", type=Path, required=True, help="folder of retraction_defgoalnet_*_*.pt")
+    parser.add_argument("--checkpoints", type=Path, required=True, help="folder of <task>_defgoalnet_*_*.pt")
+    parser.add_argument("--task", default="retraction", choices=("retraction", "hand_retraction"),
+                        help="which checkpoints to evaluate (file-name prefix)")
     parser.add_argument("--train-data", type=Path, required=True, help="training dataset (for the baselines)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--successful-only", action="store_true",
@@ -353,7 +357,7 @@ def _write_json(path: Path, value: Any) -> None:
 
 def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
     """Evaluates every checkpoint; writes ``summary.json``, ``per_sample.json``, plots."""
-    entries = find_checkpoints(args.checkpoints)
+    entries = find_checkpoints(args.checkpoints, args.task)
     test = open_test_set(args.test_data, args.successful_only)
     if not args.train_data.is_dir():
         raise GoalEvalError(f"--train-data: expected an existing dataset directory, got {args.train_data}")

@@ -34,9 +34,23 @@ class ModelLoadError(ValueError):
     """A pipeline could not be built: missing or invalid checkpoint, or bad arguments."""
 
 
+# The hand-conditioned retraction moves the same kind of tissue with the same tool: it
+# uses the retraction servo (DeformerNet) and grasp (dense predictor) models unless
+# task-specific checkpoints are present. Its goal model (DefGoalNet) is always its own.
+SHARED_POLICY_TASKS = {"hand_retraction": "retraction"}
+
+
 def checkpoint_path(task: str, service: str, checkpoint_dir: str | os.PathLike[str]) -> Path:
-    """``<checkpoint_dir>/<task>_<kind>.pt`` for one service."""
-    return Path(checkpoint_dir) / f"{task}_{CHECKPOINT_SUFFIXES[service]}.pt"
+    """The checkpoint of one service: ``<checkpoint_dir>/<task>_<kind>.pt``.
+
+    For a task in :data:`SHARED_POLICY_TASKS` the action and grasp-point services fall
+    back to the shared task's checkpoint when the task's own is absent.
+    """
+    own = Path(checkpoint_dir) / f"{task}_{CHECKPOINT_SUFFIXES[service]}.pt"
+    shared = SHARED_POLICY_TASKS.get(task)
+    if own.is_file() or shared is None or service == SERVICE_GOAL:
+        return own
+    return Path(checkpoint_dir) / f"{shared}_{CHECKPOINT_SUFFIXES[service]}.pt"
 
 
 def load_pipelines(

@@ -20,6 +20,8 @@ DemoFunction = Callable[..., DemoRecord]
 
 DEMO_FUNCTIONS: dict[str, str] = {
     "retraction": "defgoal_sys.tasks.retraction:run_demonstration",
+    # Context = a human hand's partial view; the hand's pose sets the goal.
+    "hand_retraction": "defgoal_sys.tasks.hand_retraction:run_demonstration",
     # Random tool paths with recorded clouds: DeformerNet training data.
     "servo": "defgoal_sys.tasks.retraction:run_servo_demonstration",
 }

@@ -303,12 +303,32 @@ def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides:
     Raises:
         RuntimeError: If the simulation diverged (the collector logs it as failed).
     """
+    from defgoal_sys.scenario import load_scenario
+
+    return demonstration_record(load_scenario(scenario_path, task="retraction", overrides=overrides), seed)
+
+
+def demonstration_record(scenario: Scenario, seed: int):
+    """The scripted demonstrator's record of one scene of ``scenario.task``.
+
+    Shared by the kidney and the hand-conditioned retraction (same demonstrator, same
+    record layout; the context cloud is the kidney's or the hand's).
+
+    Args:
+        scenario: A retraction-task scenario.
+        seed: Scene seed.
+
+    Returns:
+        A :class:`defgoal_sys.data.record.DemoRecord` of task ``scenario.task``.
+
+    Raises:
+        RuntimeError: If the simulation diverged.
+    """
     # Imported here: the episode runner imports this module.
     from defgoal_sys.data.record import DemoRecord
     from defgoal_sys.episode import run_scripted_retraction
-    from defgoal_sys.scenario import load_scenario, scenario_to_yaml
+    from defgoal_sys.scenario import scenario_to_yaml
 
-    scenario = load_scenario(scenario_path, task="retraction", overrides=overrides)
     result, artifacts, params = run_scripted_retraction(scenario, seed)
     if result.diverged:
         raise RuntimeError(f"seed {seed}: {result.reason}")
@@ -317,7 +337,7 @@ def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides:
     scene.update({"n_tetrahedra": result.n_tetrahedra, "tissue_divisions": list(scenario.tissue.divisions),
                   "scenario_yaml": scenario_to_yaml(scenario), "episode": json.loads(result.to_json())})
     return DemoRecord(
-        task="retraction", seed=int(seed),
+        task=scenario.task, seed=int(seed),
         initial_object_cloud=artifacts.initial_object_cloud,
         context_cloud=artifacts.context_cloud,
         final_object_cloud=artifacts.final_object_cloud,

@@ -1,0 +1,115 @@
+"""Hand-conditioned retraction: the clearance-plane rule, the scene and its demonstrator.
+
+Real Drake simulations on a coarse mesh; the rule is checked against numbers computed here
+from the hand's own (numpy) kinematics.
+"""
+
+import numpy as np
+import pytest
+
+from defgoal_sys.constants import TASKS
+from defgoal_sys.episode import run_scripted_retraction
+from defgoal_sys.scenario import ScenarioError, load_scenario
+from defgoal_sys.scene.hand import hand_direction_W, hand_keypoints_W
+from defgoal_sys.tasks.hand_retraction import make_hand_retraction_layout, sample_hand_retraction_params
+from defgoal_sys.tasks.registry import resolve_demo_function
+from defgoal_sys.tasks.retraction import success_percentage
+
+COARSE = {"tissue.divisions": [6, 5, 1]}
+
+
+def _fixed(yaw_deg: float, lateral: float) -> dict:
+    return {**COARSE, "hand_scene.yaw_deg": {"min": yaw_deg, "max": yaw_deg},
+            "hand_scene.lateral_fraction": {"min": lateral, "max": lateral},
+            "tissue.yaw_deg": {"min": 0.0, "max": 0.0}}
+
+
+def _local(points_W: np.ndarray, layout) -> np.ndarray:
+    return (points_W - layout.X_WT.translation()) @ layout.X_WT.rotation().matrix()
+
+
+def _distance_to_hand(points_W: np.ndarray, params, layout) -> np.ndarray:
+    """Distance (m) of each point to the palm box or the nearest finger bone segment."""
+    shape = params.hand_shape
+    keypoints = hand_keypoints_W(shape, params.hand_pose, layout.X_W_palm)
+    chains = [["thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip"]] + [
+        [f"{finger}_mcp", f"{finger}_pip", f"{finger}_dip", f"{finger}_tip"]
+        for finger in ("index", "middle", "ring", "little")]
+    best = np.full(len(points_W), np.inf)
+    for chain in chains:
+        for start, end in zip(chain[:-1], chain[1:]):
+            a, b = keypoints[start], keypoints[end]
+            s = np.clip((points_W - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+            best = np.minimum(best, np.linalg.norm(points_W - (a + s[:, None] * (b - a)), axis=1))
+    X = layout.X_W_palm
+    local = (points_W - X.translation()) @ X.rotation().matrix()
+    lower = np.array([0.0, shape.palm_side_y_m[0], -0.5 * shape.palm_thickness_m])
+    upper = np.array([shape.palm_length_m, shape.palm_side_y_m[1], 0.5 * shape.palm_thickness_m])
+    outside = np.linalg.norm(np.maximum(0.0, np.maximum(lower - local, local - upper)), axis=1)
+    return np.minimum(best, outside)
+
+
+def test_clearance_plane_follows_the_hand():
+    scenario = load_scenario(task="hand_retraction", overrides=COARSE)
+    for seed in range(6):
+        params = sample_hand_retraction_params(scenario, seed)
+        layout = make_hand_retraction_layout(scenario, params)
+        tip = hand_keypoints_W(params.hand_shape, params.hand_pose, layout.X_W_palm)["middle_tip"]
+        direction = hand_direction_W(params.hand_shape, layout.X_W_palm)
+        np.testing.assert_allclose(layout.plane_normal_W, direction, atol=1e-12)
+        np.testing.assert_allclose(layout.hand_tip_W, tip, atol=1e-12)
+        # The hand points at the flap: from its fingertip the flap lies ahead.
+        centre = layout.tissue_mesh_W.vertices.mean(axis=0)
+        assert (centre - tip) @ direction > 0
+        # The plane is at most clear_depth_m in front of the fingertip, and the anchored
+        # strip (which cannot move) lies beyond it by the margin.
+        depth = (layout.plane_point_W - tip) @ direction
+        assert depth <= scenario.hand_scene.clear_depth_m + 1e-9
+        anchored = _local(layout.tissue_mesh_W.vertices, layout)[:, 1] <= -0.5 * params.tissue_size_m[1] + 0.01 + 1e-9
+        beyond = (layout.tissue_mesh_W.vertices[anchored] - layout.plane_point_W) @ direction
+        assert beyond.min() >= scenario.hand_scene.anchor_margin_m - 1e-9
+        # Before retraction part of the flap is in front of the hand (the task is not done).
+        assert success_percentage(layout.tissue_mesh_W.vertices, layout) < 99.0
+        # The fingertip lies beyond the free edge by the sampled gap (flat-pose target).
+        assert _local(tip[None], layout)[0, 1] > 0.5 * params.tissue_size_m[1]
+
+
+def test_hand_heading_decides_which_side_is_lifted():
+    """Documented rule: a hand turned toward tissue +x (yaw > 0) grasps the -x corner and
+    lifts the flap's -x side higher; turned the other way, the +x side."""
+    lifted = {}
+    for yaw in (-20.0, 20.0):
+        scenario = load_scenario(task="hand_retraction", overrides=_fixed(yaw, 0.0))
+        result, artifacts, params = run_scripted_retraction(scenario, 1)
+        assert not result.diverged and result.success_percentage >= 99.0, result.reason
+        layout = make_hand_retraction_layout(scenario, params)
+        final = _local(artifacts.final_vertices_W, layout)
+        grasp_x = _local(artifacts.grasp_point_W[None], layout)[0, 0]
+        lifted[yaw] = (final[final[:, 0] < 0, 2].mean() - final[final[:, 0] > 0, 2].mean(), grasp_x)
+    assert lifted[20.0][1] < 0 < lifted[-20.0][1]
+    assert lifted[20.0][0] > 0.002 and lifted[-20.0][0] < lifted[20.0][0] - 0.004
+
+
+def test_demonstration_record_has_the_hand_as_context():
+    record = resolve_demo_function("hand_retraction")(3, overrides=COARSE)
+    assert record.task == "hand_retraction" and "hand_retraction" in TASKS
+    assert record.success and record.success_percentage >= 99.0
+    scenario = load_scenario(task="hand_retraction", overrides=COARSE)
+    params = sample_hand_retraction_params(scenario, 3)
+    layout = make_hand_retraction_layout(scenario, params)
+    # Every context point is on the hand: inside the palm box or on a finger (within 15 mm
+    # of the bone polyline through its keypoints), and none is on the flap.
+    context = np.asarray(record.context_cloud, float)
+    assert len(context) > 200
+    assert _distance_to_hand(context, params, layout).max() < 0.015
+    tissue = np.asarray(record.initial_object_cloud, float)
+    to_tissue = np.linalg.norm(context[:, None, :] - tissue[None, ::4], axis=2).min(axis=1)
+    assert np.median(to_tissue) > 0.01
+    assert record.scene_params["hand_pose"]["curl"] == params.hand_pose.curl
+
+
+def test_bad_hand_scene_values_are_rejected():
+    with pytest.raises(ScenarioError, match="hand_scene.curl.max"):
+        load_scenario(task="hand_retraction", overrides={"hand_scene.curl": {"min": 0.0, "max": 1.5}})
+    with pytest.raises(ScenarioError, match="hand_scene.clear_depth_m"):
+        load_scenario(task="hand_retraction", overrides={"hand_scene.clear_depth_m": -0.01})
