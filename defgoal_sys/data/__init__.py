@@ -9,6 +9,9 @@ Modules:
     split: train seeds, the 100 held-out test seeds, random training subsets.
     workers: per-seed job and the local-process / Ray back-ends.
     collector: the resumable collection loop behind ``python -m defgoal_sys.collect``.
+    cloud_files: PLY / PCD / NPZ / NPY point-cloud readers that validate what they read.
+    importer: real recordings -> dataset (``python -m defgoal_sys.collect import``).
+    servo_pairs: (current, goal, action) pairs for DeformerNet from random-action records.
 
 See ``docs/dataset.md`` for the format.
 """

@@ -245,7 +245,7 @@ class CollectSummary:
         return asdict(self)
 
 
-def _prepare_out_dir(out_dir: Path) -> Path:
+def prepare_out_dir(out_dir: Path) -> Path:
     """Creates ``out_dir`` and ``out_dir/demos``; raises CollectError if unusable."""
     try:
         (out_dir / DEMOS_DIR).mkdir(parents=True, exist_ok=True)
@@ -261,14 +261,14 @@ def _prepare_out_dir(out_dir: Path) -> Path:
     return out_dir
 
 
-class _DirectoryLock:
+class DirectoryLock:
     """Exclusive ``flock`` on ``DIR/.lock``: one collector per directory (freed on SIGKILL)."""
 
     def __init__(self, directory: Path) -> None:
         self._path = directory / LOCK_FILE
         self._descriptor = -1
 
-    def __enter__(self) -> _DirectoryLock:
+    def __enter__(self) -> DirectoryLock:
         try:
             self._descriptor = os.open(self._path, os.O_RDWR | os.O_CREAT, 0o644)
         except OSError as error:
@@ -292,7 +292,7 @@ class _DirectoryLock:
         os.close(self._descriptor)
 
 
-class _FileLogging:
+class FileLogging:
     """Adds a ``DIR/collect.log`` handler to the ``defgoal_sys`` logger for one run."""
 
     def __init__(self, path: Path) -> None:
@@ -303,7 +303,7 @@ class _FileLogging:
         self._logger = logging.getLogger("defgoal_sys")
         self._previous_level = self._logger.level
 
-    def __enter__(self) -> _FileLogging:
+    def __enter__(self) -> FileLogging:
         self._logger.addHandler(self._handler)
         if self._logger.getEffectiveLevel() > logging.INFO:
             self._logger.setLevel(logging.INFO)
@@ -338,7 +338,7 @@ def _ensure_meta(config: CollectConfig, out_dir: Path) -> None:
         )
 
 
-def _remove_stale_temporaries(out_dir: Path) -> None:
+def remove_stale_temporaries(out_dir: Path) -> None:
     """Deletes ``.*.tmp`` files left by interrupted writes (safe: we hold the lock)."""
     stale = [
         path
@@ -367,10 +367,10 @@ def collect(config: CollectConfig) -> CollectSummary:
             by another collector, or a demo function that cannot be loaded.
     """
     started = time.monotonic()
-    out_dir = _prepare_out_dir(config.out_dir)
-    with _DirectoryLock(out_dir), _FileLogging(out_dir / COLLECT_LOG):
+    out_dir = prepare_out_dir(config.out_dir)
+    with DirectoryLock(out_dir), FileLogging(out_dir / COLLECT_LOG):
         _ensure_meta(config, out_dir)
-        _remove_stale_temporaries(out_dir)
+        remove_stale_temporaries(out_dir)
         return _CollectionRun(config, out_dir, started).execute()
 
 

@@ -196,6 +196,8 @@ def logged_seeds(path: str | Path) -> set[int]:
         seed = entry.get("seed")
         if isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0:
             seeds.add(seed)
+        elif "source" in entry and "seed" not in entry:
+            continue  # A recording that `collect import` refused: it never had a seed.
         else:
             logger.warning("%s: skipping entry without a valid seed: %r", path, entry)
     return seeds

@@ -144,7 +144,7 @@ def test_unknown_task_and_unwritable_out_exit_2(
 ) -> None:
     assert main(["no_such_task", "--demos", "1", "--out", str(tmp_path / "x")]) == 2
     error = capsys.readouterr().err
-    assert "task: expected a registered task ['retraction'" in error
+    assert "task: expected a registered task ['hand_retraction', 'retraction'" in error
     assert "got 'no_such_task'" in error
     blocker = tmp_path / "a_file"
     blocker.write_text("not a directory")
