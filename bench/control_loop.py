@@ -1,13 +1,20 @@
 """Latency of one learned control step on the CPU: sense -> servo inference -> IK.
 
-    .venv/bin/python bench/control_loop.py [--steps 30] [--threads 1] [--untrained]
+    .venv/bin/python bench/control_loop.py [--steps 30] [--threads 1] [--untrained] [--no-reference]
 
 On a built retraction episode diagram (default resolution) it times, per control step:
 ``sense`` (render depth + labels, back-project, segment and downsample the tissue cloud),
 ``servo`` (DeformerNet pipeline: downsampling, normalisation, network), ``ik`` (one
 differential-IK update) and their sum ``step``; the one-off ``goal`` (DefGoalNet) and
 ``grasp`` (dense predictor) inferences at the episode start are reported too. Each line
-is JSON with p50/p99 in milliseconds. The shipped checkpoints are used when present.
+is JSON with p50/p99 in milliseconds and ``path``: ``fast`` is what the sim runs (the
+PointConv per-sample inference path); unless ``--no-reference``, every step also runs the
+servo on the **reference** path (the batched implementation, as before the fast path) on
+the same cloud, alternating the order, and lines with ``path: reference`` report ``servo``,
+``step`` (same sense and IK samples plus the reference servo time), ``goal`` and ``grasp``
+that way; ``servo_max_abs_diff_m`` is the largest difference between the two paths'
+translations. The servo lines also carry ``cpu_p50_ms`` (thread CPU time, less disturbed
+by other jobs and by the renderer's threads). The shipped checkpoints are used when present.
 """
 
 import argparse
@@ -22,6 +29,7 @@ from pydrake.math import RigidTransform
 
 from defgoal_sys.diagram import InitializeTaskContext, LearnedPolicyBuilder, MakeRetractionDiagram
 from defgoal_sys.episode import episode_workdir, plan_goal_and_grasp, sense_initial_clouds
+from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.services.models import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
@@ -40,22 +48,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--untrained", action="store_true", help="random networks even if weights ship")
+    parser.add_argument("--no-reference", action="store_true", help="skip the reference-path timings")
     args = parser.parse_args(argv)
+    compare = not args.no_reference
     torch.set_num_threads(args.threads)
     trained = shipped_checkpoints_exist("retraction") and not args.untrained
     pipelines = load_pipelines("retraction", CHECKPOINT_DIR, untrained=not trained)
     scenario = load_scenario(task="retraction")
     params = sample_retraction_params(scenario, 1_000_000)
     timings: dict[str, list[float]] = {"sense": [], "servo": [], "ik": [], "step": [], "goal": [], "grasp": []}
+    reference: dict[str, list[float]] = {"servo": [], "step": [], "goal": [], "grasp": []}
+    servo_cpu: dict[str, list[float]] = {"fast": [], "reference": []}  # thread CPU seconds
+    servo_diff = 0.0
     with episode_workdir() as workdir:
         object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
-        for _ in range(5):
-            start = time.perf_counter()
-            goal = pipelines["goal"].predict(object_cloud, context_cloud)
-            timings["goal"].append(time.perf_counter() - start)
-            start = time.perf_counter()
-            p_grasp = pipelines["grasp_point"].predict(object_cloud, goal)
-            timings["grasp"].append(time.perf_counter() - start)
+        for repeat in range(5):
+            for path in ("reference", "fast") if repeat % 2 else ("fast", "reference"):
+                if path == "reference" and not compare:
+                    continue
+                target = reference if path == "reference" else timings
+                with _path(pipelines, path):
+                    start = time.perf_counter()
+                    goal = pipelines["goal"].predict(object_cloud, context_cloud)
+                    target["goal"].append(time.perf_counter() - start)
+                    start = time.perf_counter()
+                    p_grasp = pipelines["grasp_point"].predict(object_cloud, goal)
+                    target["grasp"].append(time.perf_counter() - start)
         goal, p_grasp = plan_goal_and_grasp(pipelines["goal"], pipelines["grasp_point"], object_cloud, context_cloud)
         task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir / "episode", grasp_point_W=p_grasp,
                                      policy_builder=LearnedPolicyBuilder(
@@ -71,23 +89,69 @@ def main(argv: list[str] | None = None) -> int:
             context.SetTime(1e-3 * (step + 1))  # Invalidates the cached render.
             start = time.perf_counter()
             cloud = extractor.GetOutputPort("object_cloud_W").Eval(extractor.GetMyContextFromRoot(context))
-            sensed = time.perf_counter()
-            delta_p, _ = pipelines["action"].predict(cloud, goal, X_WE.translation()[None, :].astype(np.float32))
+            sensed_at = time.perf_counter()
+            grasp_W = X_WE.translation()[None, :].astype(np.float32)
+            reference_s = None
+            if compare and step % 2:
+                reference_s, reference_p = _timed_reference_servo(pipelines, cloud, goal, grasp_W, servo_cpu)
+            sensed, sensed_cpu = time.perf_counter(), time.thread_time()
+            delta_p, _ = pipelines["action"].predict(cloud, goal, grasp_W)
             inferred = time.perf_counter()
+            servo_cpu["fast"].append(time.thread_time() - sensed_cpu)
+            if compare and not step % 2:
+                reference_s, reference_p = _timed_reference_servo(pipelines, cloud, goal, grasp_W, servo_cpu)
             # One IK update toward the servo's commanded pose (read through the diagram).
+            ik_start = time.perf_counter()
             ik.EvalUniquePeriodicDiscreteUpdate(ik_context)
             done = time.perf_counter()
-            timings["sense"].append(sensed - start)
-            timings["servo"].append(inferred - sensed)
-            timings["ik"].append(done - inferred)
-            timings["step"].append(done - start)
+            sense_s, servo_s, ik_s = sensed_at - start, inferred - sensed, done - ik_start
+            timings["sense"].append(sense_s)
+            timings["servo"].append(servo_s)
+            timings["ik"].append(ik_s)
+            timings["step"].append(sense_s + servo_s + ik_s)
+            if reference_s is not None:
+                reference["servo"].append(reference_s)
+                reference["step"].append(sense_s + reference_s + ik_s)
+                servo_diff = max(servo_diff, float(np.abs(reference_p - delta_p).max()))
+    common = {"bench": "control_loop", "weights": "shipped" if trained else "untrained", "threads": args.threads,
+              "n_tetrahedra": task.tissue.num_tetrahedra}
     baseline = statistics.median(timings["step"])
     for name, samples in timings.items():
-        line = {"bench": "control_loop", "part": name, "weights": "shipped" if trained else "untrained",
-                "threads": args.threads, "n_tetrahedra": task.tissue.num_tetrahedra, **_percentiles(samples),
+        line = {**common, "part": name, "path": "fast", **_percentiles(samples),
                 "share_of_step": statistics.median(samples) / baseline if name in ("sense", "servo", "ik") else None}
+        if name == "servo":
+            line["cpu_p50_ms"] = _percentiles(servo_cpu["fast"])["p50_ms"]
         print(json.dumps(line), flush=True)
+    if compare:
+        for name, samples in reference.items():
+            fast_p50 = statistics.median(timings[name]) * 1e3
+            line = {**common, "part": name, "path": "reference", **_percentiles(samples),
+                    "ratio_p50_vs_fast": round(_percentiles(samples)["p50_ms"] / fast_p50, 3)}
+            if name == "servo":
+                line["servo_max_abs_diff_m"] = servo_diff
+                line["cpu_p50_ms"] = _percentiles(servo_cpu["reference"])["p50_ms"]
+            print(json.dumps(line), flush=True)
     return 0
+
+
+def _path(pipelines: dict, path: str):
+    """Context in which every pipeline's networks run on ``path`` (``fast``/``reference``)."""
+    import contextlib
+
+    stack = contextlib.ExitStack()
+    if path == "reference":
+        for pipeline in pipelines.values():
+            stack.enter_context(reference_inference(pipeline.model))
+    return stack
+
+
+def _timed_reference_servo(pipelines: dict, cloud, goal, grasp_W, cpu: dict) -> tuple[float, np.ndarray]:
+    """Seconds for one reference-path servo inference and its translation (CPU time into ``cpu``)."""
+    with _path(pipelines, "reference"):
+        start, start_cpu = time.perf_counter(), time.thread_time()
+        delta_p, _ = pipelines["action"].predict(cloud, goal, grasp_W)
+        cpu["reference"].append(time.thread_time() - start_cpu)
+        return time.perf_counter() - start, delta_p
 
 
 if __name__ == "__main__":

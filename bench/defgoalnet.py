@@ -3,8 +3,21 @@ estimate.
 
 Run: ``.venv/bin/python bench/defgoalnet.py [--repeats 200] [--train-repeats 5]``.
 
-Prints JSON lines (one per measurement), all at one torch thread on the CPU:
+Prints JSON lines (one per measurement), all at one torch thread on the CPU. The network
+is the shipped ``models/checkpoints/retraction_defgoalnet.pt`` when present (``--untrained``:
+a freshly initialised one; timings hardly depend on the weights).
 
+* ``before_after``: single-sample DefGoalNet inference on the **reference** path (the
+  batched PointConv implementation, as before the per-sample fast path; selected with
+  :func:`defgoal_sys.nets.pointconv.reference_inference`) and the **fast** path (the
+  default), measured alternately in the same run: ``reference``/``fast`` with
+  ``p50_ms``/``p99_ms``/``cpu_p50_ms``, ``ratio_p50`` (reference / fast) and
+  ``max_abs_diff_m`` between the two goal clouds; one line each for ``net_only`` (the
+  forward on prepared ``(1, 512, 3)`` inputs), ``pipeline_presampled`` (clouds that already
+  have 512 points, as the sim's cloud extractor and goal service hand them over; no FPS) and
+  ``pipeline_raw`` (3,000 + 2,000-point clouds, FPS included).
+* ``first_call``: wall time of the first ``predict`` after loading, in a fresh process per
+  path (no compilation or caches are involved; the first call pays one-off allocations).
 * ``pipeline_inference``: :class:`GoalPredictorPipeline.predict` on raw clouds (3,000-point
   object, 2,000-point context, metres): ``p50_ms``/``p99_ms`` wall time, ``cpu_p50_ms``
   (thread CPU time, less disturbed by other jobs on a shared machine), ``target_ms`` 10 and
@@ -23,7 +36,7 @@ Prints JSON lines (one per measurement), all at one torch thread on the CPU:
   fold task needed ~75 epochs of 16 demos), from the measured median step time.
 
 Numbers on the project's shared 2-core machine scatter with other jobs' load; compare
-ratios measured in the same run.
+ratios measured in the same run. ``--skip-train`` omits the training lines.
 """
 
 from __future__ import annotations
@@ -31,8 +44,11 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -40,11 +56,13 @@ import torch
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, CLOUD_SIZE
 from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
 from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
+from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.nets.synthetic import box_surface_points
 from defgoal_sys.nets.training import GoalDataset
 
 TARGET_MS = 10.0
+CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "checkpoints" / "retraction_defgoalnet.pt"
 RECOMMENDED_STEPS_100_DEMOS = 3000
 TRAIN_BATCH = 8
 
@@ -82,6 +100,118 @@ def raw_scene(
     return current.astype(np.float32), context.astype(np.float32)
 
 
+def _stats(wall: list[float], cpu: list[float]) -> dict[str, float]:
+    return {
+        "p50_ms": round(statistics.median(wall), 3),
+        "p99_ms": round(float(np.percentile(wall, 99)), 3),
+        "cpu_p50_ms": round(statistics.median(cpu), 3),
+        "repeats": len(wall),
+    }
+
+
+def measure_pair(
+    reference: Callable[[], object], fast: Callable[[], object], repeats: int, warmup: int = 3
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Timings (ms) of two functions called alternately, so both see the same load."""
+    for _ in range(warmup):
+        reference()
+        fast()
+    samples: dict[str, tuple[list[float], list[float]]] = {"reference": ([], []), "fast": ([], [])}
+    for repeat in range(repeats):
+        order = (("reference", reference), ("fast", fast))
+        for name, function in order if repeat % 2 == 0 else order[::-1]:
+            start_wall, start_cpu = time.perf_counter(), time.thread_time()
+            function()
+            samples[name][1].append((time.thread_time() - start_cpu) * 1e3)
+            samples[name][0].append((time.perf_counter() - start_wall) * 1e3)
+    return _stats(*samples["reference"]), _stats(*samples["fast"])
+
+
+def load_pipeline(untrained: bool) -> tuple[GoalPredictorPipeline, str]:
+    """The shipped DefGoalNet pipeline (or a freshly initialised one) and its label."""
+    if not untrained and CHECKPOINT.exists():
+        return GoalPredictorPipeline.from_checkpoint(CHECKPOINT), "shipped"
+    return GoalPredictorPipeline(DefGoalNet(DefGoalNetConfig())), "untrained"
+
+
+def bench_before_after(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
+    """Prints the ``before_after`` lines (reference vs fast path, same run)."""
+    pipeline, weights = load_pipeline(untrained)
+    current_W, context_W = raw_scene(rng, 3000, 2000)
+    current_512, context_512 = raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE)
+    current_n, context_n, _ = pipeline.prepare(current_512, context_512)
+
+    def net() -> torch.Tensor:
+        with torch.inference_mode():
+            return pipeline.model(current_n, context_n)
+
+    cases = {
+        "net_only": lambda: net().numpy(),
+        "pipeline_presampled": lambda: pipeline.predict(current_512, context_512),
+        "pipeline_raw": lambda: pipeline.predict(current_W, context_W),
+    }
+    for name, function in cases.items():
+
+        def reference(function: Callable[[], object] = function) -> object:
+            with reference_inference(pipeline.model):
+                return function()
+
+        before, after = measure_pair(reference, function, repeats)
+        difference = float(np.abs(np.asarray(reference()) - np.asarray(function())).max())
+        print(
+            json.dumps(
+                {
+                    "bench": "defgoalnet",
+                    "what": "before_after",
+                    "case": name,
+                    "weights": weights,
+                    "threads": torch.get_num_threads(),
+                    "reference": before,
+                    "fast": after,
+                    "ratio_p50": round(before["p50_ms"] / after["p50_ms"], 3),
+                    "ratio_cpu_p50": round(before["cpu_p50_ms"] / after["cpu_p50_ms"], 3),
+                    "target_ms": TARGET_MS,
+                    "max_abs_diff_m" if name != "net_only" else "max_abs_diff_normalised": difference,
+                }
+            ),
+            flush=True,
+        )
+
+
+_FIRST_CALL_SNIPPET = """
+import json, sys, time
+import numpy as np, torch
+torch.set_num_threads(1)
+sys.path.insert(0, {bench_dir!r})
+from defgoalnet import load_pipeline, raw_scene
+from defgoal_sys.constants import CLOUD_SIZE
+pipeline, weights = load_pipeline({untrained!r})
+current, context = raw_scene(np.random.default_rng(0), CLOUD_SIZE, CLOUD_SIZE)
+if {reference!r}:
+    for layer in pipeline.model.modules():
+        if hasattr(layer, "fast_inference"):
+            layer.fast_inference = False
+times = []
+for _ in range(3):
+    start = time.perf_counter()
+    pipeline.predict(current, context)
+    times.append((time.perf_counter() - start) * 1e3)
+print(json.dumps({{"weights": weights, "first_ms": round(times[0], 3), "second_ms": round(times[1], 3),
+                  "third_ms": round(times[2], 3)}}))
+"""
+
+
+def bench_first_call(untrained: bool) -> None:
+    """Prints the ``first_call`` lines (fresh process per path, presampled clouds)."""
+    for path in ("reference", "fast"):
+        snippet = _FIRST_CALL_SNIPPET.format(
+            bench_dir=str(Path(__file__).resolve().parent), untrained=untrained, reference=path == "reference"
+        )
+        result = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, check=True)
+        line = json.loads(result.stdout.strip().splitlines()[-1])
+        print(json.dumps({"bench": "defgoalnet", "what": "first_call", "path": path, **line}), flush=True)
+
+
 def demo_arrays(rng: np.random.Generator, count: int) -> dict[str, np.ndarray]:
     """``count`` synthetic demos of 512 points (timings do not depend on the content)."""
     pairs = [raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE) for _ in range(count)]
@@ -90,9 +220,9 @@ def demo_arrays(rng: np.random.Generator, count: int) -> dict[str, np.ndarray]:
     return {BATCH_CURRENT: current, BATCH_CONTEXT: context, BATCH_GOAL: current[:, ::-1] + np.float32(0.02)}
 
 
-def bench_inference(repeats: int, rng: np.random.Generator) -> float:
-    """Prints the inference lines; returns the pipeline p50 (ms)."""
-    pipeline = GoalPredictorPipeline(DefGoalNet(DefGoalNetConfig()))
+def bench_inference(repeats: int, rng: np.random.Generator, untrained: bool) -> float:
+    """Prints the inference lines (fast path); returns the pipeline p50 (ms)."""
+    pipeline, _ = load_pipeline(untrained)
     current_W, context_W = raw_scene(rng, 3000, 2000)
     full = measure(lambda: pipeline.predict(current_W, context_W), repeats)
     print(
@@ -198,11 +328,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=200, help="inference repetitions")
     parser.add_argument("--train-repeats", type=int, default=5, help="training-step repetitions")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--untrained", action="store_true", help="random weights even if a checkpoint ships")
+    parser.add_argument("--skip-train", action="store_true", help="omit the training-step lines")
     args = parser.parse_args()
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
-    bench_inference(args.repeats, rng)
-    bench_training(args.train_repeats, rng)
+    bench_before_after(args.repeats, rng, args.untrained)
+    bench_first_call(args.untrained)
+    bench_inference(args.repeats, rng, args.untrained)
+    if not args.skip_train:
+        bench_training(args.train_repeats, rng)
 
 
 if __name__ == "__main__":

@@ -38,12 +38,27 @@ weight and density nets run channels-first (:class:`PointwiseMLP`), the kNN sele
 
 In :class:`PointConvEncoder` the first layer also receives every point's absolute
 coordinates as features (see there).
+
+**Inference fast path.** Without autograd, on the CPU and in float32 (the pipelines run
+under ``torch.inference_mode()``), layers with one first-MLP width take a per-sample path
+(:meth:`PointConvSetAbstraction._forward_fast`, :meth:`PointConvSetAbstraction._geometry_fast`)
+that computes the same function: the distance matrix bit for bit (so FPS, the kNN sets and
+their order are identical), everything else equal to float rounding (shipped checkpoints:
+pipeline outputs within ~1e-7 m, pinned at 1e-5 m by ``tests/nets/test_fast_inference.py``).
+It computes distances and densities in cache-sized row blocks, avoids the incidence-matrix
+product of the first layer's statistics, and keeps its large temporaries in per-thread
+buffers (allocating them per call cost thousands of page faults per forward). The
+batched implementation above stays the reference path: training (autograd) always uses
+it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Sequence
+import math
+import threading
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -53,6 +68,7 @@ from torch import nn
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import GroupNorm1, LinearNormReLU, PointwiseMLP, mlp_stack
 from defgoal_sys.ops.farthest_point_sample import (
+    _fps_cpu,
     farthest_point_sample,
     farthest_point_sample_numpy,
 )
@@ -65,6 +81,10 @@ DENSITY_NET_HIDDEN = (16, 8)
 _MIN_EXP_ARGUMENT = -80.0
 # Entries of one chunk of per-neighbour activations in the inference path (1 MiB float32).
 _CHUNK_ENTRIES = 1 << 18
+# The same for the per-sample fast path (see PointConvSetAbstraction._forward_fast).
+_FAST_CHUNK_ENTRIES = 1 << 18
+# Entries per block of rows in the chunked distance/density helpers (512 KiB float32).
+_GEOMETRY_CHUNK_ENTRIES = 1 << 17
 
 
 def pairwise_sq_distances(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
@@ -100,6 +120,64 @@ def inverse_kernel_density(sq_distances: torch.Tensor, bandwidth: float) -> torc
     """
     exponent = (sq_distances * (-0.5 / (bandwidth * bandwidth))).clamp_min_(_MIN_EXP_ARGUMENT)
     return exponent.exp_().mean(-1).reciprocal()
+
+
+def _pairwise_sq_distances_chunked(
+    first: torch.Tensor, second: torch.Tensor, name: str | None = None
+) -> torch.Tensor:
+    """:func:`pairwise_sq_distances`, computed in cache-sized blocks of rows (inference).
+
+    Bit-identical to :func:`pairwise_sq_distances` (the same float operations per entry:
+    ``|a|^2 + |b|^2`` then ``baddbmm`` with ``alpha=-2`` and the clamp, on blocks of rows
+    that stay in the CPU cache between the three passes instead of streaming the whole
+    ``(B, N, M)`` matrix through memory three times; ~2x faster at ``N = M = 1024``).
+    Bit-identity matters: the kNN selection reads these values.
+
+    Args:
+        first: ``(B, N, 3)`` coordinates.
+        second: ``(B, M, 3)`` coordinates.
+        name: If given, the result is the :func:`_scratch` buffer of that name.
+
+    Returns:
+        ``(B, N, M)`` squared distances, clamped at 0.
+    """
+    centre = second.mean(dim=1, keepdim=True)
+    first, second = first - centre, second - centre
+    first_sq = first.square().sum(-1, keepdim=True)
+    second_sq = second.square().sum(-1).unsqueeze(1)
+    second_t = second.transpose(1, 2)
+    batch_size, num_rows, _ = first.shape
+    result = _scratch(name, (batch_size, num_rows, second.shape[1])) if name else first.new_empty(
+        batch_size, num_rows, second.shape[1]
+    )
+    rows = max(1, _GEOMETRY_CHUNK_ENTRIES // max(1, batch_size * second.shape[1]))
+    for start in range(0, num_rows, rows):
+        block = result[:, start : start + rows]
+        torch.add(first_sq[:, start : start + rows], second_sq, out=block)
+        block.baddbmm_(first[:, start : start + rows], second_t, alpha=-2.0).clamp_min_(0.0)
+    return result
+
+
+def _inverse_kernel_density_chunked(sq_distances: torch.Tensor, bandwidth: float) -> torch.Tensor:
+    """:func:`inverse_kernel_density` in cache-sized blocks of rows (inference; same values).
+
+    Args:
+        sq_distances: ``(B, N, M)`` squared distances.
+        bandwidth: Kernel bandwidth ``h``.
+
+    Returns:
+        ``(B, N)`` inverse densities.
+    """
+    factor = -0.5 / (bandwidth * bandwidth)
+    batch_size, num_rows, num_columns = sq_distances.shape
+    result = sq_distances.new_empty(batch_size, num_rows)
+    rows = max(1, _GEOMETRY_CHUNK_ENTRIES // max(1, batch_size * num_columns))
+    scratch = _scratch("density_block", (batch_size, min(rows, num_rows), num_columns))
+    for start in range(0, num_rows, rows):
+        stop = min(start + rows, num_rows)
+        block = torch.mul(sq_distances[:, start:stop], factor, out=scratch[:, : stop - start])
+        torch.mean(block.clamp_min_(_MIN_EXP_ARGUMENT).exp_(), -1, out=result[:, start:stop])
+    return result.reciprocal_()
 
 
 def index_rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -164,6 +242,119 @@ def smallest_indices(values: torch.Tensor, k: int) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(order, dtype=np.int64))
 
 
+_WORKSPACE = threading.local()
+
+
+def _scratch(name: str, shape: tuple[int, ...], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """A reusable CPU buffer of ``shape`` for the inference fast path (contents undefined).
+
+    Allocating and freeing the fast path's ~0.5-4 MiB temporaries on every call made glibc
+    hand the memory back to the OS and fault it in again (thousands of page faults and
+    several ms of system time per DefGoalNet forward); these buffers stay allocated instead.
+    They are per thread (the services run one model per worker thread) and separate for
+    inference mode (inference tensors cannot be written outside it). A name must not be in
+    use twice at once; no buffer is returned to callers of the public API.
+
+    Args:
+        name: Buffer identity.
+        shape: Wanted shape.
+        dtype: Wanted dtype.
+
+    Returns:
+        A contiguous ``shape`` view of the buffer.
+    """
+    mode = "inference" if torch.is_inference_mode_enabled() else "no_grad"
+    store = getattr(_WORKSPACE, mode, None)
+    if store is None:
+        store = {}
+        setattr(_WORKSPACE, mode, store)
+    numel = math.prod(shape)
+    buffer = store.get((name, dtype))
+    if buffer is None or buffer.numel() < numel:
+        buffer = torch.empty(numel, dtype=dtype)
+        store[(name, dtype)] = buffer
+    return buffer[:numel].view(shape)
+
+
+def _float64_parameters(module: nn.Module, *names: str) -> tuple[np.ndarray, ...]:
+    """Float64 NumPy copies of ``module``'s parameters, cached until one of them changes.
+
+    The cache is keyed on each tensor's identity and version counter (in-place updates
+    such as optimiser steps or ``load_state_dict`` bump it).
+    """
+    tensors = tuple(getattr(module, name) for name in names)
+    key = tuple((id(tensor), tensor._version) for tensor in tensors)
+    cache = module.__dict__.get("_float64_cache")
+    if cache is None or cache[0] != key:
+        arrays = tuple(tensor.detach().numpy().astype(np.float64) for tensor in tensors)
+        cache = (key, arrays, tensors)  # holding the tensors keeps their ids unique
+        module.__dict__["_float64_cache"] = cache
+    return cache[1]
+
+
+def _linear_group_norm_relu(
+    features: torch.Tensor, linear: nn.Linear, norm: nn.GroupNorm, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``ReLU(GroupNorm(1, C)(Linear(features)))`` for one channels-first sample ``(C_in, L)``.
+
+    Equals a :class:`~defgoal_sys.nets.layers.PointwiseMLP` block on ``features[None]`` to
+    float rounding. The Linear output goes into ``out`` (if given) and the native
+    ``group_norm`` follows (measured faster than any hand-made normalisation here), except
+    for a scalar input (``C_in = 1``, the density net's first block): there the statistics
+    of ``z = w u + b`` follow exactly from ``mean(u)`` and ``mean(u^2)``,
+    ``mean(w m1 + b)`` and ``mean(w^2 m2 + 2 w b m1 + b^2) - mean^2`` (float64), and the
+    normalisation is folded into the weights, so ``(C, L)`` is written once.
+
+    Args:
+        features: ``(C_in, L)`` float32 ``h`` (any strides).
+        linear: The block's ``Linear(C_in, C)``.
+        norm: The block's ``GroupNorm(1, C)``.
+        out: Optional contiguous ``(C, L)`` float32 buffer for the Linear output.
+
+    Returns:
+        ``(C, L)`` rectified, normalised activations.
+    """
+    in_width, length = features.shape
+    if out is None:
+        out = features.new_empty(linear.out_features, length)
+    if in_width != 1:
+        hidden = torch.addmm(linear.bias.unsqueeze(-1), linear.weight, features, out=out)
+        return F.group_norm(hidden.unsqueeze(0), 1, norm.weight, norm.bias, norm.eps)[0].relu_()
+    weight, bias = _float64_parameters(linear, "weight", "bias")
+    gamma, beta = _float64_parameters(norm, "weight", "bias")
+    values = features.reshape(-1)
+    first = float(values.sum()) / length
+    second = float(torch.dot(values, values)) / length
+    slope = weight[:, 0]
+    mean = float((slope * first + bias).mean())
+    mean_sq = float((slope * slope * second + 2.0 * slope * bias * first + bias * bias).mean())
+    scale = gamma / math.sqrt(max(mean_sq - mean * mean, 0.0) + norm.eps)  # (C,)
+    folded_weight = torch.from_numpy((weight * scale[:, None]).astype(np.float32))
+    folded_bias = torch.from_numpy((scale * (bias - mean) + beta).astype(np.float32)).unsqueeze(-1)
+    return torch.addmm(folded_bias, folded_weight, features, out=out).relu_()
+
+
+@contextlib.contextmanager
+def reference_inference(module: nn.Module) -> Iterator[None]:
+    """Runs every PointConv layer inside ``module`` on the reference path for the block.
+
+    The reference path is the batched implementation used for training (and, before the
+    per-sample fast path existed, for inference); benchmarks and tests compare the two.
+
+    Args:
+        module: Any module (e.g. a :class:`~defgoal_sys.nets.defgoalnet.DefGoalNet`).
+    """
+    layers = [m for m in module.modules() if isinstance(m, PointConvSetAbstraction)]
+    previous = [layer.fast_inference for layer in layers]
+    for layer in layers:
+        layer.fast_inference = False
+    try:
+        yield
+    finally:
+        for layer, value in zip(layers, previous, strict=True):
+            layer.fast_inference = value
+
+
 @dataclasses.dataclass(frozen=True)
 class LayerGeometry:
     """Weight-independent grouping of one set-abstraction layer (no gradient).
@@ -212,6 +403,9 @@ class PointConvSetAbstraction(nn.Module):
         super().__init__()
         self.config = config
         self.in_channels = in_channels
+        # Whether no-grad CPU float32 calls take the per-sample fast path (see
+        # :meth:`_forward_fast`); ``False`` keeps the reference path (:func:`reference_inference`).
+        self.fast_inference = True
         widths = config.mlp
         self.first_linear = nn.Linear(3 + in_channels, widths[0])
         self.first_norm = GroupNorm1(widths[0])
@@ -275,6 +469,68 @@ class PointConvSetAbstraction(nn.Module):
             )
             return geometry, next_sq
 
+    def _geometry_fast(
+        self, xyz: torch.Tensor, sq_distances: torch.Tensor | None = None
+    ) -> tuple[LayerGeometry, torch.Tensor | None]:
+        """:meth:`geometry` for no-grad CPU float32 inference, with the same grouping.
+
+        Distances and densities come from the chunked helpers (distances bit-identical,
+        so the kNN sets are the same), FPS calls the same compiled kernel per cloud without
+        re-validating, and the centroid rows and sub-matrix are gathered into reused
+        buffers (:func:`_scratch`). The returned distance matrix is such a buffer, valid
+        until the next fast-path layer of that size runs; the encoder only hands it to the
+        next layer.
+
+        Args:
+            xyz: ``(B, N, 3)`` layer input coordinates.
+            sq_distances: ``(B, N, N)`` squared distances of ``xyz`` if known, else ``None``.
+
+        Returns:
+            As :meth:`geometry`.
+        """
+        with torch.no_grad():
+            if self.config.group_all:
+                return self.geometry(xyz, sq_distances)
+            xyz = xyz.detach()
+            batch_size, num_points, _ = xyz.shape
+            if sq_distances is None:
+                sq_distances = _pairwise_sq_distances_chunked(xyz, xyz, name=f"sq_{num_points}")
+            inverse_density = _inverse_kernel_density_chunked(sq_distances, self.config.bandwidth)
+            centroid_index = None
+            new_xyz, centroid_rows, next_sq = xyz, sq_distances, sq_distances
+            npoint = self.config.npoint
+            if npoint < num_points:
+                coords = xyz.numpy()
+                centroid_index = torch.from_numpy(
+                    np.stack([_fps_cpu(cloud[None], npoint, 0)[0] for cloud in coords])
+                )
+                new_xyz = index_rows(xyz, centroid_index)
+                centroid_rows = _scratch("centroid_rows", (batch_size, npoint, num_points))
+                # Named by size: never the buffer of this layer's input (npoint < N).
+                next_sq = _scratch(f"next_sq_{npoint}", (batch_size, npoint, npoint))
+                for item in range(batch_size):
+                    torch.index_select(sq_distances[item], 0, centroid_index[item], out=centroid_rows[item])
+                    torch.index_select(centroid_rows[item], 1, centroid_index[item], out=next_sq[item])
+            neighbour_index = smallest_indices(centroid_rows, self.config.k)
+            grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
+            geometry = LayerGeometry(
+                new_xyz=new_xyz,
+                centroid_index=centroid_index,
+                neighbour_index=neighbour_index,
+                relative_xyz=index_rows(xyz, neighbour_index) - new_xyz.unsqueeze(2),
+                density_input=(grouped_density / grouped_density.amax(-1, keepdim=True)).unsqueeze(-1),
+            )
+            return geometry, next_sq
+
+    def _fast_geometry_applies(self, xyz: torch.Tensor) -> bool:
+        """Whether :meth:`_geometry_fast` may replace :meth:`geometry` for this call."""
+        return (
+            self.fast_inference
+            and not torch.is_grad_enabled()
+            and xyz.device.type == "cpu"
+            and xyz.dtype == torch.float32
+        )
+
     def forward(
         self,
         xyz: torch.Tensor,
@@ -300,6 +556,8 @@ class PointConvSetAbstraction(nn.Module):
         if geometry is None:
             geometry, _ = self.geometry(xyz)
         point_input = xyz if features is None else torch.cat([xyz, features], dim=-1)
+        if self._fast_path_applies(point_input, geometry):
+            return geometry.new_xyz, self._forward_fast(point_input, geometry)
         batch_size, num_centroids, group_size, _ = geometry.relative_xyz.shape
         length = num_centroids * group_size
         relative = geometry.relative_xyz.reshape(batch_size, length, 3).transpose(1, 2).contiguous()
@@ -418,6 +676,159 @@ class PointConvSetAbstraction(nn.Module):
             pieces.append(torch.matmul(weights[:, start:stop], grouped))
         return pieces[0] if len(pieces) == 1 else torch.cat(pieces, dim=1)
 
+    # ---- Inference fast path -------------------------------------------------------------
+
+    def _fast_path_applies(self, point_input: torch.Tensor, geometry: LayerGeometry) -> bool:
+        """Whether :meth:`forward` may use :meth:`_forward_fast` for this call."""
+        return (
+            self.fast_inference
+            and not torch.is_grad_enabled()
+            and not len(self.mlp)
+            and point_input.device.type == "cpu"
+            and point_input.dtype == torch.float32
+        )
+
+    def _forward_fast(self, point_input: torch.Tensor, geometry: LayerGeometry) -> torch.Tensor:
+        """Inference-only features of a layer, one cloud at a time (see the module docstring).
+
+        The same function as the reference path (:meth:`_first_layer_affine` +
+        :meth:`_combine_in_chunks` + ``aggregate``, or the group-all branch), reorganised for
+        single samples: 2-D ``addmm``/``bmm`` instead of batched broadcasts, the first
+        layer's GroupNorm statistics from a 3-channel gather instead of an ``(S, N)``
+        incidence product with ``(N, C1)`` (:meth:`_first_layer_affine_one`), the density
+        net's scalar-input block folded (:func:`_linear_group_norm_relu`), the combined
+        ``(S, W, C1)`` tensor written chunk by chunk into one buffer and aggregated by a
+        single ``addmm``, and every large temporary in a reused buffer (:func:`_scratch`).
+
+        Args:
+            point_input: ``(B, N, 3 + C_in)`` coordinates and features, float32, CPU.
+            geometry: The layer's grouping.
+
+        Returns:
+            ``(B, S, C_out)`` features (equal to the reference path to float rounding).
+        """
+        one = self._features_fast_one if geometry.neighbour_index is not None else self._group_all_fast_one
+        outputs = [one(point_input[item], geometry, item) for item in range(point_input.shape[0])]
+        return torch.stack(outputs) if len(outputs) > 1 else outputs[0].unsqueeze(0)
+
+    def _features_fast_one(
+        self, point_input: torch.Tensor, geometry: LayerGeometry, item: int
+    ) -> torch.Tensor:
+        """:meth:`_forward_fast` for batch item ``item``: ``(N, 3 + C_in)`` -> ``(S, C_out)``."""
+        index = geometry.neighbour_index[item]  # (S, K)
+        num_centroids, group_size = index.shape
+        length = num_centroids * group_size
+        # Weight net and density net, channels-first (C, L) with L = S K (s-major).
+        weights = geometry.relative_xyz[item].reshape(length, 3).t()
+        weight_blocks = zip(self.weight_net.linears, self.weight_net.norms, strict=True)
+        for position, (linear, norm) in enumerate(weight_blocks):
+            out = _scratch(f"weight_net_{position}", (linear.out_features, length))
+            weights = _linear_group_norm_relu(weights, linear, norm, out)
+        density = geometry.density_input[item].reshape(1, length)
+        hidden = self.density_net.hidden
+        for position, (linear, norm) in enumerate(zip(hidden.linears, hidden.norms, strict=True)):
+            out = _scratch(f"density_net_{position}", (linear.out_features, length))
+            density = _linear_group_norm_relu(density, linear, norm, out)
+        final = self.density_net.out
+        scale = torch.addmm(
+            final.bias.unsqueeze(-1), final.weight, density, out=_scratch("density_scale", (1, length))
+        ).sigmoid_()
+        # (W, S, K) -> per-centroid (W, K) matrices, a strided view (no copy).
+        weights = weights.mul_(scale).view(WEIGHT_NET_OUT, num_centroids, group_size).transpose(0, 1)
+        scaled_points, centroid_shift = self._first_layer_affine_one(point_input, geometry.new_xyz[item], index)
+        channels = scaled_points.shape[-1]
+        combined = _scratch("combined", (num_centroids, WEIGHT_NET_OUT, channels))
+        chunk = max(1, _FAST_CHUNK_ENTRIES // (group_size * channels))
+        buffer = _scratch("grouped", (min(chunk, num_centroids) * group_size, channels))
+        for start in range(0, num_centroids, chunk):
+            stop = min(start + chunk, num_centroids)
+            grouped = buffer[: (stop - start) * group_size]
+            torch.index_select(scaled_points, 0, index[start:stop].reshape(-1), out=grouped)
+            grouped = grouped.view(stop - start, group_size, channels)
+            grouped.add_(centroid_shift[start:stop].unsqueeze(1)).relu_()
+            torch.bmm(weights[start:stop], grouped, out=combined[start:stop])  # (s, W, C)
+        aggregate = self.aggregate
+        result = torch.addmm(aggregate.linear.bias, combined.view(num_centroids, -1), aggregate.linear.weight.t())
+        return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
+
+    def _group_all_fast_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
+        """:meth:`_forward_fast` of a group-all layer for batch item ``item``: ``(N, C_out)`` -> ``(1, C_out)``.
+
+        The group is every point once, so the first layer's GroupNorm statistics are taken
+        directly from the ``(N, C1)`` pre-activations (no closed form needed).
+        """
+        relative = geometry.relative_xyz[item, 0]  # (N, 3)
+        weights = relative.t()
+        for linear, norm in zip(self.weight_net.linears, self.weight_net.norms, strict=True):
+            weights = _linear_group_norm_relu(weights, linear, norm)
+        density = geometry.density_input[item, 0].reshape(1, -1)
+        hidden = self.density_net.hidden
+        for linear, norm in zip(hidden.linears, hidden.norms, strict=True):
+            density = _linear_group_norm_relu(density, linear, norm)
+        final = self.density_net.out
+        weights = weights.mul_(torch.addmm(final.bias.unsqueeze(-1), final.weight, density).sigmoid_())  # (W, N)
+        linear, norm = self.first_linear, self.first_norm
+        centre_term = linear.bias - geometry.new_xyz[item] @ linear.weight[:, :3].t()  # (1, C1): b - W_xyz c
+        grouped = torch.addmm(centre_term, point_input, linear.weight.t())  # (N, C1) = W [x - c, f] + b
+        grouped = F.layer_norm(grouped, grouped.shape, eps=norm.eps)
+        grouped = torch.addcmul(norm.bias, grouped, norm.weight).relu_()
+        combined = weights @ grouped  # (W, C1)
+        aggregate = self.aggregate
+        result = torch.addmm(aggregate.linear.bias, combined.view(1, -1), aggregate.linear.weight.t())
+        return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
+
+    def _first_layer_affine_one(
+        self, point_input: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_first_layer_affine` for one cloud, without the incidence matrix.
+
+        With ``P = W [x, f] + b`` per point, ``Q_s = W_xyz c_s`` per centroid and
+        ``G = W_xyz^T W_xyz`` (3 x 3), the GroupNorm sums over ``X = P[idx] - Q`` are
+        ``sum X = n . rowsum(P) - K (sum_s c_s) . (sum_c W_xyz[c])`` and
+        ``sum X^2 = n . |P|^2 - 2 sum_{s,k} c_s . Y_idx(s,k) + K sum_s c_s^T G c_s`` with
+        ``Y = P W_xyz`` (``(N, 3)``) and ``n`` the neighbour counts (``bincount``): only
+        three channels per neighbour are gathered. Float64 like the reference.
+
+        Args:
+            point_input: ``(N, 3 + C_in)`` coordinates and features.
+            new_xyz: ``(S, 3)`` centroids.
+            index: ``(S, K)`` neighbour indices.
+
+        Returns:
+            ``scaled_points (N, C1)`` and ``centroid_shift (S, C1)``.
+        """
+        linear, norm = self.first_linear, self.first_norm
+        num_points = point_input.shape[0]
+        num_centroids, group_size = index.shape
+        channels = linear.out_features
+        per_point = torch.addmm(
+            linear.bias, point_input, linear.weight.t(), out=_scratch("per_point", (num_points, channels))
+        )  # (N, C) = P
+        flat_index = index.reshape(-1)
+        counts = torch.bincount(flat_index, minlength=num_points).numpy().astype(np.float64)  # (N,)
+        projected = per_point @ linear.weight[:, :3]  # (N, 3) = Y
+        projected_sums = projected.index_select(0, flat_index).view(num_centroids, group_size, 3).sum(1)
+        row_sums = per_point.sum(-1).numpy().astype(np.float64)  # (N,)
+        row_squares = torch.linalg.vecdot(per_point, per_point).numpy().astype(np.float64)  # (N,)
+        # Small float64 algebra in NumPy (S x 3 and 3 x 3 terms).
+        (weight,) = _float64_parameters(linear, "weight")
+        gamma, beta = _float64_parameters(norm, "weight", "bias")
+        xyz_weight = weight[:, :3]  # (C, 3)
+        centroids = new_xyz.numpy().astype(np.float64)  # (S, 3)
+        sum_x = counts @ row_sums - group_size * (centroids.sum(0) @ xyz_weight.sum(0))
+        sum_x2 = (
+            counts @ row_squares
+            - 2.0 * float((centroids * projected_sums.numpy()).sum())
+            + group_size * float(((centroids @ (xyz_weight.T @ xyz_weight)) * centroids).sum())
+        )
+        total = num_centroids * group_size * channels
+        mean = sum_x / total
+        scale = gamma / math.sqrt(max(sum_x2 / total - mean * mean, 0.0) + norm.eps)  # (C,)
+        shift = torch.from_numpy((beta - scale * mean).astype(np.float32))  # (C,)
+        scaled_xyz_weight = torch.from_numpy((xyz_weight * scale[:, None]).astype(np.float32))
+        centroid_shift = torch.addmm(shift, new_xyz, scaled_xyz_weight.t(), alpha=-1.0)  # (S, C)
+        return per_point.mul_(torch.from_numpy(scale.astype(np.float32))), centroid_shift
+
 
 class PointConvEncoder(nn.Module):
     """A stack of PointConv layers ending in a group-all layer: cloud -> global vector.
@@ -479,7 +890,10 @@ class PointConvEncoder(nn.Module):
         sq_distances = None
         features = xyz if features is None else torch.cat([xyz, features], dim=-1)
         for layer in self.layers:
-            geometry, sq_distances = layer.geometry(xyz, sq_distances)
+            if layer._fast_geometry_applies(xyz):
+                geometry, sq_distances = layer._geometry_fast(xyz, sq_distances)
+            else:
+                geometry, sq_distances = layer.geometry(xyz, sq_distances)
             xyz, features = layer(xyz, features, geometry)
             levels.append((xyz, features))
         return levels
