@@ -367,7 +367,10 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
         policy_name: Reported policy name.
         oracle_goal_W: Use this goal instead of the prediction (``--goal oracle``).
         reference_goal_W: The demonstrated goal of this configuration, if known: the
-            result then reports the goal Chamfer (predicted vs. demonstrated).
+            result then reports the goal Chamfer (predicted vs. demonstrated) and the
+            final tissue's distance to it (``final_to_reference_*``); for the hand task
+            also ``goal_reached`` (final mean NN below
+            :data:`defgoal_sys.tasks.hand_retraction.GOAL_REACHED_MEAN_NN_M`).
         meshcat: Optional live visualisation.
         progress: Optional ``f(step, max_steps)``.
 
@@ -407,9 +410,17 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     if reference_goal_W is not None:
         import torch
 
-        goal_error = chamfer_distance(torch.from_numpy(goal)[None],
-                                      torch.from_numpy(np.array(reference_goal_W, np.float32))[None])
+        reference = torch.from_numpy(np.array(reference_goal_W, np.float32))[None]
+        goal_error = chamfer_distance(torch.from_numpy(goal)[None], reference)
         result.extra["goal_chamfer_m2"] = float(goal_error.sum_sq_m2[0])
         result.extra["goal_mean_nn_mm"] = 1e3 * float(goal_error.mean_nn_m[0])
+        if len(artifacts.final_object_cloud):
+            reached = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None], reference)
+            result.extra["final_to_reference_chamfer_m2"] = float(reached.sum_sq_m2[0])
+            result.extra["final_to_reference_mean_nn_mm"] = 1e3 * float(reached.mean_nn_m[0])
+            if scenario.task == "hand_retraction":
+                from defgoal_sys.tasks.hand_retraction import GOAL_REACHED_MEAN_NN_M
+
+                result.extra["goal_reached"] = bool(reached.mean_nn_m[0] < GOAL_REACHED_MEAN_NN_M)
     artifacts.goal_cloud_W = goal
     return result, artifacts, params

@@ -106,10 +106,13 @@ def _run(args, scenario, policy: str, meshcat, progress):
 
     if policy == "scripted":
         return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
-    oracle = None
-    if args.goal == "oracle":
-        LOGGER.info("oracle goal: running the demonstrator on seed %d first", args.seed)
-        oracle = run_scripted_retraction(scenario, args.seed)[1].final_object_cloud
+    oracle = reference = None
+    # The hand task's success is measured against the demonstrated goal of the scene.
+    if args.goal == "oracle" or args.task == "hand_retraction":
+        LOGGER.info("running the demonstrator on seed %d first (its final shape: %s)", args.seed,
+                    "the oracle goal" if args.goal == "oracle" else "the demonstrated goal")
+        reference = run_scripted_retraction(scenario, args.seed)[1].final_object_cloud
+        oracle = reference if args.goal == "oracle" else None
     if policy == "learned":
         from defgoal_sys.nets.errors import CheckpointError
         from defgoal_sys.services.models import ModelLoadError, load_pipelines
@@ -120,8 +123,8 @@ def _run(args, scenario, policy: str, meshcat, progress):
             raise PolicyUnavailable(f"cannot load the learned pipeline: {error}") from error
         return run_learned_retraction(
             scenario, args.seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
-            grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, meshcat=meshcat,
-            progress=progress)[0]
+            grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, reference_goal_W=reference,
+            meshcat=meshcat, progress=progress)[0]
     from defgoal_sys.client import ActionClient, ClientError, GoalClient, GraspClient, open_client_session
 
     with open_client_session(args.zenoh_config, connect=args.zenoh_connect) as session:
@@ -134,7 +137,8 @@ def _run(args, scenario, policy: str, meshcat, progress):
         try:
             return run_learned_retraction(
                 scenario, args.seed, goal_predictor=clients[0], servo=clients[1], grasp_selector=clients[2],
-                policy_name="zenoh", oracle_goal_W=oracle, meshcat=meshcat, progress=progress)[0]
+                policy_name="zenoh", oracle_goal_W=oracle, reference_goal_W=reference, meshcat=meshcat,
+                progress=progress)[0]
         except ClientError as error:  # Before the loop starts (sensing, goal, grasp).
             raise PolicyUnavailable(f"Zenoh service failed: {error}") from error
 

@@ -332,6 +332,9 @@ def demonstration_record(scenario: Scenario, seed: int):
     result, artifacts, params = run_scripted_retraction(scenario, seed)
     if result.diverged:
         raise RuntimeError(f"seed {seed}: {result.reason}")
+    if len(artifacts.final_object_cloud) == 0:
+        raise RuntimeError(f"seed {seed}: the final tissue cloud is empty (the tissue is hidden from every "
+                           "camera at the end, e.g. behind the robot): no goal to record")
     threshold = scenario.demonstrator.success_threshold_percentage
     scene = params.to_dict()
     scene.update({"n_tetrahedra": result.n_tetrahedra, "tissue_divisions": list(scenario.tissue.divisions),
@@ -389,7 +392,8 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
 
     Args:
         seed: Scene and path seed.
-        scenario_path: Scenario YAML (default ``diagrams/retraction.yaml``).
+        scenario_path: Scenario YAML of a retraction task (default
+            ``diagrams/retraction.yaml``; ``diagrams/hand_retraction.yaml`` for the hand task).
         overrides: Dotted scenario keys -> values.
 
     Returns:
@@ -403,9 +407,13 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
     from defgoal_sys.episode import episode_workdir, run_episode, scripted_status_fn
     from defgoal_sys.scenario import load_scenario
 
+    from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
+
+    # Any retraction-task scenario: the kidney scene by default, or e.g.
+    # diagrams/hand_retraction.yaml for the hand task's servo data.
     scenario = load_scenario(scenario_path, task="retraction", overrides=overrides)
-    params = sample_retraction_params(scenario, seed)
-    layout = make_retraction_layout(scenario, params)
+    params = sample_task_params(scenario, seed)
+    layout = make_task_layout(scenario, params)
     rng = np.random.default_rng([int(seed), 7001])
     top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]
     p_grasp = farthest_point_from_plane(top, layout, band_m=float(rng.uniform(0.005, 0.02)))

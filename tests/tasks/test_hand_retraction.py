@@ -4,6 +4,10 @@ Real Drake simulations on a coarse mesh; the rule is checked against numbers com
 from the hand's own (numpy) kinematics.
 """
 
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -11,7 +15,12 @@ from defgoal_sys.constants import TASKS
 from defgoal_sys.episode import run_scripted_retraction
 from defgoal_sys.scenario import ScenarioError, load_scenario
 from defgoal_sys.scene.hand import hand_direction_W, hand_keypoints_W
-from defgoal_sys.tasks.hand_retraction import make_hand_retraction_layout, sample_hand_retraction_params
+from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
+from defgoal_sys.tasks.hand_retraction import (
+    GOAL_REACHED_MEAN_NN_M,
+    make_hand_retraction_layout,
+    sample_hand_retraction_params,
+)
 from defgoal_sys.tasks.registry import resolve_demo_function
 from defgoal_sys.tasks.retraction import success_percentage
 
@@ -113,3 +122,38 @@ def test_bad_hand_scene_values_are_rejected():
         load_scenario(task="hand_retraction", overrides={"hand_scene.curl": {"min": 0.0, "max": 1.5}})
     with pytest.raises(ScenarioError, match="hand_scene.clear_depth_m"):
         load_scenario(task="hand_retraction", overrides={"hand_scene.clear_depth_m": -0.01})
+
+
+@pytest.mark.skipif(not shipped_checkpoints_exist("hand_retraction", CHECKPOINT_DIR),
+                    reason="the hand task's DefGoalNet checkpoint is not in models/checkpoints")
+def test_sim_cli_runs_the_learned_hand_pipeline_and_reports_the_goal_distance():
+    command = [sys.executable, "-m", "defgoal_sys.sim", "hand_retraction", "--seed", "2", "--json", "--no-progress",
+               "--set", "tissue.divisions=[6,5,1]", "--set", "servo.max_steps=4"]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    result = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert result["task"] == "hand_retraction" and result["policy"] == "learned" and not result["diverged"]
+    assert result["steps"] <= 4
+    for key in ("goal_chamfer_m2", "goal_mean_nn_mm", "final_to_reference_mean_nn_mm"):
+        assert np.isfinite(result[key]) and result[key] > 0
+    assert result["goal_reached"] == (result["final_to_reference_mean_nn_mm"] < 1e3 * GOAL_REACHED_MEAN_NN_M)
+
+
+@pytest.mark.skipif(not shipped_checkpoints_exist("hand_retraction", CHECKPOINT_DIR),
+                    reason="the hand task's DefGoalNet checkpoint is not in models/checkpoints")
+def test_turning_the_hand_turns_the_predicted_goal(tmp_path):
+    """The shipped DefGoalNet, fed the rendered clouds of one scene with the hand turned
+    -20 deg and +20 deg, lifts the side the rule says (see the heading test above)."""
+    from defgoal_sys.episode import sense_initial_clouds
+    from defgoal_sys.nets.processor import GoalPredictorPipeline
+
+    pipeline = GoalPredictorPipeline.from_checkpoint(CHECKPOINT_DIR / "hand_retraction_defgoalnet.pt")
+    lifted = {}
+    for yaw in (-20.0, 20.0):
+        scenario = load_scenario(task="hand_retraction", overrides=_fixed(yaw, 0.0))
+        params = sample_hand_retraction_params(scenario, 1)
+        layout = make_hand_retraction_layout(scenario, params)
+        current, context = sense_initial_clouds(scenario, params, tmp_path / str(yaw))
+        goal = _local(np.asarray(pipeline.predict(current, context), float).reshape(-1, 3), layout)
+        lifted[yaw] = goal[goal[:, 0] < 0, 2].mean() - goal[goal[:, 0] > 0, 2].mean()
+    assert lifted[20.0] > lifted[-20.0] + 0.002
