@@ -71,6 +71,7 @@ from pydrake.multibody.tree import (
 )
 
 from defgoal_sys.scene.mesh_io import atomic_write_text
+from defgoal_sys.scene.rotations import rpy_to_matrix
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -249,24 +250,8 @@ class _Joint:
     limits: tuple[float, float, float, float] | None = None
 
 
-def _rot_x(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def _rot_y(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def rpy_to_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF roll-pitch-yaw (3,) to a (3, 3) rotation ``RotZ(yaw) RotY(pitch) RotX(roll)``."""
-    return _rot_z(rpy[2]) @ _rot_y(rpy[1]) @ _rot_x(rpy[0])
 
 
 def _segment_cylinder(end: Sequence[float], radius: float, material: str) -> _Shape:

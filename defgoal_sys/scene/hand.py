@@ -70,6 +70,7 @@ from pydrake.multibody.tree import Frame, ModelInstanceIndex, RevoluteJoint
 from pydrake.systems.framework import Context
 
 from defgoal_sys.scene.mesh_io import atomic_write_text
+from defgoal_sys.scene.rotations import rot_x, rot_y, rot_z, rpy_to_matrix
 
 HAND_MODEL_NAME = "hand"
 HAND_PALM_FRAME_NAME = "palm"
@@ -436,30 +437,14 @@ def _model(shape: HandShape) -> tuple[list[_LinkSpec], list[_JointSpec]]:
     return links, joints
 
 
-def _rot_x(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def _rot_y(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rpy_to_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF convention: R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    return _rot_z(rpy[2]) @ _rot_y(rpy[1]) @ _rot_x(rpy[0])
 
 
 def _axis_rotation(axis: Sequence[float], angle: float) -> np.ndarray:
     """Rotation by ``angle`` about a unit coordinate axis (+x, +y or +z)."""
     index = int(np.argmax(np.abs(axis)))
-    return (_rot_x, _rot_y, _rot_z)[index](angle if axis[index] > 0.0 else -angle)
+    return (rot_x, rot_y, rot_z)[index](angle if axis[index] > 0.0 else -angle)
 
 
 def _homogeneous(rotation: np.ndarray, translation: Sequence[float]) -> np.ndarray:
@@ -475,7 +460,7 @@ def _link_poses_P(shape: HandShape, pose: HandPose) -> dict[str, np.ndarray]:
     angles = hand_joint_positions(shape, pose)
     poses = {HAND_PALM_FRAME_NAME: np.eye(4)}
     for joint in joints:  # listed parent before child
-        rotation = _rpy_to_matrix(joint.rpy)
+        rotation = rpy_to_matrix(joint.rpy)
         if joint.kind == "revolute":
             rotation = rotation @ _axis_rotation(joint.axis, angles[joint.name])
         poses[joint.child] = poses[joint.parent] @ _homogeneous(rotation, joint.xyz)
@@ -555,7 +540,7 @@ def hand_direction_W(shape: HandShape, X_W_palm: RigidTransform, *,
 def _primitive_points_and_radius(primitive: _Primitive) -> tuple[np.ndarray, float]:
     """A solid as (points (K, 3) in its link frame, radius): the solid is the set of points
     within ``radius`` of the points' convex hull (box: 8 corners, radius 0)."""
-    rotation = _rpy_to_matrix(primitive.rpy)
+    rotation = rpy_to_matrix(primitive.rpy)
     centre = np.asarray(primitive.xyz)
     if primitive.shape == "box":
         half = 0.5 * np.asarray(primitive.dims)
@@ -599,7 +584,7 @@ def MakeHandRestingPose(  # pylint: disable=invalid-name  (Drake naming conventi
         raise HandError(f"p_W_xy: expected a finite (2,) vector, got {np.asarray(p_W_xy).tolist()}")
     yaw = _check_number(yaw_rad, "yaw_rad", -1e6, 1e6, " rad")
     base_z = _check_number(base_z_m, "base_z_m", -1e6, 1e6, " m")
-    rotation = _rot_z(yaw) @ (_rot_x(math.pi) if palm_up else np.eye(3))
+    rotation = rot_z(yaw) @ (rot_x(math.pi) if palm_up else np.eye(3))
     links, _ = _model(shape)
     poses = _link_poses_P(shape, pose)
     lowest = math.inf
@@ -642,7 +627,7 @@ def _primitive_inertia(mass: float, primitive: _Primitive) -> np.ndarray:
         local = np.diag([transverse, transverse, axial])
     else:
         local = np.eye(3) * 2.0 / 5.0 * mass * primitive.dims[0] ** 2
-    rotation = _rpy_to_matrix(primitive.rpy)
+    rotation = rpy_to_matrix(primitive.rpy)
     return rotation @ local @ rotation.T
 
 
@@ -869,7 +854,7 @@ def AddHand(  # pylint: disable=invalid-name  (Drake naming convention)
         solid = link.solid
         geometry = {"box": lambda dims: Box(*dims), "capsule": lambda dims: Capsule(*dims),
                     "sphere": lambda dims: Sphere(dims[0])}[solid.shape](solid.dims)
-        X_LG = RigidTransform(RotationMatrix(_rpy_to_matrix(solid.rpy)), list(solid.xyz))
+        X_LG = RigidTransform(RotationMatrix(rpy_to_matrix(solid.rpy)), list(solid.xyz))
         RegisterVisual(plant, plant.GetBodyByName(link.name, instance), X_LG, geometry,
                        f"{model_name}::{link.name}_visual", Rgba(*_MATERIALS[solid.material]),
                        label)

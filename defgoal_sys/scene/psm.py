@@ -62,6 +62,7 @@ from pydrake.multibody.tree import (
 )
 
 from defgoal_sys.scene.mesh_io import atomic_write_text
+from defgoal_sys.scene.rotations import rot_x, rot_z, rpy_to_matrix
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -240,28 +241,12 @@ def _link_specs() -> tuple[_LinkSpec, ...]:
     )
 
 
-def _rot_x(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def _rot_y(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rpy_to_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF convention: R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    return _rot_z(rpy[2]) @ _rot_y(rpy[1]) @ _rot_x(rpy[0])
 
 
 def _matrix_to_rpy(rotation: np.ndarray) -> tuple[float, float, float]:
-    """Inverse of :func:`_rpy_to_matrix`; at gimbal lock (|pitch| = pi/2) roll is set to 0."""
+    """Inverse of :func:`defgoal_sys.scene.rotations.rpy_to_matrix`; at gimbal lock (|pitch| = pi/2) roll is set to 0."""
     pitch = math.atan2(-rotation[2, 0], math.hypot(rotation[0, 0], rotation[1, 0]))
     if math.cos(pitch) > 1e-9:
         roll = math.atan2(rotation[2, 1], rotation[2, 2])
@@ -270,7 +255,7 @@ def _matrix_to_rpy(rotation: np.ndarray) -> tuple[float, float, float]:
         roll = 0.0
         yaw = math.atan2(-rotation[0, 1], rotation[1, 1])
     rpy = (roll, pitch, yaw)
-    if not np.allclose(_rpy_to_matrix(rpy), rotation, atol=1e-12):
+    if not np.allclose(rpy_to_matrix(rpy), rotation, atol=1e-12):
         raise AssertionError(f"rpy extraction failed for {rotation.tolist()}")
     return rpy
 
@@ -286,7 +271,7 @@ def dh_joint_origin(joint: DhJoint) -> tuple[np.ndarray, np.ndarray]:
         ``theta0``/``d0`` are the row's constant theta offset and d (the joint's motion,
         ``RotZ(q)`` or ``TransZ(q)``, then follows about/along the child's z axis).
     """
-    rotation = _rot_x(joint.alpha) @ _rot_z(joint.theta_offset)
+    rotation = rot_x(joint.alpha) @ rot_z(joint.theta_offset)
     xyz = np.array([joint.a, 0.0, 0.0]) + rotation @ np.array([0.0, 0.0, joint.d])
     return xyz, np.array(_matrix_to_rpy(rotation))
 
@@ -302,7 +287,7 @@ def _primitive_inertia(mass: float, primitive: _Primitive) -> np.ndarray:
         local = np.diag([side, side, mass * radius**2 / 2.0])
     else:
         local = np.eye(3) * (2.0 / 5.0) * mass * primitive.dims[0] ** 2
-    rotation = _rpy_to_matrix(primitive.rpy)
+    rotation = rpy_to_matrix(primitive.rpy)
     return rotation @ local @ rotation.T
 
 
