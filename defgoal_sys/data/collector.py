@@ -315,16 +315,25 @@ class FileLogging:
         self._handler.close()
 
 
-def _ensure_meta(config: CollectConfig, out_dir: Path) -> None:
-    """Writes ``meta.json`` for a new directory, or checks an existing one matches."""
-    requested = config.dataset_meta()
+def ensure_meta(requested: DatasetMeta, out_dir: Path, error_type: type[Exception] = CollectError) -> None:
+    """Writes ``meta.json`` for a new directory, or checks an existing one matches.
+
+    Args:
+        requested: The metadata this run writes.
+        out_dir: The dataset directory.
+        error_type: Exception raised on a mismatch (the calling CLI's error).
+
+    Raises:
+        error_type: If the directory holds demos without ``meta.json``, an unreadable
+            ``meta.json``, or one made with other settings.
+    """
     try:
         stored = read_meta(out_dir)
     except DatasetError as error:
-        raise CollectError(f"out_dir (--out): {error}; use a fresh --out") from error
+        raise error_type(f"out_dir (--out): {error}; use a fresh --out") from error
     if stored is None:
         if any((out_dir / DEMOS_DIR).glob("demo_*")):
-            raise CollectError(
+            raise error_type(
                 f"out_dir (--out): expected a dataset with meta.json or an empty directory, "
                 f"got demo files without meta.json in {out_dir}"
             )
@@ -332,8 +341,8 @@ def _ensure_meta(config: CollectConfig, out_dir: Path) -> None:
         return
     differences = stored.differences(requested)
     if differences:
-        raise CollectError(
-            f"out_dir (--out): {out_dir} holds a dataset collected with other settings "
+        raise error_type(
+            f"out_dir (--out): {out_dir} holds a dataset made with other settings "
             f"({'; '.join(differences)}); use another --out"
         )
 
@@ -369,7 +378,7 @@ def collect(config: CollectConfig) -> CollectSummary:
     started = time.monotonic()
     out_dir = prepare_out_dir(config.out_dir)
     with DirectoryLock(out_dir), FileLogging(out_dir / COLLECT_LOG):
-        _ensure_meta(config, out_dir)
+        ensure_meta(config.dataset_meta(), out_dir)
         remove_stale_temporaries(out_dir)
         return _CollectionRun(config, out_dir, started).execute()
 

@@ -50,6 +50,7 @@ from defgoal_sys.data.collector import (
     CollectError,
     DirectoryLock,
     FileLogging,
+    ensure_meta,
     prepare_out_dir,
     remove_stale_temporaries,
 )
@@ -65,11 +66,8 @@ from defgoal_sys.data.dataset import (
     COLLECT_LOG,
     DEMOS_DIR,
     REJECTED_LOG,
-    DatasetError,
     DatasetMeta,
     DemoDataset,
-    read_meta,
-    write_meta,
 )
 from defgoal_sys.data.hdf5_format import (
     SPLIT_TEST,
@@ -579,29 +577,6 @@ def read_directory_state(out_dir: Path) -> _DirectoryState:
     return state
 
 
-def _ensure_meta(config: ImportConfig, out_dir: Path) -> None:
-    """Writes ``meta.json`` for a new directory, or checks an existing one matches."""
-    requested = config.dataset_meta()
-    try:
-        stored = read_meta(out_dir)
-    except DatasetError as error:
-        raise RecordingImportError(f"out_dir (--out): {error}; use a fresh --out") from error
-    if stored is None:
-        if any((out_dir / DEMOS_DIR).glob("demo_*")):
-            raise RecordingImportError(
-                f"out_dir (--out): expected a dataset with meta.json or an empty directory, "
-                f"got demo files without meta.json in {out_dir}"
-            )
-        write_meta(out_dir, requested)
-        return
-    differences = stored.differences(requested)
-    if differences:
-        raise RecordingImportError(
-            f"out_dir (--out): {out_dir} holds a dataset made with other settings "
-            f"({'; '.join(differences)}); use another --out"
-        )
-
-
 def _declarations(
     sources: list[DemoSource],
 ) -> dict[str, Declaration | CloudFileError | DemoSourceError]:
@@ -662,7 +637,7 @@ def import_recordings(config: ImportConfig) -> ImportSummary:
     _check_units_given(config, sources, declared)
     out_dir = prepare_out_dir(config.out_dir)
     with DirectoryLock(out_dir), FileLogging(out_dir / COLLECT_LOG):
-        _ensure_meta(config, out_dir)
+        ensure_meta(config.dataset_meta(), out_dir, RecordingImportError)
         remove_stale_temporaries(out_dir)
         for name in ignored:
             logger.warning("%s: ignored (neither a demo directory nor an .npz file)",

@@ -102,7 +102,7 @@ def test_incompatible_rerun_locked_dir_and_unloadable_function_are_refused(
     out = tmp_path / "ds"
     assert run_cli(out, demos=2).returncode == 0
     changed = run_cli(out, "--set", "max_points=50", demos=3)
-    assert changed.returncode == 2 and "collected with other settings" in changed.stderr
+    assert changed.returncode == 2 and "made with other settings" in changed.stderr
     assert "overrides: stored {}, requested {'max_points': 50}" in changed.stderr
 
     descriptor = os.open(out / LOCK_FILE, os.O_RDWR)
