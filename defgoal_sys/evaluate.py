@@ -3,7 +3,8 @@
 * ``goal``: DefGoalNet's goal error (Chamfer, both forms, and EMD) per training-set size,
   beside the mean-goal and nearest-neighbour-demo baselines.
 * ``retraction``: the closed loop (DefGoalNet + dense predictor + DeformerNet) on the 100
-  held-out configurations; success percentage per goal model, oracle and demonstrator.
+  held-out configurations; success percentage per goal model, oracle and demonstrator
+  (``--task hand_retraction``: the hand task, plus the distance to the demonstrated goal).
 """
 
 import sys

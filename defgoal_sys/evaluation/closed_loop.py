@@ -1,7 +1,7 @@
 """Closed-loop evaluation: the learned pipeline on the held-out test configurations.
 
-For each goal model (DefGoalNet checkpoints trained on 10 demos x 5 subsets, 100 and
-1000 demos), plus the oracle goal (the demonstrator's real final shape of the same
+For each goal model (DefGoalNet checkpoints ``<task>_defgoalnet_<demos>_<subset>.pt``,
+e.g. 10 demos x 5 subsets, 100 and 1000 demos), plus the oracle goal (the demonstrator's real final shape of the same
 scene) and the scripted demonstrator itself, it runs the retraction episode on every
 test configuration and records the success percentage. Results are appended to
 ``OUT/episodes.jsonl`` one line per finished episode; a re-run skips finished
@@ -105,6 +105,13 @@ def summarise(rows: list[dict], variants: list[str]) -> dict:
         }
         if len(goal_mm):
             summary[variant]["median_goal_mean_nn_mm"] = float(np.median(goal_mm))
+        reached = [r for r in rows if r["variant"] == variant and r.get("final_to_reference_mean_nn_mm") is not None]
+        if reached:
+            # Distance (mm) of the final tissue cloud to the demonstrated goal; hand task: goal_reached.
+            summary[variant]["median_final_to_reference_mean_nn_mm"] = float(
+                np.median([r["final_to_reference_mean_nn_mm"] for r in reached]))
+            if any("goal_reached" in r for r in reached):
+                summary[variant]["goal_reached_rate"] = float(np.mean([bool(r.get("goal_reached")) for r in reached]))
     return summary
 
 
@@ -135,26 +142,31 @@ def plot(rows: list[dict], variants: list[str], path: Path) -> None:
     plt.close(figure)
 
 
-def _goal_variants(checkpoint_dir: Path) -> dict[str, Path]:
-    """Goal checkpoints named ``retraction_defgoalnet_<demos>[_<subset>].pt``."""
+def _goal_variants(checkpoint_dir: Path, task: str = "retraction") -> dict[str, Path]:
+    """Goal checkpoints named ``<task>_defgoalnet_<demos>[_<subset>].pt``."""
     variants = {}
-    for path in sorted(checkpoint_dir.glob("retraction_defgoalnet_*.pt")):
-        variants["defgoalnet_" + path.stem.removeprefix("retraction_defgoalnet_")] = path
+    for path in sorted(checkpoint_dir.glob(f"{task}_defgoalnet_*.pt")):
+        variants["defgoalnet_" + path.stem.removeprefix(f"{task}_defgoalnet_")] = path
     return variants
 
 
 def main(argv: list[str] | None = None) -> int:
     """Runs (or resumes) the evaluation."""
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.evaluate retraction", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("results/retraction_closed_loop"))
-    parser.add_argument("--test-data", type=Path, default=Path("data/retraction_test"),
-                        help="the held-out test demos (oracle goals and the demonstrator's success)")
+    parser.add_argument("--task", default="retraction", choices=("retraction", "hand_retraction"),
+                        help="which task's scenario, checkpoints and defaults")
+    parser.add_argument("--out", type=Path, default=None, help="default: results/<task>_closed_loop")
+    parser.add_argument("--test-data", type=Path, default=None,
+                        help="the held-out test demos (oracle goals and the demonstrator's success); "
+                             "default: data/<task>_test")
     parser.add_argument("--checkpoints", type=Path, default=CHECKPOINT_DIR)
     parser.add_argument("--variants", nargs="*", default=None,
                         help="subset of variants (default: every goal checkpoint, oracle, scripted)")
     parser.add_argument("--seeds", type=int, default=100, help="test configurations to run")
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE")
     args = parser.parse_args(argv)
+    args.out = args.out or Path(f"results/{args.task}_closed_loop")
+    args.test_data = args.test_data or Path(f"data/{args.task}_test")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(message)s")
     from defgoal_sys.data.dataset import DemoDataset
     from defgoal_sys.episode import run_learned_retraction
@@ -162,18 +174,20 @@ def main(argv: list[str] | None = None) -> int:
     from defgoal_sys.nets.dense_predictor import GraspPipeline
     from defgoal_sys.nets.processor import GoalPredictorPipeline
 
-    scenario = load_scenario(task="retraction", overrides=parse_overrides(args.overrides or []))
+    from defgoal_sys.services.models import checkpoint_path
+
+    scenario = load_scenario(task=args.task, overrides=parse_overrides(args.overrides or []))
     test = DemoDataset(args.test_data)
     seeds = [s for s in test.seeds if s >= TEST_SEED_OFFSET][: args.seeds]
-    goal_models = _goal_variants(args.checkpoints)
+    goal_models = _goal_variants(args.checkpoints, args.task)
     variants = args.variants or [*goal_models, "oracle", "scripted"]
     args.out.mkdir(parents=True, exist_ok=True)
     episodes_path = args.out / "episodes.jsonl"
     unknown = sorted(set(variants) - {*goal_models, "oracle", "scripted"})
     if unknown:
         parser.error(f"--variants: expected names among {[*goal_models, 'oracle', 'scripted']}, got {unknown}")
-    servo_path = args.checkpoints / "retraction_deformernet.pt"
-    grasp_path = args.checkpoints / "retraction_dense_predictor.pt"
+    servo_path = checkpoint_path(args.task, "action", args.checkpoints)
+    grasp_path = checkpoint_path(args.task, "grasp_point", args.checkpoints)
     fingerprints = variant_fingerprints(variants, goal_models, servo_path, grasp_path)
     done = _read_done(episodes_path, fingerprints)
     servo = ServoPipeline.from_checkpoint(servo_path)
