@@ -305,7 +305,8 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
             servo, control_period_s=servo_config.control_period_s, max_step_m=servo_config.max_step_m,
             small_step_m=servo_config.small_step_m, shape_tolerance_m=servo_config.shape_tolerance_m,
             max_steps=servo_config.max_steps, min_steps=servo_config.min_steps,
-            stall_steps=servo_config.stall_steps, stall_tolerance_m=servo_config.stall_tolerance_m))
+            stall_steps=servo_config.stall_steps, stall_tolerance_m=servo_config.stall_tolerance_m,
+            overshoot_tolerance_m=servo_config.overshoot_tolerance_m, return_to_best=servo_config.return_to_best))
         builder.Connect(extractor.GetOutputPort("object_cloud_W"), shape_servo.GetInputPort("object_cloud_W"))
         builder.Connect(predictor.GetOutputPort("goal_cloud_W"), shape_servo.GetInputPort("goal_cloud_W"))
         builder.Connect(tool_pose.get_output_port(0), shape_servo.GetInputPort("X_WE_measured"))

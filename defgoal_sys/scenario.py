@@ -200,6 +200,10 @@ class ServoConfig:
     # Stop when the goal distance has not improved by stall_tolerance_m in stall_steps.
     stall_steps: int = 8
     stall_tolerance_m: float = 0.001
+    # Stop when the goal distance rises this far above its best (0 = off), and then go
+    # back to the tool pose of the best distance (return_to_best).
+    overshoot_tolerance_m: float = 0.0
+    return_to_best: bool = False
     settle_time_s: float = 0.3
 
 
@@ -440,6 +444,8 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.control_period_s", servo.control_period_s, f">= time_step_s ({scenario.time_step_s})")
     if servo.stall_steps < 0 or servo.stall_tolerance_m < 0:
         _fail("servo.stall_steps/stall_tolerance_m", (servo.stall_steps, servo.stall_tolerance_m), ">= 0")
+    if not (math.isfinite(servo.overshoot_tolerance_m) and servo.overshoot_tolerance_m >= 0):
+        _fail("servo.overshoot_tolerance_m", servo.overshoot_tolerance_m, "a distance >= 0 (0 = off)")
     if servo.max_steps < 1 or servo.min_steps < 0:
         _fail("servo.max_steps/min_steps", (servo.max_steps, servo.min_steps), "max_steps >= 1, min_steps >= 0")
     if servo.settle_time_s < 0:

@@ -81,4 +81,6 @@ servo:
   min_steps: 3
   stall_steps: 8
   stall_tolerance_m: 0.001
+  overshoot_tolerance_m: 0.004 # the servo tends to carry the flap past the goal: stop 4 mm past
+  return_to_best: true         #   the best goal distance and go back to that tool pose
   settle_time_s: 0.3

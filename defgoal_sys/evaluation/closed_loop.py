@@ -7,12 +7,14 @@ test configuration and records the success percentage. Results are appended to
 ``OUT/episodes.jsonl`` one line per finished episode; a re-run skips finished
 ``(variant, seed)`` pairs, so an interrupted evaluation resumes where it stopped.
 Each row carries the weights digests of the models it ran (``models``: goal, servo and
-grasp ``weights_sha256``); a row whose digests differ from the checkpoints now in
-``--checkpoints`` (a retrained model) is stale: it is ignored and its episode run again.
+grasp ``weights_sha256``, and the scenario's digest); a row whose digests differ from the
+checkpoints now in ``--checkpoints`` (a retrained model) or from the scenario now loaded
+is stale: it is ignored and its episode run again.
 ``OUT/summary.json`` and ``OUT/success_violin.png`` are rewritten from whatever is done.
 """
 
 import argparse
+import hashlib
 import json
 import logging
 import os
@@ -23,7 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from defgoal_sys.constants import TEST_SEED_OFFSET
-from defgoal_sys.scenario import load_scenario, parse_overrides
+from defgoal_sys.scenario import load_scenario, parse_overrides, scenario_to_yaml
 
 LOGGER = logging.getLogger("defgoal_sys.evaluate.retraction")
 CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
@@ -189,6 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     servo_path = checkpoint_path(args.task, "action", args.checkpoints)
     grasp_path = checkpoint_path(args.task, "grasp_point", args.checkpoints)
     fingerprints = variant_fingerprints(variants, goal_models, servo_path, grasp_path)
+    # The scenario (with overrides) is part of what an episode ran: a changed one is stale too.
+    scenario_digest = hashlib.sha256(scenario_to_yaml(scenario).encode()).hexdigest()
+    for variant, fingerprint in fingerprints.items():
+        if variant != "scripted":
+            fingerprint["scenario"] = scenario_digest
     done = _read_done(episodes_path, fingerprints)
     servo = ServoPipeline.from_checkpoint(servo_path)
     grasp = GraspPipeline.from_checkpoint(grasp_path)

@@ -14,8 +14,9 @@ DONE_SMALL_STEP = 1.0
 DONE_SHAPE_REACHED = 2.0
 DONE_STEP_BUDGET = 3.0
 DONE_STALLED = 4.0
+DONE_OVERSHOOT = 5.0
 REASONS = {RUNNING: "running", DONE_SMALL_STEP: "small_step", DONE_SHAPE_REACHED: "shape_reached",
-           DONE_STEP_BUDGET: "step_budget", DONE_STALLED: "stalled"}
+           DONE_STEP_BUDGET: "step_budget", DONE_STALLED: "stalled", DONE_OVERSHOOT: "overshoot"}
 
 
 def _chamfer_mean_nn_m(a: np.ndarray, b: np.ndarray) -> float:
@@ -49,14 +50,18 @@ class ShapeServo(LeafSystem):
     ``max_rotation_rad``. It terminates when every predicted translation component is at
     most ``small_step_m`` (FACTS: 6 mm), when the mean nearest-neighbour distance to the
     goal is below ``shape_tolerance_m``, when that distance has not improved by
-    ``stall_tolerance_m`` for ``stall_steps`` steps, or after ``max_steps``; then it holds
-    the pose. ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
+    ``stall_tolerance_m`` for ``stall_steps`` steps, when it has risen more than
+    ``overshoot_tolerance_m`` above the best distance seen (the tool went past the goal
+    shape), or after ``max_steps``; then it holds the pose, or, with ``return_to_best``,
+    goes back to the measured tool pose at which the goal distance was smallest.
+    ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
     """
 
     def __init__(self, policy, *, control_period_s: float, max_step_m: float = 0.01,
                  max_rotation_rad: float = 0.05, small_step_m: float = 0.006,
                  shape_tolerance_m: float = 0.002, max_steps: int = 100, min_steps: int = 3,
-                 stall_steps: int = 0, stall_tolerance_m: float = 0.001, use_rotation: bool = False) -> None:
+                 stall_steps: int = 0, stall_tolerance_m: float = 0.001, overshoot_tolerance_m: float = 0.0,
+                 return_to_best: bool = False, use_rotation: bool = False) -> None:
         """Declares ports, state and the periodic update.
 
         Args:
@@ -71,6 +76,10 @@ class ShapeServo(LeafSystem):
             stall_steps: Terminate after this many steps without an improvement of the
                 goal distance by ``stall_tolerance_m`` (0 disables).
             stall_tolerance_m: Improvement that counts as progress.
+            overshoot_tolerance_m: Terminate (after ``min_steps``) when the goal distance
+                exceeds its best value by more than this (0 disables).
+            return_to_best: On termination, command the tool pose of the best goal
+                distance instead of holding the last one.
             use_rotation: Apply the predicted rotation (else hold the orientation).
         """
         super().__init__()
@@ -84,14 +93,19 @@ class ShapeServo(LeafSystem):
         self._use_rotation = bool(use_rotation)
         self._stall_steps = int(stall_steps)
         self._stall_tolerance = float(stall_tolerance_m)
+        self._overshoot_tolerance = float(overshoot_tolerance_m)
+        self._return_to_best = bool(return_to_best)
         empty = AbstractValue.Make(np.zeros((0, 3), np.float32))
         self.DeclareAbstractInputPort("object_cloud_W", empty.Clone())
         self.DeclareAbstractInputPort("goal_cloud_W", empty.Clone())
         self.DeclareAbstractInputPort("X_WE_measured", AbstractValue.Make(RigidTransform()))
         self._command_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
         self._status_index = self.DeclareDiscreteState(4)
-        # [best goal distance so far (m), step at which it was reached].
-        self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0]))
+        # [best goal distance by stall_tolerance_m steps (m), step at which it was reached,
+        #  smallest goal distance seen (m)].
+        self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0, np.inf]))
+        # Measured tool pose at the smallest goal distance.
+        self._best_pose_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
         self.DeclareStateOutputPort("X_WE_desired", self._command_index)
         self.DeclareStateOutputPort("status", self._status_index)
         self.DeclareInitializationUnrestrictedUpdateEvent(self.Initialize)
@@ -100,8 +114,9 @@ class ShapeServo(LeafSystem):
 
     def Initialize(self, context, state) -> EventStatus:
         """Starts by holding the measured pose."""
-        state.get_mutable_abstract_state(int(self._command_index)).set_value(
-            RigidTransform(self.get_input_port(2).Eval(context)))
+        X_WE = RigidTransform(self.get_input_port(2).Eval(context))
+        state.get_mutable_abstract_state(int(self._command_index)).set_value(X_WE)
+        state.get_mutable_abstract_state(int(self._best_pose_index)).set_value(RigidTransform(X_WE))
         return EventStatus.Succeeded()
 
     def _bounded(self, X_WE: RigidTransform, delta_p: np.ndarray, delta_R: np.ndarray) -> RigidTransform:
@@ -123,14 +138,21 @@ class ShapeServo(LeafSystem):
         goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
         X_WE = RigidTransform(self.get_input_port(2).Eval(context))
         error = _chamfer_mean_nn_m(current, goal) if len(current) and len(goal) else float("nan")
-        best, best_step = context.get_discrete_state(self._progress_index).value()
+        best, best_step, smallest = context.get_discrete_state(self._progress_index).value()
         if np.isfinite(error) and error < best - self._stall_tolerance:
             best, best_step = error, steps
+        if not done and np.isfinite(error) and error < smallest:
+            smallest = error
+            state.get_mutable_abstract_state(int(self._best_pose_index)).set_value(RigidTransform(X_WE))
+        was_done = bool(done)
         if not done:
             if error < self._tolerance:
                 done, reason = 1.0, DONE_SHAPE_REACHED
             elif self._stall_steps > 0 and steps - best_step >= self._stall_steps:
                 done, reason = 1.0, DONE_STALLED
+            elif (self._overshoot_tolerance > 0 and steps >= self._min_steps
+                  and error > smallest + self._overshoot_tolerance):
+                done, reason = 1.0, DONE_OVERSHOOT
             elif steps >= self._max_steps:
                 done, reason = 1.0, DONE_STEP_BUDGET
             else:
@@ -143,6 +165,9 @@ class ShapeServo(LeafSystem):
                     command = self._bounded(X_WE, delta_p, np.asarray(delta_R, float)[0])
                     state.get_mutable_abstract_state(int(self._command_index)).set_value(command)
                     steps += 1.0
+        if done and not was_done and self._return_to_best and reason != DONE_SHAPE_REACHED:
+            state.get_mutable_abstract_state(int(self._command_index)).set_value(
+                RigidTransform(context.get_abstract_state(int(self._best_pose_index)).get_value()))
         state.get_mutable_discrete_state(int(self._status_index)).set_value([steps, done, reason, error])
-        state.get_mutable_discrete_state(int(self._progress_index)).set_value([best, best_step])
+        state.get_mutable_discrete_state(int(self._progress_index)).set_value([best, best_step, smallest])
         return EventStatus.Succeeded()

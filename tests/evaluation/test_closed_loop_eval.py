@@ -48,7 +48,9 @@ def test_rows_carry_digests_and_stale_rows_rerun(setup: dict[str, Path]) -> None
                                     {"defgoalnet_10_0": setup["checkpoints"] / "retraction_defgoalnet_10_0.pt"},
                                     setup["checkpoints"] / "retraction_deformernet.pt",
                                     setup["checkpoints"] / "retraction_dense_predictor.pt")
-    assert rows[0]["models"] == expected["defgoalnet_10_0"] and len(rows[0]["models"]["goal"]) == 64
+    models = dict(rows[0]["models"])
+    assert len(models.pop("scenario")) == 64 and len(models["goal"]) == 64
+    assert models == expected["defgoalnet_10_0"]
     assert rows[1]["models"] == {"goal": None, "servo": None, "grasp": None}
     assert rows[0]["steps"] <= 3 and not rows[0]["diverged"]
     summary = json.loads((out / "summary.json").read_text())
@@ -66,6 +68,12 @@ def test_rows_carry_digests_and_stale_rows_rerun(setup: dict[str, Path]) -> None
     assert rows[2]["models"]["goal"] != rows[0]["models"]["goal"]
     done = _read_done(out / "episodes.jsonl", {"defgoalnet_10_0": rows[2]["models"]})
     assert done[("defgoalnet_10_0", TEST_SEED)] == rows[2]
+
+    # Another scenario (here one more override) makes the simulated rows stale as well.
+    assert main(["--test-data", str(setup["test"]), "--checkpoints", str(setup["checkpoints"]), "--out", str(out),
+                 "--seeds", "1", "--variants", "defgoalnet_10_0", "scripted", *COARSE, "--set", "servo.min_steps=2"]) == 0
+    rows = _rows(out)
+    assert len(rows) == 4 and rows[3]["models"]["scenario"] != rows[2]["models"]["scenario"]
 
 
 def test_unknown_variant_is_rejected(setup: dict[str, Path], capsys: pytest.CaptureFixture) -> None:

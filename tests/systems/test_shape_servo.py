@@ -1,0 +1,84 @@
+"""ShapeServo's termination rules, in a real Drake simulation of a rigidly carried cloud.
+
+The world here is exact: the tool tracks the commanded pose perfectly and the object is a
+sparse cloud translated with the tool, so its mean nearest-neighbour distance to the goal
+is exactly the tool's distance to the goal offset. The policy is a constant push along +x
+that overshoots the goal: the thing under test is the servo's stopping, not a network.
+"""
+
+import numpy as np
+import pytest
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+from defgoal_sys.systems.shape_servo import DONE_OVERSHOOT, DONE_STALLED, REASONS, ShapeServo
+
+BASE = np.array([[x, y, 0.0] for x in (0.0, 0.5) for y in (0.0, 0.5)], np.float32)  # 0.5 m apart
+GOAL_OFFSET_X = 0.0535
+
+
+class CarriedCloud(LeafSystem):
+    """Measured tool pose = commanded pose; object cloud = BASE moved with the tool."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.DeclareAbstractInputPort("X_WE_desired", AbstractValue.Make(RigidTransform()))
+        self.DeclareAbstractOutputPort("X_WE_measured", lambda: AbstractValue.Make(RigidTransform()), self.CalcPose)
+        self.DeclareAbstractOutputPort("object_cloud_W", lambda: AbstractValue.Make(np.zeros((0, 3), np.float32)),
+                                       self.CalcCloud)
+
+    def CalcPose(self, context, output) -> None:
+        output.set_value(RigidTransform(self.get_input_port(0).Eval(context)))
+
+    def CalcCloud(self, context, output) -> None:
+        output.set_value((BASE + self.get_input_port(0).Eval(context).translation()).astype(np.float32))
+
+
+class ConstantPush:
+    """Always predicts a 1 cm step along +x (it never stops by itself)."""
+
+    def predict(self, current_W, goal_W, p_manip_W):
+        return np.array([[0.01, 0.0, 0.0]]), np.eye(3)[None]
+
+
+def _run(**options) -> tuple[float, str]:
+    builder = DiagramBuilder()
+    servo = builder.AddSystem(ShapeServo(ConstantPush(), control_period_s=0.1, max_step_m=0.01, small_step_m=0.001,
+                                         shape_tolerance_m=0.002, max_steps=30, min_steps=1, **options))
+    world = builder.AddSystem(CarriedCloud())
+    builder.Connect(servo.GetOutputPort("X_WE_desired"), world.get_input_port(0))
+    builder.Connect(world.GetOutputPort("X_WE_measured"), servo.GetInputPort("X_WE_measured"))
+    builder.Connect(world.GetOutputPort("object_cloud_W"), servo.GetInputPort("object_cloud_W"))
+    goal = builder.AddSystem(_Constant((BASE + [GOAL_OFFSET_X, 0.0, 0.0]).astype(np.float32)))
+    builder.Connect(goal.get_output_port(0), servo.GetInputPort("goal_cloud_W"))
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(3.5)
+    context = servo.GetMyContextFromRoot(simulator.get_context())
+    steps, done, reason, _ = servo.GetOutputPort("status").Eval(context)
+    assert done == 1.0
+    return float(servo.GetOutputPort("X_WE_desired").Eval(context).translation()[0]), REASONS[float(reason)]
+
+
+class _Constant(LeafSystem):
+    def __init__(self, cloud: np.ndarray) -> None:
+        super().__init__()
+        self._cloud = cloud
+        self.DeclareAbstractOutputPort("cloud", lambda: AbstractValue.Make(np.zeros((0, 3), np.float32)),
+                                       lambda context, output: output.set_value(self._cloud))
+
+
+def test_overshoot_stops_and_returns_to_the_best_pose():
+    x_final, reason = _run(overshoot_tolerance_m=0.004, return_to_best=True)
+    assert reason == REASONS[DONE_OVERSHOOT]
+    # Errors 53.5, 43.5, ..., 3.5 mm (x = 5 cm), 6.5, 16.5 mm: stop there, go back to x = 5 cm.
+    assert x_final == pytest.approx(0.05, abs=1e-9)
+
+
+def test_without_return_the_servo_holds_where_it_stopped():
+    x_final, reason = _run(overshoot_tolerance_m=0.004)
+    assert reason == REASONS[DONE_OVERSHOOT] and x_final == pytest.approx(0.07, abs=1e-9)
+    # Overshoot detection off: only the stall rule stops the runaway push, far past the goal.
+    x_final, reason = _run(stall_steps=3)
+    assert reason == REASONS[DONE_STALLED] and x_final > 0.07
