@@ -51,8 +51,9 @@ class ShapeServo(LeafSystem):
     most ``small_step_m`` (FACTS: 6 mm), when the mean nearest-neighbour distance to the
     goal is below ``shape_tolerance_m``, when that distance has not improved by
     ``stall_tolerance_m`` for ``stall_steps`` steps, when it has risen more than
-    ``overshoot_tolerance_m`` above the best distance seen (the tool went past the goal
-    shape), or after ``max_steps``; then it holds the pose, or, with ``return_to_best``,
+    ``overshoot_tolerance_m`` above the best distance seen after that best had come
+    ``overshoot_tolerance_m`` below the first distance (the tool approached the goal shape
+    and went past it), or after ``max_steps``; then it holds the pose, or, with ``return_to_best``,
     goes back to the measured tool pose at which the goal distance was smallest.
     ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
     """
@@ -102,8 +103,8 @@ class ShapeServo(LeafSystem):
         self._command_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
         self._status_index = self.DeclareDiscreteState(4)
         # [best goal distance by stall_tolerance_m steps (m), step at which it was reached,
-        #  smallest goal distance seen (m)].
-        self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0, np.inf]))
+        #  smallest goal distance seen (m), first goal distance measured (m)].
+        self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0, np.inf, np.nan]))
         # Measured tool pose at the smallest goal distance.
         self._best_pose_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
         self.DeclareStateOutputPort("X_WE_desired", self._command_index)
@@ -138,7 +139,9 @@ class ShapeServo(LeafSystem):
         goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
         X_WE = RigidTransform(self.get_input_port(2).Eval(context))
         error = _chamfer_mean_nn_m(current, goal) if len(current) and len(goal) else float("nan")
-        best, best_step, smallest = context.get_discrete_state(self._progress_index).value()
+        best, best_step, smallest, first = context.get_discrete_state(self._progress_index).value()
+        if np.isnan(first) and np.isfinite(error):
+            first = error
         if np.isfinite(error) and error < best - self._stall_tolerance:
             best, best_step = error, steps
         if not done and np.isfinite(error) and error < smallest:
@@ -151,6 +154,7 @@ class ShapeServo(LeafSystem):
             elif self._stall_steps > 0 and steps - best_step >= self._stall_steps:
                 done, reason = 1.0, DONE_STALLED
             elif (self._overshoot_tolerance > 0 and steps >= self._min_steps
+                  and smallest < first - self._overshoot_tolerance
                   and error > smallest + self._overshoot_tolerance):
                 done, reason = 1.0, DONE_OVERSHOOT
             elif steps >= self._max_steps:
@@ -169,5 +173,5 @@ class ShapeServo(LeafSystem):
             state.get_mutable_abstract_state(int(self._command_index)).set_value(
                 RigidTransform(context.get_abstract_state(int(self._best_pose_index)).get_value()))
         state.get_mutable_discrete_state(int(self._status_index)).set_value([steps, done, reason, error])
-        state.get_mutable_discrete_state(int(self._progress_index)).set_value([best, best_step, smallest])
+        state.get_mutable_discrete_state(int(self._progress_index)).set_value([best, best_step, smallest, first])
         return EventStatus.Succeeded()

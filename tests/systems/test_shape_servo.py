@@ -43,9 +43,20 @@ class ConstantPush:
         return np.array([[0.01, 0.0, 0.0]]), np.eye(3)[None]
 
 
-def _run(**options) -> tuple[float, str]:
+class AwayThenPush:
+    """Backs off 3 cm along -x first (the goal distance rises), then pushes along +x."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def predict(self, current_W, goal_W, p_manip_W):
+        self.calls += 1
+        return np.array([[-0.01 if self.calls <= 3 else 0.01, 0.0, 0.0]]), np.eye(3)[None]
+
+
+def _run(policy=None, **options) -> tuple[float, str]:
     builder = DiagramBuilder()
-    servo = builder.AddSystem(ShapeServo(ConstantPush(), control_period_s=0.1, max_step_m=0.01, small_step_m=0.001,
+    servo = builder.AddSystem(ShapeServo(policy or ConstantPush(), control_period_s=0.1, max_step_m=0.01, small_step_m=0.001,
                                          shape_tolerance_m=0.002, max_steps=30, min_steps=1, **options))
     world = builder.AddSystem(CarriedCloud())
     builder.Connect(servo.GetOutputPort("X_WE_desired"), world.get_input_port(0))
@@ -82,3 +93,8 @@ def test_without_return_the_servo_holds_where_it_stopped():
     # Overshoot detection off: only the stall rule stops the runaway push, far past the goal.
     x_final, reason = _run(stall_steps=3)
     assert reason == REASONS[DONE_STALLED] and x_final > 0.07
+
+
+def test_a_rise_before_any_approach_is_not_an_overshoot():
+    x_final, reason = _run(AwayThenPush(), overshoot_tolerance_m=0.004, return_to_best=True)
+    assert reason == REASONS[DONE_OVERSHOOT] and x_final == pytest.approx(0.05, abs=1e-9)
