@@ -68,6 +68,7 @@ from defgoal_sys.nets.dense_predictor import (
     select_grasp_points,
 )
 from defgoal_sys.nets.errors import ConfigError, NetInputError
+from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.nets.processor import CloudNormalizer
 from defgoal_sys.ops.chamfer import chamfer_distance
 
@@ -481,7 +482,9 @@ def run_training(model: nn.Module, spec: TrainingSpec, options: LoopOptions) -> 
                 window = []
             if spec.validate is not None and (state.step % val_every == 0 or state.step == options.steps):
                 model.eval()
-                with torch.no_grad():
+                # The reference (batched) path, like training: validation numbers do not
+                # depend on the per-sample inference fast path.
+                with torch.no_grad(), reference_inference(model):
                     entry.update({"step": state.step, **spec.validate(model)})
             if entry:
                 state.history.append(entry)
