@@ -72,6 +72,7 @@ from pydrake.multibody.tree import (
 
 from defgoal_sys.scene.mesh_io import atomic_write_text
 from defgoal_sys.scene.rotations import rpy_to_matrix
+from defgoal_sys.scene.urdf_text import format_number, format_vector, geometry_xml
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -341,22 +342,10 @@ def _tool_joints() -> list[_Joint]:
     ]
 
 
-def _fmt(value: float) -> str:
-    """Float text with 15 significant digits; |x| < 1e-14 (rotation noise) becomes 0."""
-    number = float(value)
-    if abs(number) < 1e-14:
-        return "0"
-    return repr(float(f"{number:.15g}"))
-
-
-def _vec(values: Sequence[float]) -> str:
-    return " ".join(_fmt(value) for value in values)
 
 
 def _geometry_xml(shape: _Shape) -> str:
-    if shape.kind == "box":
-        return f'<box size="{_vec(shape.dims)}"/>'
-    return f'<cylinder radius="{_fmt(shape.dims[0])}" length="{_fmt(shape.dims[1])}"/>'
+    return geometry_xml(shape.kind, shape.dims)
 
 
 def _link_xml(link: _Link) -> list[str]:
@@ -365,17 +354,17 @@ def _link_xml(link: _Link) -> list[str]:
         inertia = _shape_inertia(link.mass, link.inertial)
         lines += [
             "    <inertial>",
-            f'      <origin xyz="{_vec(link.inertial.xyz)}" rpy="0 0 0"/>',
-            f'      <mass value="{_fmt(link.mass)}"/>',
-            f'      <inertia ixx="{_fmt(inertia[0, 0])}" ixy="{_fmt(inertia[0, 1])}" '
-            f'ixz="{_fmt(inertia[0, 2])}" iyy="{_fmt(inertia[1, 1])}" '
-            f'iyz="{_fmt(inertia[1, 2])}" izz="{_fmt(inertia[2, 2])}"/>',
+            f'      <origin xyz="{format_vector(link.inertial.xyz)}" rpy="0 0 0"/>',
+            f'      <mass value="{format_number(link.mass)}"/>',
+            f'      <inertia ixx="{format_number(inertia[0, 0])}" ixy="{format_number(inertia[0, 1])}" '
+            f'ixz="{format_number(inertia[0, 2])}" iyy="{format_number(inertia[1, 1])}" '
+            f'iyz="{format_number(inertia[1, 2])}" izz="{format_number(inertia[2, 2])}"/>',
             "    </inertial>",
         ]
     for index, visual in enumerate(link.visuals):
         lines += [
             f'    <visual name="{link.name}_visual_{index}">',
-            f'      <origin xyz="{_vec(visual.xyz)}" rpy="{_vec(visual.rpy)}"/>',
+            f'      <origin xyz="{format_vector(visual.xyz)}" rpy="{format_vector(visual.rpy)}"/>',
             f"      <geometry>{_geometry_xml(visual)}</geometry>",
             f'      <material name="{visual.material}"/>',
             "    </visual>",
@@ -389,14 +378,14 @@ def _joint_xml(joint: _Joint) -> list[str]:
         f'  <joint name="{joint.name}" type="{joint.kind}">',
         f'    <parent link="{joint.parent}"/>',
         f'    <child link="{joint.child}"/>',
-        f'    <origin xyz="{_vec(joint.xyz)}" rpy="{_vec(joint.rpy)}"/>',
+        f'    <origin xyz="{format_vector(joint.xyz)}" rpy="{format_vector(joint.rpy)}"/>',
     ]
     if joint.limits is not None:
         lower, upper, effort, velocity = joint.limits
         lines += [
-            f'    <axis xyz="{_vec(joint.axis)}"/>',
-            f'    <limit lower="{_fmt(lower)}" upper="{_fmt(upper)}" effort="{_fmt(effort)}" '
-            f'velocity="{_fmt(velocity)}"/>',
+            f'    <axis xyz="{format_vector(joint.axis)}"/>',
+            f'    <limit lower="{format_number(lower)}" upper="{format_number(upper)}" effort="{format_number(effort)}" '
+            f'velocity="{format_number(velocity)}"/>',
         ]
     lines.append("  </joint>")
     return lines
@@ -411,7 +400,7 @@ def _transmission_xml(joint_name: str) -> list[str]:
         "    </joint>",
         f'    <actuator name="{joint_name}_actuator">',
         "      <mechanicalReduction>1</mechanicalReduction>",
-        f'      <drake:rotor_inertia value="{_fmt(REFLECTED_INERTIA[joint_name])}"/>',
+        f'      <drake:rotor_inertia value="{format_number(REFLECTED_INERTIA[joint_name])}"/>',
         '      <drake:gear_ratio value="1"/>',
         "    </actuator>",
         "  </transmission>",
@@ -452,7 +441,7 @@ def baxter_urdf_text(robot_name: str = BAXTER_ROBOT_NAME) -> str:
         f'<robot name="{robot_name}" xmlns:drake="{DRAKE_XML_NAMESPACE}">',
     ]
     for name, rgba in _MATERIALS.items():
-        lines += [f'  <material name="{name}">', f'    <color rgba="{_vec(rgba)}"/>',
+        lines += [f'  <material name="{name}">', f'    <color rgba="{format_vector(rgba)}"/>',
                   "  </material>"]
     for link in links:
         lines += _link_xml(link)

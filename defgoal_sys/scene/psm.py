@@ -63,6 +63,7 @@ from pydrake.multibody.tree import (
 
 from defgoal_sys.scene.mesh_io import atomic_write_text
 from defgoal_sys.scene.rotations import rot_x, rot_z, rpy_to_matrix
+from defgoal_sys.scene.urdf_text import format_number, format_vector, geometry_xml
 
 _LOGGER = logging.getLogger(__name__)
 
@@ -291,24 +292,10 @@ def _primitive_inertia(mass: float, primitive: _Primitive) -> np.ndarray:
     return rotation @ local @ rotation.T
 
 
-def _fmt(value: float) -> str:
-    """Float text with 15 significant digits; |x| < 1e-14 (rotation noise) becomes 0."""
-    number = float(value)
-    if abs(number) < 1e-14:
-        return "0"
-    return repr(float(f"{number:.15g}"))
-
-
-def _vec(values: Sequence[float]) -> str:
-    return " ".join(_fmt(value) for value in values)
 
 
 def _geometry_xml(primitive: _Primitive) -> str:
-    if primitive.shape == "box":
-        return f'<box size="{_vec(primitive.dims)}"/>'
-    if primitive.shape == "cylinder":
-        return f'<cylinder radius="{_fmt(primitive.dims[0])}" length="{_fmt(primitive.dims[1])}"/>'
-    return f'<sphere radius="{_fmt(primitive.dims[0])}"/>'
+    return geometry_xml(primitive.shape, primitive.dims)
 
 
 def _link_xml(link: _LinkSpec) -> list[str]:
@@ -317,17 +304,17 @@ def _link_xml(link: _LinkSpec) -> list[str]:
         inertia = _primitive_inertia(link.mass, link.inertial)
         lines += [
             "    <inertial>",
-            f'      <origin xyz="{_vec(link.inertial.xyz)}" rpy="0 0 0"/>',
-            f'      <mass value="{_fmt(link.mass)}"/>',
-            f'      <inertia ixx="{_fmt(inertia[0, 0])}" ixy="{_fmt(inertia[0, 1])}" '
-            f'ixz="{_fmt(inertia[0, 2])}" iyy="{_fmt(inertia[1, 1])}" '
-            f'iyz="{_fmt(inertia[1, 2])}" izz="{_fmt(inertia[2, 2])}"/>',
+            f'      <origin xyz="{format_vector(link.inertial.xyz)}" rpy="0 0 0"/>',
+            f'      <mass value="{format_number(link.mass)}"/>',
+            f'      <inertia ixx="{format_number(inertia[0, 0])}" ixy="{format_number(inertia[0, 1])}" '
+            f'ixz="{format_number(inertia[0, 2])}" iyy="{format_number(inertia[1, 1])}" '
+            f'iyz="{format_number(inertia[1, 2])}" izz="{format_number(inertia[2, 2])}"/>',
             "    </inertial>",
         ]
     for index, visual in enumerate(link.visuals):
         lines += [
             f'    <visual name="{link.name}_visual_{index}">',
-            f'      <origin xyz="{_vec(visual.xyz)}" rpy="{_vec(visual.rpy)}"/>',
+            f'      <origin xyz="{format_vector(visual.xyz)}" rpy="{format_vector(visual.rpy)}"/>',
             f"      <geometry>{_geometry_xml(visual)}</geometry>",
             f'      <material name="{visual.material}"/>',
             "    </visual>",
@@ -342,14 +329,14 @@ def _joint_xml(name: str, kind: str, parent: str, child: str, xyz: Sequence[floa
         f'  <joint name="{name}" type="{kind}">',
         f'    <parent link="{parent}"/>',
         f'    <child link="{child}"/>',
-        f'    <origin xyz="{_vec(xyz)}" rpy="{_vec(rpy)}"/>',
+        f'    <origin xyz="{format_vector(xyz)}" rpy="{format_vector(rpy)}"/>',
     ]
     if limits is not None:
         lower, upper, effort, velocity = limits
         lines += [
             '    <axis xyz="0 0 1"/>',
-            f'    <limit lower="{_fmt(lower)}" upper="{_fmt(upper)}" effort="{_fmt(effort)}" '
-            f'velocity="{_fmt(velocity)}"/>',
+            f'    <limit lower="{format_number(lower)}" upper="{format_number(upper)}" effort="{format_number(effort)}" '
+            f'velocity="{format_number(velocity)}"/>',
         ]
     lines.append("  </joint>")
     return lines
@@ -365,7 +352,7 @@ def _transmission_xml(joint_name: str) -> list[str]:
         "    </joint>",
         f'    <actuator name="{joint_name}_actuator">',
         "      <mechanicalReduction>1</mechanicalReduction>",
-        f'      <drake:rotor_inertia value="{_fmt(reflected)}"/>',
+        f'      <drake:rotor_inertia value="{format_number(reflected)}"/>',
         '      <drake:gear_ratio value="1"/>',
         "    </actuator>",
         "  </transmission>",
@@ -392,7 +379,7 @@ def psm_urdf_text(robot_name: str = PSM_ROBOT_NAME) -> str:
         f'<robot name="{robot_name}" xmlns:drake="{DRAKE_XML_NAMESPACE}">',
     ]
     for name, rgba in _MATERIALS.items():
-        lines += [f'  <material name="{name}">', f'    <color rgba="{_vec(rgba)}"/>',
+        lines += [f'  <material name="{name}">', f'    <color rgba="{format_vector(rgba)}"/>',
                   "  </material>"]
     for link in _link_specs():
         lines += _link_xml(link)
