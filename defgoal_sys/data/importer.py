@@ -108,24 +108,12 @@ class RecordingImportError(CollectError):
     """Invalid import settings or an unusable ``--from``/``--out`` (CLI exit status 2)."""
 
 
-class DemoSourceError(ValueError):
+class DemoSourceError(CloudFileError):
     """One recorded demonstration cannot be imported (it is reported and skipped).
 
-    Attributes:
-        path: The offending file (or the demo's directory / ``.npz``).
-        problem: What is wrong (expected vs got), without the path.
+    Same fields as :class:`CloudFileError`; ``path`` may also be the demo's directory or
+    ``.npz``.
     """
-
-    def __init__(self, path: str | Path, problem: str) -> None:
-        """Builds the error; ``str(error)`` is ``"<path>: <problem>"``.
-
-        Args:
-            path: The offending file.
-            problem: What is wrong with it.
-        """
-        self.path = Path(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
 
 
 def _split_seed_range(split: str) -> tuple[int, int]:

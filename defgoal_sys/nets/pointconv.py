@@ -458,16 +458,28 @@ class PointConvSetAbstraction(nn.Module):
                 next_sq = torch.gather(
                     centroid_rows, 2, centroid_index.unsqueeze(1).expand(-1, centroid_index.shape[1], -1)
                 )
-            neighbour_index = smallest_indices(centroid_rows, self.config.k)
-            grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
-            geometry = LayerGeometry(
-                new_xyz=new_xyz,
-                centroid_index=centroid_index,
-                neighbour_index=neighbour_index,
-                relative_xyz=index_rows(xyz, neighbour_index) - new_xyz.unsqueeze(2),
-                density_input=(grouped_density / grouped_density.amax(-1, keepdim=True)).unsqueeze(-1),
-            )
-            return geometry, next_sq
+            return self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density), next_sq
+
+    def _grouping(self, xyz: torch.Tensor, new_xyz: torch.Tensor, centroid_index: torch.Tensor | None,
+                  centroid_rows: torch.Tensor, inverse_density: torch.Tensor) -> LayerGeometry:
+        """kNN groups of the centroids and their relative coordinates and densities.
+
+        Args:
+            xyz: ``(B, N, 3)`` layer input coordinates.
+            new_xyz: ``(B, S, 3)`` centroids.
+            centroid_index: ``(B, S)`` centroid indices, or ``None`` when every point is one.
+            centroid_rows: ``(B, S, N)`` squared distances of the centroids to every point.
+            inverse_density: ``(B, N)`` inverse kernel density of every point.
+        """
+        neighbour_index = smallest_indices(centroid_rows, self.config.k)
+        grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
+        return LayerGeometry(
+            new_xyz=new_xyz,
+            centroid_index=centroid_index,
+            neighbour_index=neighbour_index,
+            relative_xyz=index_rows(xyz, neighbour_index) - new_xyz.unsqueeze(2),
+            density_input=(grouped_density / grouped_density.amax(-1, keepdim=True)).unsqueeze(-1),
+        )
 
     def _geometry_fast(
         self, xyz: torch.Tensor, sq_distances: torch.Tensor | None = None
@@ -511,16 +523,7 @@ class PointConvSetAbstraction(nn.Module):
                 for item in range(batch_size):
                     torch.index_select(sq_distances[item], 0, centroid_index[item], out=centroid_rows[item])
                     torch.index_select(centroid_rows[item], 1, centroid_index[item], out=next_sq[item])
-            neighbour_index = smallest_indices(centroid_rows, self.config.k)
-            grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
-            geometry = LayerGeometry(
-                new_xyz=new_xyz,
-                centroid_index=centroid_index,
-                neighbour_index=neighbour_index,
-                relative_xyz=index_rows(xyz, neighbour_index) - new_xyz.unsqueeze(2),
-                density_input=(grouped_density / grouped_density.amax(-1, keepdim=True)).unsqueeze(-1),
-            )
-            return geometry, next_sq
+            return self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density), next_sq
 
     def _fast_geometry_applies(self, xyz: torch.Tensor) -> bool:
         """Whether :meth:`_geometry_fast` may replace :meth:`geometry` for this call."""
