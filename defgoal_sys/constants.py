@@ -18,6 +18,7 @@ LABEL_KIDNEY = 20
 LABEL_ROBOT = 30
 LABEL_CONTEXT_OTHER = 40
 LABEL_HAND = 50
+LABEL_CYLINDER = 60
 
 # Zenoh key expressions: f"{KEY_PREFIX}/{task}/{service}".
 KEY_PREFIX = "defgoal"

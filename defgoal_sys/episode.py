@@ -2,7 +2,8 @@
 
 The runner advances the simulator one control period at a time, watches for divergence
 (solver failure, NaN, exploding velocities) and for the policy's termination, then lets
-the scene settle and measures success on the full tissue mesh and on the camera cloud.
+the scene settle and measures success on the full tissue mesh and on the camera cloud
+(the task diagram's ``success_fn``: the wrapping task's coverage on the mesh only).
 A diverged simulation ends the episode with ``diverged: true`` and a reason; it never
 escapes as a traceback.
 """
@@ -23,7 +24,7 @@ from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
 from defgoal_sys.client import ClientError
-from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram, TaskDiagram
+from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram, MakeWrappingDiagram, TaskDiagram
 from defgoal_sys.scenario import Scenario
 from defgoal_sys.tasks.retraction import RetractionParams, success_percentage
 from defgoal_sys.tasks.scenes import sample_task_params
@@ -43,8 +44,9 @@ class EpisodeResult:
         task: Task name.
         policy: Policy name (``scripted``, ``learned``, ``zenoh``).
         seed: Scene seed.
-        success_percentage: Share of final tissue mesh vertices beyond the target plane (%).
-        success_percentage_cloud: The same on the final camera cloud (%).
+        success_percentage: Share of final tissue mesh vertices beyond the target plane (%);
+            wrapping: the coverage percentage.
+        success_percentage_cloud: The same on the final camera cloud (%); wrapping: NaN.
         sim_time_s: Simulated seconds.
         wall_time_s: Wall-clock seconds of the whole episode (build included).
         n_tetrahedra: Tissue tetrahedra.
@@ -105,8 +107,12 @@ class EpisodeArtifacts:
         recorded_tool_poses_W: (R, 4, 4) measured tool-tip poses at the recorded clouds
             (``waypoint_clouds[i]`` was taken at ``recorded_tool_poses_W[i]``).
         goal_cloud_W: (K, 3) the goal the policy servoed to (learned policies), else empty.
-        joint_positions: (S, nq) measured robot joint positions per control step (PSM 7, Baxter 15).
+        joint_positions: (S, nq) measured robot joint positions per control step (PSM 7, Baxter 15;
+            several arms: concatenated in arm order).
         policy_status: (S, D) the policy's ``status`` output per control step.
+        arm_grasp_points_W: Several arms only: arm name -> (3,) its manipulation point.
+        arm_tool_tip_trajectories_W: Several arms only: arm name -> (S, 3) its commanded
+            tool-tip positions per control step.
     """
 
     initial_object_cloud: np.ndarray
@@ -120,6 +126,8 @@ class EpisodeArtifacts:
     goal_cloud_W: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3), np.float32))
     joint_positions: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 7)))
     policy_status: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    arm_grasp_points_W: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    arm_tool_tip_trajectories_W: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 class Divergence(RuntimeError):
@@ -195,7 +203,11 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     trajectory = []
     reason, diverged, steps = "step_budget", False, 0
     sim_start = time.perf_counter()
-    x_we_port = task.policy.GetOutputPort("X_WE_desired")
+    arms = task.arms
+    arm_ports = [task.policy.GetOutputPort(arm.policy_port_name) for arm in arms] if arms else \
+        [task.policy.GetOutputPort("X_WE_desired")]
+    instances = [arm.robot.model_instance for arm in arms] if arms else [task.robot.model_instance]
+    arm_trajectories = [[] for _ in arm_ports]
     status_port = task.policy.GetOutputPort("status")
     joints, statuses = [], []
     policy_context = task.policy.GetMyContextFromRoot(context)
@@ -203,8 +215,11 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         for step in range(max_steps + 1):
             simulator.AdvanceTo(context.get_time() + control_period_s)
             check_tissue_state(task, plant.GetMyContextFromRoot(context))
-            trajectory.append(x_we_port.Eval(policy_context).translation().copy())
-            joints.append(plant.GetPositions(plant.GetMyContextFromRoot(context), task.robot.model_instance).copy())
+            for port, arm_trajectory in zip(arm_ports, arm_trajectories):
+                arm_trajectory.append(port.Eval(policy_context).translation().copy())
+            trajectory.append(arm_trajectories[0][-1])
+            plant_context = plant.GetMyContextFromRoot(context)
+            joints.append(np.concatenate([plant.GetPositions(plant_context, instance) for instance in instances]))
             statuses.append(np.array(status_port.Eval(policy_context), float))
             steps, done, why = status_fn(context)
             if progress is not None:
@@ -233,8 +248,12 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         cloud_success = float("nan")
     else:
         final_cloud = _clouds(task, context)[0]
-        mesh_success = success_percentage(vertices, task.layout)
-        cloud_success = success_percentage(final_cloud, task.layout)
+        if task.success_fn is None:
+            mesh_success = success_percentage(vertices, task.layout)
+            cloud_success = success_percentage(final_cloud, task.layout)
+        else:
+            mesh_success = float(task.success_fn(vertices))
+            cloud_success = float(task.cloud_success_fn(final_cloud)) if task.cloud_success_fn else float("nan")
     waypoint_clouds.append(final_cloud)
     tool_poses.append(_tool_pose(task, context))
     result = EpisodeResult(
@@ -243,12 +262,18 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         wall_time_s=0.0, n_tetrahedra=task.tissue.num_tetrahedra, diverged=diverged, reason=reason,
         steps=int(steps), sim_wall_time_s=sim_wall)
     result.wall_time_s = time.perf_counter() - start
+    joint_count = sum(arm.q0.size for arm in arms) if arms else task.q0.size
     artifacts = EpisodeArtifacts(
         initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
         waypoint_clouds=waypoint_clouds, final_vertices_W=vertices, grasp_point_W=task.grasp_point_W.copy(),
         tool_tip_trajectory_W=np.array(trajectory).reshape(-1, 3),
-        recorded_tool_poses_W=np.array(tool_poses), joint_positions=np.array(joints).reshape(len(joints), task.q0.size),
+        recorded_tool_poses_W=np.array(tool_poses),
+        joint_positions=np.array(joints).reshape(len(joints), joint_count),
         policy_status=np.array(statuses))
+    if len(arms) > 1:
+        artifacts.arm_grasp_points_W = {arm.name: arm.grasp_point_W.copy() for arm in arms}
+        artifacts.arm_tool_tip_trajectories_W = {
+            arm.name: np.array(arm_trajectory).reshape(-1, 3) for arm, arm_trajectory in zip(arms, arm_trajectories)}
     return result, artifacts
 
 
@@ -284,18 +309,69 @@ def run_scripted_retraction(scenario: Scenario, seed: int, *, meshcat: Meshcat |
     Returns:
         ``(result, artifacts, params)``.
     """
-    start = time.perf_counter()
     params = sample_task_params(scenario, seed)
+    result, artifacts, _ = _run_scripted(scenario, seed, params, MakeRetractionDiagram, scripted_status_fn,
+                                         meshcat=meshcat, progress=progress)
+    return result, artifacts, params
+
+
+def _run_scripted(scenario: Scenario, seed: int, params, make_diagram, make_status_fn, *,
+                  meshcat: Meshcat | None, progress) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram]:
+    """Builds ``make_diagram(scenario, params, ...)`` and runs its scripted policy to the end.
+
+    Returns:
+        ``(result, artifacts, task)`` with ``build_time_s`` and ``wall_time_s`` (from
+        the diagram build on) filled in.
+    """
+    start = time.perf_counter()
     with episode_workdir() as workdir:
-        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
+        task = make_diagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
         build_time = time.perf_counter() - start
         demo = scenario.demonstrator
         result, artifacts = run_episode(
             task, seed=seed, policy_name="scripted", max_steps=task.policy.num_waypoints + 2,
             control_period_s=demo.control_period_s, settle_time_s=demo.settle_time_s,
-            status_fn=scripted_status_fn(task), progress=progress)
+            status_fn=make_status_fn(task), progress=progress)
     result.build_time_s = build_time
     result.wall_time_s = time.perf_counter() - start
+    return result, artifacts, task
+
+
+def path_status_fn(task: TaskDiagram):
+    """Reads a scripted demonstrator that walks its whole path: ``(steps, done, "path_end")``."""
+    port = task.policy.GetOutputPort("status")
+
+    def status(context):
+        steps, done, _, _ = port.Eval(task.policy.GetMyContextFromRoot(context))
+        return int(steps), bool(done), "path_end"
+
+    return status
+
+
+def run_scripted_wrapping(scenario: Scenario, seed: int, *, meshcat: Meshcat | None = None,
+                          progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
+    """Samples a wrapping scene and runs the bimanual scripted demonstrator on it.
+
+    ``result.success_percentage`` is the final coverage percentage (also in
+    ``result.extra["coverage_percentage"]``); ``success_percentage_cloud`` is NaN (the
+    coverage is measured on the mesh surface, not on a cloud).
+
+    Args:
+        scenario: The wrapping scenario.
+        seed: Scene seed.
+        meshcat: Optional live visualisation.
+        progress: Optional ``f(step, max_steps)``.
+
+    Returns:
+        ``(result, artifacts, params)`` (:class:`defgoal_sys.tasks.wrapping.WrappingParams`).
+    """
+    from defgoal_sys.tasks.wrapping import sample_wrapping_params
+
+    params = sample_wrapping_params(scenario, seed)
+    result, artifacts, task = _run_scripted(scenario, seed, params, MakeWrappingDiagram, path_status_fn,
+                                            meshcat=meshcat, progress=progress)
+    result.extra["coverage_percentage"] = result.success_percentage
+    result.extra["arm_names"] = [arm.name for arm in task.arms]
     return result, artifacts, params
 
 

@@ -140,6 +140,68 @@ class HandSceneConfig:
 
 
 @dataclasses.dataclass
+class WrappingArmConfig:
+    """One PSM of the bimanual wrapping task: its name and remote centre of motion.
+
+    The arm's model instance is ``psm_<name>``, its ports end in ``_<name>`` (e.g.
+    ``X_WE_desired_left``). PD gains and the grasp radius come from the ``psm`` block.
+    """
+
+    name: str = "left"
+    rcm_xyz_m: list[float] = dataclasses.field(default_factory=lambda: [0.0, -0.06, 0.19])
+    rcm_rpy_deg: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+def _default_wrapping_arms() -> list[WrappingArmConfig]:
+    return [WrappingArmConfig(name="left", rcm_xyz_m=[0.0, -0.06, 0.19]),
+            WrappingArmConfig(name="right", rcm_xyz_m=[0.0, 0.06, 0.19])]
+
+
+@dataclasses.dataclass
+class WrappingConfig:
+    """Tissue wrapping (``task: wrapping``, paper Sec. V-B-2): a layer wrapped round a tube.
+
+    The tissue lies flat on the base; the rigid cylinder lies across its middle, axis along
+    the tissue's width (``tissue_width_m`` = the cylinder's length); two PSMs grasp the
+    middles of the two far edges (parallel to the axis) and carry them up and over the
+    tube. Material, mesh resolution and damping come from the ``tissue`` block. Unused by
+    the other tasks.
+    """
+
+    cylinder_radius_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.010, 0.015))
+    # Along the cylinder axis (= the cylinder's length).
+    tissue_width_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.10, 0.20))
+    # Across the axis, far edge to far edge.
+    tissue_length_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.15, 0.17))
+    tissue_thickness_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.014, 0.016))
+    # Pose of the cylinder (and the tissue under it) on the base.
+    yaw_deg: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-30.0, 30.0))
+    offset_x_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.01, 0.01))
+    offset_y_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.01, 0.01))
+    # Gap between the tissue's top face and the cylinder's bottom at rest.
+    cylinder_clearance_m: float = 5.0e-4
+    # Cylinder contact (compliant hydroelastic, FACTS.md section 5).
+    hydroelastic_modulus_pa: float = 1.0e7
+    hunt_crossley_dissipation_s_m: float = 5.0
+    friction: float = 0.3
+    margin_m: float = 2.0e-4
+    resolution_hint_m: float = 0.004
+    arms: list[WrappingArmConfig] = dataclasses.field(default_factory=_default_wrapping_arms)
+    # Coverage metric: num_axial x num_around rays over the middle share of the length.
+    coverage_num_axial: int = 32
+    coverage_num_around: int = 32
+    coverage_middle_fraction: float = 0.7
+    # A demonstration is kept when its final coverage reaches this (the paper's rule).
+    success_threshold_percentage: float = 95.0
+    # Demonstrator: arc-length step of the longer path, how far past the top each edge
+    # goes, and the clearance of the edges' final radius over the wrapped layer.
+    step_m: float = 0.004
+    overlap_deg: float = 40.0
+    final_clearance_m: float = 0.003
+    max_steps: int = 200
+
+
+@dataclasses.dataclass
 class BaxterConfig:
     """Baxter placement (its torso link), PD gains and differential-IK limits.
 
@@ -215,6 +277,8 @@ class Scenario:
     time_step_s: float = 0.01
     discrete_contact_approximation: str = "sap"
     gravity_m_s2: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, -9.81])
+    # False simulates without gravity (gravity_m_s2 is then ignored).
+    gravity_enabled: bool = True
     cloud_max_points: int = 2048
     # False removes the kidney's and base's collision geometry (benchmarks: FEM cost alone).
     contact: bool = True
@@ -227,6 +291,7 @@ class Scenario:
     psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
     baxter: BaxterConfig = dataclasses.field(default_factory=BaxterConfig)
     hand_scene: HandSceneConfig = dataclasses.field(default_factory=HandSceneConfig)
+    wrapping: WrappingConfig = dataclasses.field(default_factory=WrappingConfig)
     cameras: list[CameraConfig] = dataclasses.field(default_factory=lambda: [CameraConfig()])
     demonstrator: DemonstratorConfig = dataclasses.field(default_factory=DemonstratorConfig)
     servo: ServoConfig = dataclasses.field(default_factory=ServoConfig)
@@ -329,6 +394,11 @@ def _context_extreme_centres(scenario: Scenario) -> list[np.ndarray]:
         hand = scenario.hand_scene
         return [np.array([x, y, 0.0]) for x in (hand.offset_x_m.min, hand.offset_x_m.max)
                 for y in (hand.offset_y_m.min, hand.offset_y_m.max)]
+    if scenario.task == "wrapping":
+        wrap = scenario.wrapping
+        z = wrap.tissue_thickness_m.max + wrap.cylinder_radius_m.max
+        return [np.array([x, y, z]) for x in (wrap.offset_x_m.min, wrap.offset_x_m.max)
+                for y in (wrap.offset_y_m.min, wrap.offset_y_m.max)]
     return _kidney_extreme_centres(scenario.kidney)
 
 
@@ -411,8 +481,11 @@ def validate_scenario(scenario: Scenario) -> Scenario:
     _check_positive("psm.grasp_radius_m", scenario.psm.grasp_radius_m)
     if scenario.robot not in ROBOT_NAMES:
         _fail("robot", scenario.robot, f"one of {ROBOT_NAMES}")
+    if scenario.task == "wrapping" and scenario.robot != "psm":
+        _fail("robot", scenario.robot, "'psm' for the wrapping task (two dVRK PSMs, placed by wrapping.arms)")
     _validate_baxter(scenario.baxter)
     _validate_hand_scene(scenario.hand_scene)
+    _validate_wrapping(scenario.wrapping)
     if not scenario.cameras:
         _fail("cameras", scenario.cameras, "at least one camera")
     names = [camera.name for camera in scenario.cameras]
@@ -509,6 +582,44 @@ def _validate_hand_scene(hand: HandSceneConfig) -> None:
     _check_positive("hand_scene.anchor_margin_m", hand.anchor_margin_m)
 
 
+def _validate_wrapping(wrap: WrappingConfig) -> None:
+    for name in ("cylinder_radius_m", "tissue_width_m", "tissue_length_m", "tissue_thickness_m"):
+        _check_range(f"wrapping.{name}", getattr(wrap, name), positive=True)
+    _check_range("wrapping.yaw_deg", wrap.yaw_deg, lower=-90.0, upper=90.0)
+    _check_range("wrapping.offset_x_m", wrap.offset_x_m)
+    _check_range("wrapping.offset_y_m", wrap.offset_y_m)
+    if wrap.tissue_length_m.min <= 4.0 * wrap.cylinder_radius_m.max:
+        _fail("wrapping.tissue_length_m.min", wrap.tissue_length_m.min,
+              f"> 4 x wrapping.cylinder_radius_m.max ({4.0 * wrap.cylinder_radius_m.max:.4g} m): each flap must "
+              "reach round the tube")
+    for name in ("hydroelastic_modulus_pa", "resolution_hint_m", "step_m"):
+        _check_positive(f"wrapping.{name}", getattr(wrap, name))
+    for name in ("cylinder_clearance_m", "hunt_crossley_dissipation_s_m", "friction", "margin_m",
+                 "final_clearance_m"):
+        value = getattr(wrap, name)
+        if not (math.isfinite(value) and value >= 0):
+            _fail(f"wrapping.{name}", value, "a finite value >= 0")
+    names = [arm.name for arm in wrap.arms]
+    if len(wrap.arms) != 2 or len(set(names)) != 2:
+        _fail("wrapping.arms[*].name", names, "two arms with distinct names")
+    for index, arm in enumerate(wrap.arms):
+        if not arm.name or not arm.name.replace("_", "").isalnum() or not arm.name[0].isalpha():
+            _fail(f"wrapping.arms[{index}].name", arm.name, "a snake_case name starting with a letter")
+        _check_vector(f"wrapping.arms[{index}].rcm_xyz_m", arm.rcm_xyz_m, 3)
+        _check_vector(f"wrapping.arms[{index}].rcm_rpy_deg", arm.rcm_rpy_deg, 3)
+    if wrap.coverage_num_axial < 1 or wrap.coverage_num_around < 1:
+        _fail("wrapping.coverage_num_axial/coverage_num_around", (wrap.coverage_num_axial, wrap.coverage_num_around),
+              "integers >= 1")
+    if not 0.0 < wrap.coverage_middle_fraction <= 1.0:
+        _fail("wrapping.coverage_middle_fraction", wrap.coverage_middle_fraction, "a share in (0, 1]")
+    if not 0.0 < wrap.success_threshold_percentage <= 100.0:
+        _fail("wrapping.success_threshold_percentage", wrap.success_threshold_percentage, "(0, 100]")
+    if not 0.0 <= wrap.overlap_deg <= 60.0:
+        _fail("wrapping.overlap_deg", wrap.overlap_deg, "an angle in [0, 60] degrees")
+    if wrap.max_steps < 2:
+        _fail("wrapping.max_steps", wrap.max_steps, "an integer >= 2")
+
+
 def _validate_baxter(baxter: BaxterConfig) -> None:
     _check_vector("baxter.torso_xyz_m", baxter.torso_xyz_m, 3)
     _check_vector("baxter.torso_rpy_deg", baxter.torso_rpy_deg, 3)
@@ -553,5 +664,21 @@ def load_scenario(path: str | Path | None = None, *, task: str = "retraction",
 
 
 def scenario_to_yaml(scenario: Scenario) -> str:
-    """Serialises a scenario (for logs and for datasets' provenance)."""
-    return yaml_dump_typed(scenario)
+    """Serialises a scenario (for logs and for datasets' provenance).
+
+    Keys added after datasets and evaluations were recorded are left out where they do
+    not apply (the ``wrapping`` block outside the wrapping task, ``gravity_enabled``
+    while true), so a kidney or hand scenario serialises exactly as before: its digest
+    (e.g. the closed-loop evaluation's resume fingerprint) stays the same.
+    """
+    text = yaml_dump_typed(scenario)
+    kept: list[str] = []
+    skipping = False
+    for line in text.splitlines(keepends=True):
+        top_level = not line[:1].isspace()
+        if top_level:
+            skipping = ((line.startswith("wrapping:") and scenario.task != "wrapping")
+                        or (line.startswith("gravity_enabled:") and scenario.gravity_enabled))
+        if not skipping:
+            kept.append(line)
+    return "".join(kept)

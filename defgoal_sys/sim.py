@@ -2,8 +2,10 @@
 
 Logs go to stderr; with ``--json`` the last line on stdout is the episode's JSON object
 (``task``, ``policy``, ``seed``, ``success_percentage``, ``sim_time_s``, ``wall_time_s``,
-``n_tetrahedra``, ``diverged``, ``reason``, ...). Exit status: 0 when the episode ran
-(successful or not, diverged or not), 2 on bad arguments or an invalid scenario.
+``n_tetrahedra``, ``diverged``, ``reason``, ...; ``wrapping`` adds ``coverage_percentage``).
+Exit status: 0 when the episode ran (successful or not, diverged or not), 2 on bad
+arguments, an invalid scenario or a policy that cannot run (``wrapping`` has only the
+scripted demonstrator so far: ``--policy scripted``).
 """
 
 import argparse
@@ -17,6 +19,9 @@ from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
 
 LOGGER = logging.getLogger("defgoal_sys.sim")
 POLICIES = ("learned", "scripted", "zenoh")
+TASKS = ("retraction", "hand_retraction", "wrapping")
+# Tasks without a learned pipeline yet: only ``--policy scripted`` runs.
+SCRIPTED_ONLY_TASKS = ("wrapping",)
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
 
 
@@ -31,7 +36,7 @@ def shipped_checkpoints_exist(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.sim", description=__doc__.splitlines()[0])
-    parser.add_argument("task", choices=("retraction", "hand_retraction"), help="task to run")
+    parser.add_argument("task", choices=TASKS, help="task to run")
     parser.add_argument("--policy", choices=POLICIES, default=None,
                         help="who drives the PSM: the learned pipeline from the shipped checkpoints "
                              "(default when they exist), the scripted demonstrator, or the learned "
@@ -102,8 +107,10 @@ class PolicyUnavailable(RuntimeError):
 
 
 def _run(args, scenario, policy: str, meshcat, progress):
-    from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
+    from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction, run_scripted_wrapping
 
+    if args.task == "wrapping":
+        return run_scripted_wrapping(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
     if policy == "scripted":
         return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
     oracle = reference = None
@@ -156,6 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.record is not None and args.record.suffix.lower() not in (".html", ".htm"):
         print(f"error: --record expects a FILE.html path, got {str(args.record)!r}", file=sys.stderr)
         return 2
+    if args.task in SCRIPTED_ONLY_TASKS and args.policy != "scripted":
+        print(f"error: task {args.task!r}: the learned policy (DefGoalNet + DeformerNet) for this task does not "
+              f"exist yet; got --policy {args.policy or '(default: learned)'}, expected --policy scripted",
+              file=sys.stderr)
+        return 2
     policy = args.policy or ("learned" if shipped_checkpoints_exist(args.task, args.checkpoints) else "scripted")
     if args.policy is None and policy == "scripted":
         LOGGER.warning("no trained checkpoints in %s: running the scripted demonstrator", args.checkpoints)
@@ -180,9 +192,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if bar is not None:
             bar.close()
-    LOGGER.info("seed %d: success %.1f%% (mesh), %.1f%% (cloud), %s, sim %.2f s in %.2f s wall",
-                result.seed, result.success_percentage, result.success_percentage_cloud, result.reason,
-                result.sim_time_s, result.wall_time_s)
+    if args.task == "wrapping":
+        LOGGER.info("seed %d: coverage %.1f%%, %s, sim %.2f s in %.2f s wall", result.seed,
+                    result.success_percentage, result.reason, result.sim_time_s, result.wall_time_s)
+    else:
+        LOGGER.info("seed %d: success %.1f%% (mesh), %.1f%% (cloud), %s, sim %.2f s in %.2f s wall",
+                    result.seed, result.success_percentage, result.success_percentage_cloud, result.reason,
+                    result.sim_time_s, result.wall_time_s)
     _finish_meshcat(args, meshcat, recording, result)
     return 0
 

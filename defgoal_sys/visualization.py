@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.geometry import Box, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.primitives import ConstantVectorSource
+from pydrake.systems.primitives import ConstantVectorSource, Multiplexer
 
 from defgoal_sys.systems.meshcat_overlay import (
     MeshcatOverlay,
@@ -239,7 +239,7 @@ def draw_target_plane(meshcat: Meshcat, layout, *, extent_points_W: np.ndarray,
 
 
 def draw_target_path(meshcat: Meshcat, path_W: np.ndarray, *, rgba: Rgba = TARGET_PATH_RGBA,
-                     line_width: float = 3.0) -> None:
+                     line_width: float = 3.0, meshcat_path: str = TARGET_PATH_PATH) -> None:
     """Draws the demonstrator's tool-tip waypoints as a polyline.
 
     Args:
@@ -247,11 +247,12 @@ def draw_target_path(meshcat: Meshcat, path_W: np.ndarray, *, rgba: Rgba = TARGE
         path_W: (K, 3) waypoints, world, metres (K >= 2).
         rgba: Line colour.
         line_width: Width in pixels (where WebGL honours it).
+        meshcat_path: Where to draw it (one path per arm for several arms).
     """
     path_W = validate_cloud("target_path_W", path_W).astype(float)
     if path_W.shape[0] < 2:
         raise VisualizationError(f"draw_target_path: expected at least 2 waypoints, got {path_W.shape[0]}")
-    meshcat.SetLine(TARGET_PATH_PATH, path_W.T, line_width, rgba)
+    meshcat.SetLine(meshcat_path, path_W.T, line_width, rgba)
 
 
 # --------------------------------------------------------------------------------------
@@ -609,16 +610,30 @@ def draw_guides_and_frame_camera(meshcat: Meshcat, layout, *,
         tissue (and path) bounding box.
     """
     vertices_W = layout.tissue_mesh_W.vertices
+    paths_W = []
     if target_path_W is not None:
-        target_path_W = validate_cloud("target_path_W", target_path_W).astype(float)
-    has_path = target_path_W is not None and target_path_W.shape[0] >= 2
-    framed = np.concatenate([vertices_W, target_path_W], axis=0) if has_path else vertices_W
+        stacked = np.asarray(target_path_W, float)
+        # (A, K, 3): one path per arm (the bimanual wrapping demonstrator).
+        for index, path in enumerate(stacked if stacked.ndim == 3 else stacked[None]):
+            paths_W.append(validate_cloud(f"target_path_W[{index}]" if stacked.ndim == 3 else "target_path_W",
+                                          path).astype(float))
+    paths_W = [path for path in paths_W if path.shape[0] >= 2]
+    framed = np.concatenate([vertices_W, *paths_W], axis=0)
     meshcat.Delete(GUIDES_ROOT)
-    draw_target_plane(meshcat, layout, extent_points_W=framed)
-    if has_path:
-        draw_target_path(meshcat, target_path_W)
+    has_plane = getattr(layout, "plane_point_W", None) is not None
+    if has_plane:
+        draw_target_plane(meshcat, layout, extent_points_W=framed)
+    for index, path in enumerate(paths_W):
+        draw_target_path(meshcat, path, meshcat_path=TARGET_PATH_PATH if index == 0 else f"{TARGET_PATH_PATH}_{index}")
     meshcat.SetProperty("/Axes", "visible", False)
-    return frame_camera_on_points(meshcat, framed, view_direction_W=tissue_view_direction(layout))
+    if has_plane:
+        direction = tissue_view_direction(layout)
+    else:
+        # Wrapping: mostly along the cylinder's axis (its cross-section in profile), from above.
+        axis = np.asarray(layout.hinge_axis_W, float)
+        direction = 0.7 * axis + 0.35 * np.cross([0.0, 0.0, 1.0], axis) + 0.6 * np.array([0.0, 0.0, 1.0])
+        direction /= np.linalg.norm(direction)
+    return frame_camera_on_points(meshcat, framed, view_direction_W=direction)
 
 
 @dataclasses.dataclass
@@ -675,14 +690,25 @@ def AddMeshcatInspection(builder, meshcat: Meshcat, handles: dict, *, tissue_rgb
     with_goal = builder.HasSubsystemNamed(GOAL_PREDICTOR_NAME)
     style = style or OverlayStyle()
     meshcat.Delete(style.prefix)  # a previous episode's overlays (e.g. its goal cloud)
+    # Several arms (wrapping): one manipulation point per arm.
+    robots = handles.get("robots") or [robot]
+    overlay_arguments = {"num_grasp_points": len(robots)} if len(robots) > 1 else {}
     overlay = builder.AddNamedSystem("meshcat_overlay", MeshcatOverlay(
-        meshcat, with_goal=with_goal, style=style, recording=recording))
+        meshcat, with_goal=with_goal, style=style, recording=recording, **overlay_arguments))
     builder.Connect(extractor.GetOutputPort("object_cloud_W"), overlay.GetInputPort("object_cloud_W"))
     builder.Connect(extractor.GetOutputPort("context_cloud_W"), overlay.GetInputPort("context_cloud_W"))
     if with_goal:
         goal_port = builder.GetSubsystemByName(GOAL_PREDICTOR_NAME).GetOutputPort("goal_cloud_W")
         builder.Connect(goal_port, overlay.GetInputPort("goal_cloud_W"))
-    if grasp_held:
+    if grasp_held and len(robots) > 1:
+        point = builder.AddNamedSystem("manipulation_points", Multiplexer([3] * len(robots)))
+        for index, arm_robot in enumerate(robots):
+            tip = arm_robot.tool_tip_frame
+            arm_point = builder.AddNamedSystem(f"manipulation_point_{index}", PointOnBody(
+                body_index=tip.body().index(), p_B=tip.GetFixedPoseInBodyFrame().translation()))
+            builder.Connect(plant.get_body_poses_output_port(), arm_point.get_input_port())
+            builder.Connect(arm_point.get_output_port(), point.get_input_port(index))
+    elif grasp_held:
         tip = robot.tool_tip_frame
         point = builder.AddNamedSystem("manipulation_point", PointOnBody(
             body_index=tip.body().index(), p_B=tip.GetFixedPoseInBodyFrame().translation()))

@@ -13,6 +13,7 @@ from pydrake.geometry import (
     AddContactMaterial,
     Box,
     ClippingRange,
+    Cylinder,
     ColorRenderCamera,
     DepthRange,
     DepthRenderCamera,
@@ -148,6 +149,32 @@ def AddRigidMeshOrgan(plant: MultibodyPlant, *, name: str, X_WO: RigidTransform,
     if properties is not None:
         plant.RegisterCollisionGeometry(world, X_WO, Mesh(str(contact_mesh_path)), f"{name}_collision", properties)
     RegisterVisual(plant, world, X_WO, Mesh(str(display_mesh_path)), f"{name}_visual", rgba, label)
+
+
+def AddRigidCylinder(plant: MultibodyPlant, *, name: str, X_WC: RigidTransform, radius_m: float,
+                     length_m: float, properties: ProximityProperties | None, rgba: Rgba, label: int) -> Cylinder:
+    """Welds a rigid cylinder (axis along its frame's z) to the world.
+
+    Args:
+        plant: The plant (not finalized).
+        name: Geometry name prefix.
+        X_WC: Pose of the cylinder's centre frame in world (axis along ``z_C``).
+        radius_m: Radius, metres.
+        length_m: Length, metres.
+        properties: Compliant-hydroelastic proximity properties (tissue contact needs
+            them, :func:`compliant_properties`); ``None`` registers no collision geometry.
+        rgba: Display colour.
+        label: Render label.
+
+    Returns:
+        The added shape.
+    """
+    shape = Cylinder(radius_m, length_m)
+    world = plant.world_body()
+    if properties is not None:
+        plant.RegisterCollisionGeometry(world, X_WC, shape, f"{name}_collision", properties)
+    RegisterVisual(plant, world, X_WC, shape, f"{name}_visual", rgba, label)
+    return shape
 
 
 def RelabelModelPerception(plant: MultibodyPlant, scene_graph: SceneGraph, model_instance,

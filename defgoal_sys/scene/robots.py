@@ -110,9 +110,11 @@ def _pose(xyz_m, rpy_deg) -> RigidTransform:
     return RigidTransform(RotationMatrix(RollPitchYaw(np.radians(rpy_deg))), np.asarray(xyz_m, float))
 
 
-def _add_psm(plant: MultibodyPlant, config) -> TaskRobot:
-    X_W_rcm = _pose(config.rcm_xyz_m, config.rcm_rpy_deg)
-    handles = AddPsm(plant, X_W_rcm=X_W_rcm, model_name="psm", kp=config.kp or None, kd=config.kd or None)
+def _add_psm(plant: MultibodyPlant, config, *, model_name: str = "psm", rcm_xyz_m=None,
+             rcm_rpy_deg=None) -> TaskRobot:
+    X_W_rcm = _pose(config.rcm_xyz_m if rcm_xyz_m is None else rcm_xyz_m,
+                    config.rcm_rpy_deg if rcm_rpy_deg is None else rcm_rpy_deg)
+    handles = AddPsm(plant, X_W_rcm=X_W_rcm, model_name=model_name, kp=config.kp or None, kd=config.kd or None)
     ik_plant, ik_handles = MakePsmIkPlant(X_W_rcm)
     lower, upper = ik_plant.GetPositionLowerLimits(), ik_plant.GetPositionUpperLimits()
     nominal = np.clip(np.zeros(ik_plant.num_positions()), lower, upper)
@@ -120,7 +122,7 @@ def _add_psm(plant: MultibodyPlant, config) -> TaskRobot:
     nominal[insertion] = 0.5 * (lower[insertion] + upper[insertion])
     speed = np.full(ik_plant.num_velocities(), PSM_JOINT_SPEED_LIMIT)
     return TaskRobot(
-        name="psm", model_instance=handles.model_instance, tool_tip_frame=handles.tool_tip_frame,
+        name=model_name, model_instance=handles.model_instance, tool_tip_frame=handles.tool_tip_frame,
         ik_plant=ik_plant, ik_tool_tip_frame=ik_handles.tool_tip_frame, velocity_limits=(-speed, speed),
         nominal_q=nominal, park_tip_W=X_W_rcm.translation() - np.array([0.0, 0.0, PSM_PARK_BELOW_RCM_M]),
         grasp_radius_m=config.grasp_radius_m)
@@ -162,3 +164,28 @@ def AddTaskRobot(plant: MultibodyPlant, scenario) -> TaskRobot:  # pylint: disab
     if scenario.robot == "baxter":
         return _add_baxter(plant, scenario.baxter)
     raise ValueError(f"scenario.robot: expected one of {ROBOT_NAMES}, got {scenario.robot!r}")
+
+
+def AddTaskRobots(plant: MultibodyPlant, scenario) -> list[TaskRobot]:  # pylint: disable=invalid-name
+    """Adds every robot arm of the scenario's task to a plant that is not finalized.
+
+    The single-arm tasks get ``[AddTaskRobot(plant, scenario)]``. The wrapping task gets
+    one PSM per ``scenario.wrapping.arms`` entry, model instance ``psm_<name>`` at that
+    entry's remote centre of motion, with the ``psm`` block's gains and grasp radius.
+
+    Args:
+        plant: The simulation plant.
+        scenario: The :class:`defgoal_sys.scenario.Scenario`.
+
+    Returns:
+        The arms, in the scenario's order.
+
+    Raises:
+        ValueError: If the wrapping task names a robot other than ``psm``.
+    """
+    if scenario.task != "wrapping":
+        return [AddTaskRobot(plant, scenario)]
+    if scenario.robot != "psm":
+        raise ValueError(f"scenario.robot: the wrapping task expects 'psm' (two dVRK PSMs), got {scenario.robot!r}")
+    return [_add_psm(plant, scenario.psm, model_name=f"psm_{arm.name}", rcm_xyz_m=arm.rcm_xyz_m,
+                     rcm_rpy_deg=arm.rcm_rpy_deg) for arm in scenario.wrapping.arms]

@@ -22,6 +22,8 @@ DEMO_FUNCTIONS: dict[str, str] = {
     "retraction": "defgoal_sys.tasks.retraction:run_demonstration",
     # Context = a human hand's partial view; the hand's pose sets the goal.
     "hand_retraction": "defgoal_sys.tasks.hand_retraction:run_demonstration",
+    # Two PSMs wrap a tissue round a cylinder; kept when coverage >= 95 %.
+    "wrapping": "defgoal_sys.tasks.wrapping:run_demonstration",
     # Random tool paths with recorded clouds: DeformerNet training data.
     "servo": "defgoal_sys.tasks.retraction:run_servo_demonstration",
 }

@@ -1,0 +1,308 @@
+"""Tissue wrapping (paper Sec. V-B-2): two PSMs wrap a thin layer round a rigid tube.
+
+Frames (right-handed, metres):
+
+* ``W`` world: the base top surface is ``z = 0``.
+* ``S`` scene: a yaw about world z plus an offset in the base plane. ``x_S`` runs along
+  the cylinder's axis (the tissue's width), ``y_S`` across it (the wrap direction), ``z``
+  up. The tissue mesh frame is ``S``: the layer is centred on the origin, bottom on the
+  base.
+* ``C`` cylinder: axis along ``z_C`` (Drake's ``Cylinder``), origin at its centre, which
+  lies above the tissue's centre line; ``z_C = x_S``.
+
+Layout: the tissue lies flat; the cylinder lies across its middle, just clear of its top
+face; the two far edges (``y_S = -L/2`` held by the first arm, ``+L/2`` by the second) are
+parallel to the axis. **Coverage** (:mod:`defgoal_sys.tasks.coverage`): share of 1024
+radial rays from the middle 70 % of the cylinder's surface that hit the tissue surface.
+
+**Scripted demonstrator**: each arm holds the top-face vertex at the middle of its far
+edge (a point grasp, so the flap may turn about it) and carries it along the *involute*
+of the tube: the path of the end of a sheet wrapped round it without slipping (tangent
+point at angle ``-90 deg + alpha`` about the axis, the unwrapped rest straight along the
+tangent), until the edge is ``overlap_deg`` past the top, stepping ``step_m`` per control
+period (both arms take the same number of steps). Where the flap is shorter than that
+wrap, the edge continues on the tube's surface (the tissue stretches). The second arm's
+path moves out by one tissue thickness as it rises over the tube, so its edge ends over
+the first's. Success
+= the final coverage percentage; ``collect wrapping`` keeps demonstrations with coverage
+>= ``wrapping.success_threshold_percentage`` (95 %).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from defgoal_sys.scenario import Scenario
+from defgoal_sys.scene.mesh_io import TetMesh
+from defgoal_sys.scene.tissue_mesh import make_tissue_layer_mesh
+from defgoal_sys.tasks.coverage import coverage_percentage
+
+_SEED_TAG = 20241107
+
+
+@dataclasses.dataclass(frozen=True)
+class WrappingParams:
+    """The sampled configuration of one wrapping scene (everything a seed decides).
+
+    Attributes:
+        seed: The episode seed.
+        cylinder_radius_m: Cylinder radius.
+        tissue_size_m: Tissue (width along the axis = cylinder length, length across the
+            axis, thickness), metres.
+        yaw_rad: Scene yaw about world z (the cylinder's axis from world x).
+        xy_m: Scene origin (the cylinder's centre) in the base plane.
+    """
+
+    seed: int
+    cylinder_radius_m: float
+    tissue_size_m: tuple[float, float, float]
+    yaw_rad: float
+    xy_m: tuple[float, float]
+
+    @property
+    def cylinder_length_m(self) -> float:
+        """The cylinder's length (= the tissue's width), metres."""
+        return self.tissue_size_m[0]
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form (for datasets and episode results)."""
+        return dataclasses.asdict(self)
+
+
+def sample_wrapping_params(scenario: Scenario, seed: int) -> WrappingParams:
+    """Draws one scene from the scenario's ``wrapping`` distributions.
+
+    Args:
+        scenario: The wrapping scenario.
+        seed: Episode seed; the same seed gives the same scene.
+
+    Returns:
+        The parameters.
+    """
+    rng = np.random.default_rng([int(seed), _SEED_TAG])
+    w = scenario.wrapping
+    radius = w.cylinder_radius_m.sample(rng)
+    size = (w.tissue_width_m.sample(rng), w.tissue_length_m.sample(rng), w.tissue_thickness_m.sample(rng))
+    return WrappingParams(seed=int(seed), cylinder_radius_m=radius, tissue_size_m=size,
+                          yaw_rad=math.radians(w.yaw_deg.sample(rng)),
+                          xy_m=(w.offset_x_m.sample(rng), w.offset_y_m.sample(rng)))
+
+
+@dataclasses.dataclass(frozen=True)
+class WrappingLayout:
+    """Poses and meshes derived from :class:`WrappingParams`.
+
+    Attributes:
+        X_WS: Scene (and tissue mesh) frame.
+        X_WC: Cylinder pose (axis along ``z_C``).
+        cylinder_radius_m: Its radius.
+        cylinder_length_m: Its length.
+        tissue_mesh_W: The flat tissue layer, vertices in world.
+        surface_triangles: (F, 3) the tissue mesh's boundary triangles (coverage).
+        edge_grasp_points_W: (2, 3) the top-face vertices at the middles of the far edges
+            (``y_S = -L/2`` first, ``+L/2`` second).
+        hinge_axis_W: Unit cylinder axis in world (``x_S``), for views.
+    """
+
+    X_WS: RigidTransform
+    X_WC: RigidTransform
+    cylinder_radius_m: float
+    cylinder_length_m: float
+    tissue_mesh_W: TetMesh
+    surface_triangles: np.ndarray
+    edge_grasp_points_W: np.ndarray
+    hinge_axis_W: np.ndarray
+
+
+def make_wrapping_layout(scenario: Scenario, params: WrappingParams) -> WrappingLayout:
+    """Lays the tissue flat, puts the cylinder across its middle, finds the edge grasps.
+
+    Args:
+        scenario: The scenario (mesh resolution, clearances).
+        params: The sampled scene.
+
+    Returns:
+        The layout.
+    """
+    width, length, thickness = params.tissue_size_m
+    t = scenario.tissue
+    nx, ny, nz = (int(d) for d in t.divisions)
+    X_WS = RigidTransform(RollPitchYaw(0.0, 0.0, params.yaw_rad), [params.xy_m[0], params.xy_m[1], 0.0])
+    mesh_S = make_tissue_layer_mesh([width, length, thickness], [nx, ny, nz],
+                                    z_offset_fn=lambda x, y: np.full_like(x, t.drape_clearance_m))
+    R_WS = X_WS.rotation().matrix()
+    vertices_W = mesh_S.vertices @ R_WS.T + X_WS.translation()
+    radius = params.cylinder_radius_m
+    z_axis = t.drape_clearance_m + thickness + scenario.wrapping.cylinder_clearance_m + radius
+    # z_C along x_S: a rotation of +90 deg about y_S takes z to x.
+    X_SC = RigidTransform(RotationMatrix.MakeYRotation(0.5 * math.pi), [0.0, 0.0, z_axis])
+    X_WC = X_WS @ X_SC
+    top = mesh_S.vertices[:, 2] >= mesh_S.vertices[:, 2].max() - 1e-9
+    grasps = []
+    for side in (-1.0, 1.0):
+        edge = top & (np.abs(mesh_S.vertices[:, 1] - side * 0.5 * length) < 1e-9)
+        candidates = np.nonzero(edge)[0]
+        grasps.append(vertices_W[candidates[int(np.argmin(np.abs(mesh_S.vertices[candidates, 0])))]])
+    tissue_mesh_W = TetMesh(vertices_W, mesh_S.tets)
+    return WrappingLayout(
+        X_WS=X_WS, X_WC=X_WC, cylinder_radius_m=radius, cylinder_length_m=params.cylinder_length_m,
+        tissue_mesh_W=tissue_mesh_W, surface_triangles=tissue_mesh_W.boundary_triangles(),
+        edge_grasp_points_W=np.array(grasps), hinge_axis_W=R_WS[:, 0].copy())
+
+
+def wrapping_coverage(vertices_W: np.ndarray, layout: WrappingLayout, scenario: Scenario) -> float:
+    """The coverage percentage of the tissue at ``vertices_W`` round the scene's cylinder.
+
+    Args:
+        vertices_W: (V, 3) tissue vertices (the plant's deformed configuration), metres.
+        layout: The scene layout (cylinder pose and size, surface triangles).
+        scenario: Ray counts and the middle share of the length (``wrapping.coverage_*``).
+
+    Returns:
+        Percentage in [0, 100].
+    """
+    w = scenario.wrapping
+    return coverage_percentage(vertices_W, layout.surface_triangles, X_WC=layout.X_WC,
+                               radius_m=layout.cylinder_radius_m, length_m=layout.cylinder_length_m,
+                               num_axial=w.coverage_num_axial, num_around=w.coverage_num_around,
+                               middle_fraction=w.coverage_middle_fraction)
+
+
+def involute_path(p_start_W: np.ndarray, layout: WrappingLayout, *, wrap_radius_m: float, end_angle_rad: float,
+                  end_offset_m: float = 0.0, samples: int = 400) -> np.ndarray:
+    """Dense path of a flap's edge wrapped round the cylinder (module docstring).
+
+    In the cross-section through ``p_start_W`` (axis point ``c``, ``e_side`` the horizontal
+    direction from the axis to the start, ``e_z`` up), the tangent point is at angle
+    ``theta = -pi/2 + alpha`` on the circle of radius ``a = wrap_radius_m``, and the edge at
+    ``a (cos, sin)(theta) + (l - a alpha) (-sin, cos)(theta)`` with ``l`` the flap's
+    unwrapped length (start to the bottom tangent point). Past ``alpha = l / a`` the edge
+    follows the circle. It ends at ``theta = end_angle_rad`` (0 = level with the axis on
+    the start side, pi/2 = the top). ``end_offset_m`` pushes the path radially outward by
+    up to that much, growing linearly with the edge's angle from 0 (level with the axis)
+    to ``end_angle_rad``: the second flap ends one layer out, over the first.
+
+    Args:
+        p_start_W: (3,) the grasped edge point.
+        layout: The scene layout (cylinder axis).
+        wrap_radius_m: Radius ``a`` the flap's grasped face wraps at, metres.
+        end_angle_rad: Final angle of the edge about the axis.
+        end_offset_m: Outward offset at the end, metres (see above).
+        samples: Points of the dense path.
+
+    Returns:
+        (samples, 3) points, world frame, from ``p_start_W`` on.
+    """
+    axis = layout.X_WC.rotation().matrix()[:, 2]
+    centre = layout.X_WC.translation()
+    offset = np.asarray(p_start_W, float) - centre
+    along = axis * (offset @ axis)
+    radial = offset - along
+    e_z = np.array([0.0, 0.0, 1.0]) - axis * axis[2]
+    e_z /= np.linalg.norm(e_z)
+    e_side = radial - e_z * (radial @ e_z)
+    e_side /= np.linalg.norm(e_side)
+    flap_m = float(radial @ e_side)
+    height_m = float(radial @ e_z)
+    a = float(wrap_radius_m)
+    # The grasped face's height may differ from -a by the clearances: a vertical offset
+    # that fades out as the flap wraps.
+    dz0 = height_m + a
+    alpha_end = end_angle_rad + 0.5 * math.pi
+    alpha = np.linspace(0.0, alpha_end, samples)
+    theta = -0.5 * math.pi + alpha
+    rest = np.maximum(flap_m - a * alpha, 0.0)
+    side = a * np.cos(theta) - rest * np.sin(theta)
+    up = a * np.sin(theta) + rest * np.cos(theta) + dz0 * (1.0 - alpha / alpha_end)
+    if end_offset_m:
+        angle = np.arctan2(up, side)
+        push = end_offset_m * np.clip(angle / end_angle_rad, 0.0, 1.0) / np.maximum(np.hypot(side, up), 1e-12)
+        side, up = side * (1.0 + push), up * (1.0 + push)
+    return (centre + along)[None, :] + side[:, None] * e_side[None, :] + up[:, None] * e_z[None, :]
+
+
+def _resample(path_W: np.ndarray, count: int) -> np.ndarray:
+    lengths = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_W, axis=0), axis=1))])
+    targets = np.linspace(0.0, lengths[-1], count)
+    return np.stack([np.interp(targets, lengths, path_W[:, k]) for k in range(3)], axis=1)
+
+
+def wrapping_waypoints(layout: WrappingLayout, scenario: Scenario, grasp_points_W: np.ndarray) -> np.ndarray:
+    """Both arms' waypoints: involutes over the tube, the same number of steps each.
+
+    Args:
+        layout: The scene layout.
+        scenario: ``wrapping.step_m``, ``overlap_deg``, ``final_clearance_m``, ``max_steps``.
+        grasp_points_W: (2, 3) the grasped edge points (first arm, second arm).
+
+    Returns:
+        (2, K, 3) waypoints, world frame, each starting at its grasp point.
+    """
+    w = scenario.wrapping
+    thickness = float(np.ptp(layout.tissue_mesh_W.vertices @ layout.X_WS.rotation().matrix()[:, 2]))
+    end = 0.5 * math.pi + math.radians(w.overlap_deg)
+    paths = []
+    for index, p_grasp in enumerate(np.asarray(grasp_points_W, float)):
+        radius = layout.cylinder_radius_m + w.cylinder_clearance_m + w.final_clearance_m
+        paths.append(involute_path(p_grasp, layout, wrap_radius_m=radius, end_angle_rad=end,
+                                   end_offset_m=index * thickness))
+    longest = max(float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))) for path in paths)
+    count = int(min(w.max_steps, max(2, math.ceil(longest / w.step_m) + 1)))
+    return np.stack([_resample(path, count) for path in paths])
+
+
+def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
+    """Runs the bimanual scripted demonstrator on one scene; returns its demonstration record.
+
+    The contract of :mod:`defgoal_sys.tasks.registry` (task ``wrapping``): initial, final
+    and waypoint tissue clouds, the cylinder's partial-view (context) cloud, the scene
+    parameters, ``success_percentage`` = the final coverage percentage and ``success`` =
+    coverage >= ``wrapping.success_threshold_percentage``; ``extras`` hold each arm's
+    manipulation point and tool-tip path (arm order in ``scene_params["arm_names"]``).
+
+    Args:
+        seed: Scene seed.
+        scenario_path: Scenario YAML (default ``diagrams/wrapping.yaml``).
+        overrides: Dotted scenario keys -> values.
+
+    Returns:
+        A :class:`defgoal_sys.data.record.DemoRecord`.
+
+    Raises:
+        RuntimeError: If the simulation diverged or the final tissue cloud is empty (the
+            collector logs it as failed).
+    """
+    from defgoal_sys.data.record import DemoRecord
+    from defgoal_sys.episode import run_scripted_wrapping
+    from defgoal_sys.scenario import load_scenario, scenario_to_yaml
+
+    scenario = load_scenario(scenario_path, task="wrapping", overrides=overrides)
+    result, artifacts, params = run_scripted_wrapping(scenario, seed)
+    if result.diverged:
+        raise RuntimeError(f"seed {seed}: {result.reason}")
+    if len(artifacts.final_object_cloud) == 0:
+        raise RuntimeError(f"seed {seed}: the final tissue cloud is empty (hidden from every camera): "
+                           "no goal to record")
+    scene = params.to_dict()
+    arm_names = list(artifacts.arm_tool_tip_trajectories_W)
+    scene.update({"n_tetrahedra": result.n_tetrahedra, "tissue_divisions": list(scenario.tissue.divisions),
+                  "arm_names": arm_names, "scenario_yaml": scenario_to_yaml(scenario),
+                  "episode": json.loads(result.to_json())})
+    return DemoRecord(
+        task="wrapping", seed=int(seed),
+        initial_object_cloud=artifacts.initial_object_cloud,
+        context_cloud=artifacts.context_cloud,
+        final_object_cloud=artifacts.final_object_cloud,
+        waypoint_clouds=tuple(artifacts.waypoint_clouds),
+        success_percentage=float(result.success_percentage),
+        success=bool(result.success_percentage >= scenario.wrapping.success_threshold_percentage),
+        scene_params=scene,
+        extras={"final_vertices_W": artifacts.final_vertices_W.astype(np.float32),
+                "grasp_points_W": np.array([artifacts.arm_grasp_points_W[name] for name in arm_names], np.float32),
+                "tool_tip_trajectories_W": np.array(
+                    [artifacts.arm_tool_tip_trajectories_W[name] for name in arm_names], np.float32)})
