@@ -375,7 +375,8 @@ def validate_manipulation_points(points: object, num_arms: int, name: str) -> np
 class ServoPipeline:
     """DeformerNet + processor: raw world-frame inputs in, world-frame pose delta out.
 
-    Per call: validation, downsampling of both clouds to ``num_points`` (FPS), centring on
+    Per call: validation, downsampling of both clouds to ``num_points`` (FPS; the goal's is
+    kept while the same goal comes again, see :meth:`_downsampled_goal`), centring on
     the current cloud's mean and division by ``input_scale_m``, manipulation-point flags, the network under
     ``torch.inference_mode()`` in eval mode, mm -> m conversion and a float64
     re-orthonormalisation of the rotation.
@@ -388,6 +389,10 @@ class ServoPipeline:
         if not isinstance(model, DeformerNet):
             raise TypeError(f"model: expected DeformerNet, got {type(model).__name__}")
         self.model = model.eval()
+        # (copy of the last goal cloud, its downsampled points): the servo sends the same
+        # goal every control step, so its FPS is done once per goal. One tuple, replaced
+        # whole, so concurrent callers see either the old or the new pair.
+        self._goal_cache: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike[str]) -> ServoPipeline:
@@ -423,12 +428,27 @@ class ServoPipeline:
         validate_raw_cloud(goal_W, "goal_W")
         manip = validate_manipulation_points(p_manip_W, self.num_arms, "p_manip_W")
         current = torch.from_numpy(current_W[downsample_indices(current_W, num_points)])[None]
-        goal = torch.from_numpy(goal_W[downsample_indices(goal_W, num_points)])[None]
+        goal = torch.from_numpy(self._downsampled_goal(goal_W, num_points))[None]
         normalizer = CloudNormalizer.from_current(current, fixed_scale_m=self.model.config.input_scale_m)
         current_c = normalizer.normalize(current)
         manip_c = normalizer.normalize(torch.from_numpy(manip)[None]).to(torch.float32)
         flags = manipulation_channels(current_c, manip_c, self.model.config.manipulation_neighbours)
         return current_c, normalizer.normalize(goal), flags
+
+    def _downsampled_goal(self, goal_W: np.ndarray, num_points: int) -> np.ndarray:
+        """``goal_W`` downsampled to ``num_points`` (FPS), reused while the goal is unchanged.
+
+        The cache holds a copy and compares values (``np.array_equal``, microseconds for
+        a 512-point goal against ~1-3 ms of FPS), so an edited or different goal array is
+        always downsampled afresh; the result is the same as without the cache. Callers get
+        their own copy.
+        """
+        cached = self._goal_cache
+        if cached is not None and cached[0].shape == goal_W.shape and np.array_equal(cached[0], goal_W):
+            return cached[1].copy()
+        sampled = goal_W[downsample_indices(goal_W, num_points)]
+        self._goal_cache = (goal_W.copy(), sampled.copy())
+        return sampled
 
     def predict(
         self, current_W: np.ndarray, goal_W: np.ndarray, p_manip_W: np.ndarray
