@@ -9,8 +9,9 @@ differential-IK update) and their sum ``step``; the one-off ``goal`` (DefGoalNet
 ``grasp`` (dense predictor) inferences at the episode start are reported too. Each line
 is JSON with p50/p99 in milliseconds and ``path``: ``fast`` is what the sim runs (the
 PointConv per-sample inference path); unless ``--no-reference``, every step also runs the
-servo on the **reference** path (the batched implementation, as before the fast path) on
-the same cloud, alternating the order, and lines with ``path: reference`` report ``servo``,
+servo on the **reference** path (the batched implementation, as before the fast path, and
+the goal downsampled on every call, as before the per-goal cache) on the same cloud,
+alternating the order, and lines with ``path: reference`` report ``servo``,
 ``step`` (same sense and IK samples plus the reference servo time), ``goal`` and ``grasp``
 that way; ``servo_max_abs_diff_m`` is the largest difference between the two paths'
 translations. The servo lines also carry ``cpu_p50_ms`` (thread CPU time, less disturbed
@@ -29,6 +30,7 @@ from pydrake.math import RigidTransform
 
 from defgoal_sys.diagram import InitializeTaskContext, LearnedPolicyBuilder, MakeRetractionDiagram
 from defgoal_sys.episode import episode_workdir, plan_goal_and_grasp, sense_initial_clouds
+from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.services.models import load_pipelines
@@ -146,10 +148,15 @@ def _path(pipelines: dict, path: str):
 
 
 def _timed_reference_servo(pipelines: dict, cloud, goal, grasp_W, cpu: dict) -> tuple[float, np.ndarray]:
-    """Seconds for one reference-path servo inference and its translation (CPU time into ``cpu``)."""
+    """Seconds for one reference-path servo inference and its translation (CPU time into ``cpu``).
+
+    The reference is the servo as it was before both speed-ups: the batched PointConv
+    path and the goal downsampled on every call (no per-goal cache).
+    """
+    uncached = ServoPipeline(pipelines["action"].model, cache_goal=False)
     with _path(pipelines, "reference"):
         start, start_cpu = time.perf_counter(), time.thread_time()
-        delta_p, _ = pipelines["action"].predict(cloud, goal, grasp_W)
+        delta_p, _ = uncached.predict(cloud, goal, grasp_W)
         cpu["reference"].append(time.thread_time() - start_cpu)
         return time.perf_counter() - start, delta_p
 

@@ -383,12 +383,15 @@ class ServoPipeline:
 
     Args:
         model: A trained :class:`DeformerNet` (put in eval mode, not copied).
+        cache_goal: Keep the last goal's downsampling (default); ``False`` downsamples
+            every call (the behaviour before the cache, for benchmarks).
     """
 
-    def __init__(self, model: DeformerNet) -> None:
+    def __init__(self, model: DeformerNet, *, cache_goal: bool = True) -> None:
         if not isinstance(model, DeformerNet):
             raise TypeError(f"model: expected DeformerNet, got {type(model).__name__}")
         self.model = model.eval()
+        self._cache_goal = bool(cache_goal)
         # (copy of the last goal cloud, its downsampled points): the servo sends the same
         # goal every control step, so its FPS is done once per goal. One tuple, replaced
         # whole, so concurrent callers see either the old or the new pair.
@@ -443,6 +446,8 @@ class ServoPipeline:
         always downsampled afresh; the result is the same as without the cache. Callers get
         their own copy.
         """
+        if not self._cache_goal:
+            return goal_W[downsample_indices(goal_W, num_points)]
         cached = self._goal_cache
         if cached is not None and cached[0].shape == goal_W.shape and np.array_equal(cached[0], goal_W):
             return cached[1].copy()

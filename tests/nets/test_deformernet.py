@@ -130,11 +130,9 @@ def test_servo_pipeline_units_frames_and_checks():
 
 
 def test_servo_pipeline_goal_downsampling_cache_is_exact():
-    """The per-goal FPS cache gives what a fresh pipeline gives, and follows goal edits."""
-    config = DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, seed=5)
-    model = DeformerNet(config)
-    cached, fresh_weights = ServoPipeline(model), DeformerNet(config)
-    fresh_weights.load_state_dict(model.state_dict())
+    """The per-goal FPS cache gives what downsampling every call gives, and follows goal edits."""
+    model = DeformerNet(DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, seed=5))
+    cached, uncached = ServoPipeline(model), ServoPipeline(model, cache_goal=False)
     rng = np.random.default_rng(1)
     current = (rng.normal(size=(200, 3)) * 0.05).astype(np.float32)
     goal = (rng.normal(size=(150, 3)) * 0.05).astype(np.float32)
@@ -142,12 +140,12 @@ def test_servo_pipeline_goal_downsampling_cache_is_exact():
     first = cached.predict(current, goal, manip)
     for _ in range(2):  # served from the cache
         again = cached.predict(current + np.float32(0.001), goal, manip)
-        expected = ServoPipeline(fresh_weights).predict(current + np.float32(0.001), goal, manip)
+        expected = uncached.predict(current + np.float32(0.001), goal, manip)
         np.testing.assert_array_equal(again[0], expected[0])
         np.testing.assert_array_equal(again[1], expected[1])
     goal[:75] += np.float32(0.02)  # edited in place: the cache must not serve the old goal
     edited = cached.predict(current, goal, manip)
-    expected = ServoPipeline(fresh_weights).predict(current, goal, manip)
+    expected = uncached.predict(current, goal, manip)
     np.testing.assert_array_equal(edited[0], expected[0])
     assert not np.allclose(edited[0], first[0])
     _, goal_n, _ = cached.prepare(current, goal, manip)
