@@ -362,8 +362,9 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
 
 
 def MakeWrappingDiagram(scenario: Scenario, params, *, mesh_dir: Path, meshcat: Meshcat | None = None,
-                        waypoints_W: np.ndarray | None = None) -> TaskDiagram:
-    """Builds the episode diagram of the bimanual tissue-wrapping task (scripted policy).
+                        waypoints_W: np.ndarray | None = None, grasp_points_W: np.ndarray | None = None,
+                        policy_builder=None, attach_grasp: bool = True) -> TaskDiagram:
+    """Builds the episode diagram of the bimanual tissue-wrapping task.
 
     Plant: the base, the rigid cylinder (compliant hydroelastic, render label
     :data:`defgoal_sys.constants.LABEL_CYLINDER`: the context cloud), the FEM tissue (no
@@ -372,7 +373,9 @@ def MakeWrappingDiagram(scenario: Scenario, params, *, mesh_dir: Path, meshcat: 
     constraint. Each arm has its own differential IK (``differential_ik_<arm>``) fed by the
     demonstrator's ``X_WE_desired_<arm>``. Exported outputs: ``object_cloud_W``,
     ``context_cloud_W``, ``tissue_vertices_W``, and per arm ``robot_state_<arm>`` and
-    ``X_WE_desired_<arm>``.
+    ``X_WE_desired_<arm>``. The policy is the scripted demonstrator, or the learned
+    systems added by ``policy_builder`` (:func:`LearnedPolicyBuilder`: goal predictor ->
+    bimanual ShapeServo writing both arms' ``X_WE_desired_<arm>``).
 
     Args:
         scenario: A wrapping scenario.
@@ -380,9 +383,20 @@ def MakeWrappingDiagram(scenario: Scenario, params, *, mesh_dir: Path, meshcat: 
         mesh_dir: Directory for this episode's generated meshes.
         meshcat: Optional Meshcat to visualise in.
         waypoints_W: Optional (2, K, 3) arm paths instead of the demonstrator's involutes.
+        grasp_points_W: Optional (A, 3) manipulation points, one per arm in
+            ``wrapping.arms`` order (e.g. the dense predictor's); ``None`` = the far-edge
+            middles of the layout.
+        policy_builder: Optional ``f(builder, handles_dict) -> system`` adding a learned
+            policy with one ``X_WE_desired_<arm>`` output per arm and a ``status`` output;
+            ``None`` = scripted. ``handles_dict["arms"]`` lists the :class:`ArmHandles`.
+        attach_grasp: ``False`` builds the sensing pass: no grasp constraints, the tools
+            parked below their RCMs and held there by the scripted policy.
 
     Returns:
         The :class:`TaskDiagram` (``success_fn`` = the coverage percentage).
+
+    Raises:
+        ValueError: If ``grasp_points_W`` is not (number of arms, 3) and finite.
     """
     from defgoal_sys.tasks.wrapping import make_wrapping_layout, wrapping_coverage, wrapping_waypoints
 
@@ -404,14 +418,22 @@ def MakeWrappingDiagram(scenario: Scenario, params, *, mesh_dir: Path, meshcat: 
     tissue = AddTissue(plant, name="tissue", mesh_path=paths["tissue_vtk"],
                        vertices_W=layout.tissue_mesh_W.vertices, num_tetrahedra=layout.tissue_mesh_W.num_tets,
                        tissue=scenario.tissue, label=LABEL_TISSUE, rgba=TISSUE_RGBA, friction=k.friction)
+    if grasp_points_W is None:
+        grasp_points_W = layout.edge_grasp_points_W
+    grasp_points_W = np.asarray(grasp_points_W, float)
+    if grasp_points_W.shape != (len(w.arms), 3) or not np.all(np.isfinite(grasp_points_W)):
+        raise ValueError(f"MakeWrappingDiagram: grasp_points_W: expected finite ({len(w.arms)}, 3) points, one per "
+                         f"arm {[arm.name for arm in w.arms]}, got shape {grasp_points_W.shape}")
     arms = []
-    for robot, arm_config, grasp_point_W in zip(AddTaskRobots(plant, scenario), w.arms, layout.edge_grasp_points_W):
-        q0 = robot.solve_configuration(grasp_point_W)
+    for robot, arm_config, grasp_point_W in zip(AddTaskRobots(plant, scenario), w.arms, grasp_points_W):
+        # Without a grasp (the sensing pass) the tools wait out of view.
+        q0 = robot.solve_configuration(grasp_point_W if attach_grasp else robot.park_tip_W)
         ik_context = robot.ik_plant.CreateDefaultContext()
         robot.ik_plant.SetPositions(ik_context, q0)
         X_W_tip0 = robot.ik_tool_tip_frame.CalcPoseInWorld(ik_context)
         X_W_body0 = robot.ik_tool_tip_frame.body().EvalPoseInWorld(ik_context)
-        held = _add_grasp_constraint(plant, tissue, robot, X_W_tip0, X_W_body0, robot.grasp_radius_m)
+        held = _add_grasp_constraint(plant, tissue, robot, X_W_tip0, X_W_body0, robot.grasp_radius_m) \
+            if attach_grasp else 0
         name = arm_config.name
         arms.append(ArmHandles(name=name, robot=robot, q0=q0, grasp_point_W=np.asarray(grasp_point_W, float),
                                X_W_tip0=X_W_tip0, X_B_tip=X_W_body0.inverse() @ X_W_tip0,
@@ -425,30 +447,36 @@ def MakeWrappingDiagram(scenario: Scenario, params, *, mesh_dir: Path, meshcat: 
     cameras, extractor = _add_cameras_and_extractor(builder, scene_graph, scenario, (LABEL_CYLINDER,))
     iks = [_add_ik(builder, arm.robot, plant, scenario.time_step_s, arm.q0, ik_name=arm.ik_name,
                    interpolator_name=arm.interpolator_name)[0] for arm in arms]
-    if waypoints_W is None:
-        waypoints_W = wrapping_waypoints(layout, scenario, np.array([arm.grasp_point_W for arm in arms]))
-    demo = scenario.demonstrator
-    # Threshold above 100 %: the demonstrator walks its whole path (edges over the top);
-    # success is the coverage measured after the settle time.
-    policy = builder.AddNamedSystem("scripted_demonstrator", ScriptedDemonstrator(
-        waypoints_W=np.asarray(waypoints_W, float), R_WE=[arm.X_W_tip0.rotation() for arm in arms],
-        geometry_id=tissue.geometry_id, success_fn=lambda vertices: wrapping_coverage(vertices, layout, scenario),
-        success_threshold_percentage=101.0, control_period_s=demo.control_period_s, overshoot_steps=0,
-        arm_names=[arm.name for arm in arms]))
-    builder.Connect(plant.get_deformable_body_configuration_output_port(), policy.get_input_port(0))
-    for arm, ik in zip(arms, iks):
-        builder.Connect(policy.GetOutputPort(arm.policy_port_name), ik.GetInputPort("X_AE_desired"))
     handles = {"plant": plant, "scene_graph": scene_graph, "tissue": tissue, "robot": arms[0].robot,
                "robots": [arm.robot for arm in arms], "layout": layout, "cloud_extractor": extractor,
                "grasp_point_W": arms[0].grasp_point_W, "grasp_points_W": [arm.grasp_point_W for arm in arms],
-               "X_W_tip0": arms[0].X_W_tip0, "X_B_tip": arms[0].X_B_tip, "scenario": scenario}
+               "X_W_tip0": arms[0].X_W_tip0, "X_B_tip": arms[0].X_B_tip, "scenario": scenario, "arms": arms}
+    if policy_builder is None:
+        if not attach_grasp:
+            waypoints_W = np.array([arm.X_W_tip0.translation()[None, :] for arm in arms])
+        elif waypoints_W is None:
+            waypoints_W = wrapping_waypoints(layout, scenario, np.array([arm.grasp_point_W for arm in arms]))
+        demo = scenario.demonstrator
+        # Threshold above 100 %: the demonstrator walks its whole path (edges over the top);
+        # success is the coverage measured after the settle time.
+        policy = builder.AddNamedSystem("scripted_demonstrator", ScriptedDemonstrator(
+            waypoints_W=np.asarray(waypoints_W, float), R_WE=[arm.X_W_tip0.rotation() for arm in arms],
+            geometry_id=tissue.geometry_id, success_fn=lambda vertices: wrapping_coverage(vertices, layout, scenario),
+            success_threshold_percentage=101.0, control_period_s=demo.control_period_s, overshoot_steps=0,
+            arm_names=[arm.name for arm in arms]))
+        builder.Connect(plant.get_deformable_body_configuration_output_port(), policy.get_input_port(0))
+    else:
+        policy = policy_builder(builder, handles)
+        waypoints_W = None
+    for arm, ik in zip(arms, iks):
+        builder.Connect(policy.GetOutputPort(arm.policy_port_name), ik.GetInputPort("X_AE_desired"))
     if meshcat is not None:
         from defgoal_sys.visualization import AddMeshcatInspection  # MeshCat-only dependency
 
         MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat,
                                        MeshcatVisualizerParams(role=Role.kIllustration))
-        AddMeshcatInspection(builder, meshcat, handles, tissue_rgba=TISSUE_RGBA, grasp_held=True,
-                             target_path_W=np.asarray(waypoints_W, float))
+        AddMeshcatInspection(builder, meshcat, handles, tissue_rgba=TISSUE_RGBA, grasp_held=attach_grasp,
+                             target_path_W=None if waypoints_W is None else np.asarray(waypoints_W, float))
     builder.ExportOutput(extractor.GetOutputPort("object_cloud_W"), "object_cloud_W")
     builder.ExportOutput(extractor.GetOutputPort("context_cloud_W"), "context_cloud_W")
     builder.ExportOutput(plant.get_deformable_body_configuration_output_port(), "tissue_vertices_W")
@@ -476,6 +504,11 @@ def MakeTaskDiagram(scenario: Scenario, params, *, mesh_dir: Path, meshcat: Mesh
 def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: np.ndarray | None = None):
     """A ``policy_builder`` wiring GoalPredictor (DefGoalNet) into ShapeServo (DeformerNet).
 
+    With several arms (``handles["arms"]``, the wrapping diagram) the servo is the
+    bimanual :class:`ShapeServo` (``arm_names`` from the arms): one
+    ``tool_tip_pose_<arm>`` system feeds each ``X_WE_measured_<arm>``, and each
+    ``X_WE_desired_<arm>`` drives that arm's differential IK.
+
     Args:
         goal_predictor: Object with ``predict(current_W, context_W)`` (pipeline or client).
         servo: Object with ``predict(current_W, goal_W, p_manip_W)`` (pipeline or client).
@@ -484,15 +517,31 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
 
     Returns:
         ``f(builder, handles) -> ShapeServo``.
+
+    Raises:
+        ValueError: (when building) If ``servo`` has a ``num_arms`` other than the task's
+            number of arms.
     """
 
     def build(builder: DiagramBuilder, handles: dict):
+        arms = handles.get("arms") or []
+        num_arms = max(1, len(arms))
+        servo_arms = getattr(servo, "num_arms", None)
+        if isinstance(servo_arms, int) and servo_arms != num_arms:
+            raise ValueError(f"LearnedPolicyBuilder: expected a {num_arms}-arm servo policy for arms "
+                             f"{[arm.name for arm in arms] or ['(one arm)']}, got a {servo_arms}-arm one")
         plant = handles["plant"]
         extractor = handles["cloud_extractor"]
-        body = handles["robot"].tool_tip_frame.body()
-        tool_pose = builder.AddNamedSystem("tool_tip_pose", FramePose(
-            body_index=body.index(), X_BF=handles["X_B_tip"]))
-        builder.Connect(plant.get_body_poses_output_port(), tool_pose.get_input_port(0))
+        if len(arms) > 1:  # Per arm: (system name, jaw body, X_BF, servo input port).
+            measured = [(f"tool_tip_pose_{arm.name}", arm.robot.tool_tip_frame.body(), arm.X_B_tip,
+                         f"X_WE_measured_{arm.name}") for arm in arms]
+        else:
+            measured = [("tool_tip_pose", handles["robot"].tool_tip_frame.body(), handles["X_B_tip"], "X_WE_measured")]
+        tool_poses = []
+        for name, body, X_BF, _ in measured:
+            tool_pose = builder.AddNamedSystem(name, FramePose(body_index=body.index(), X_BF=X_BF))
+            builder.Connect(plant.get_body_poses_output_port(), tool_pose.get_input_port(0))
+            tool_poses.append(tool_pose)
         predictor = builder.AddNamedSystem("goal_predictor", GoalPredictor(
             goal_predictor, fixed_goal_W=fixed_goal_W))
         builder.Connect(extractor.GetOutputPort("object_cloud_W"), predictor.GetInputPort("object_cloud_W"))
@@ -502,10 +551,12 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
             small_step_m=servo_config.small_step_m, shape_tolerance_m=servo_config.shape_tolerance_m,
             max_steps=servo_config.max_steps, min_steps=servo_config.min_steps,
             stall_steps=servo_config.stall_steps, stall_tolerance_m=servo_config.stall_tolerance_m,
-            overshoot_tolerance_m=servo_config.overshoot_tolerance_m, return_to_best=servo_config.return_to_best))
+            overshoot_tolerance_m=servo_config.overshoot_tolerance_m, return_to_best=servo_config.return_to_best,
+            arm_names=[arm.name for arm in arms] if len(arms) > 1 else None))
         builder.Connect(extractor.GetOutputPort("object_cloud_W"), shape_servo.GetInputPort("object_cloud_W"))
         builder.Connect(predictor.GetOutputPort("goal_cloud_W"), shape_servo.GetInputPort("goal_cloud_W"))
-        builder.Connect(tool_pose.get_output_port(0), shape_servo.GetInputPort("X_WE_measured"))
+        for tool_pose, (_, _, _, port_name) in zip(tool_poses, measured):
+            builder.Connect(tool_pose.get_output_port(0), shape_servo.GetInputPort(port_name))
         return shape_servo
 
     return build

@@ -24,7 +24,13 @@ from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
 from defgoal_sys.client import ClientError
-from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram, MakeWrappingDiagram, TaskDiagram
+from defgoal_sys.diagram import (
+    InitializeTaskContext,
+    MakeRetractionDiagram,
+    MakeTaskDiagram,
+    MakeWrappingDiagram,
+    TaskDiagram,
+)
 from defgoal_sys.scenario import Scenario
 from defgoal_sys.tasks.retraction import RetractionParams, success_percentage
 from defgoal_sys.tasks.scenes import sample_task_params
@@ -113,6 +119,8 @@ class EpisodeArtifacts:
         arm_grasp_points_W: Several arms only: arm name -> (3,) its manipulation point.
         arm_tool_tip_trajectories_W: Several arms only: arm name -> (S, 3) its commanded
             tool-tip positions per control step.
+        arm_recorded_tool_poses_W: Several arms only: (R, A, 4, 4) every arm's measured
+            tool-tip pose at the recorded clouds (arm order of the task's arms).
     """
 
     initial_object_cloud: np.ndarray
@@ -128,6 +136,7 @@ class EpisodeArtifacts:
     policy_status: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
     arm_grasp_points_W: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     arm_tool_tip_trajectories_W: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    arm_recorded_tool_poses_W: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0, 4, 4)))
 
 
 class Divergence(RuntimeError):
@@ -200,6 +209,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     initial_cloud, context_cloud = _clouds(task, context)
     waypoint_clouds = [initial_cloud]
     tool_poses = [_tool_pose(task, context)]
+    arm_tool_poses = [_arm_tool_poses(task, context)]
     trajectory = []
     reason, diverged, steps = "step_budget", False, 0
     sim_start = time.perf_counter()
@@ -227,6 +237,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
             if (step + 1) % record_every == 0:
                 waypoint_clouds.append(_clouds(task, context)[0])
                 tool_poses.append(_tool_pose(task, context))
+                arm_tool_poses.append(_arm_tool_poses(task, context))
             if done:
                 reason = why
                 break
@@ -256,6 +267,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
             cloud_success = float(task.cloud_success_fn(final_cloud)) if task.cloud_success_fn else float("nan")
     waypoint_clouds.append(final_cloud)
     tool_poses.append(_tool_pose(task, context))
+    arm_tool_poses.append(_arm_tool_poses(task, context))
     result = EpisodeResult(
         task=task.diagram.get_name().removesuffix("_diagram"), policy=policy_name, seed=int(seed), success_percentage=mesh_success,
         success_percentage_cloud=cloud_success, sim_time_s=float(context.get_time()),
@@ -274,6 +286,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         artifacts.arm_grasp_points_W = {arm.name: arm.grasp_point_W.copy() for arm in arms}
         artifacts.arm_tool_tip_trajectories_W = {
             arm.name: np.array(arm_trajectory).reshape(-1, 3) for arm, arm_trajectory in zip(arms, arm_trajectories)}
+        artifacts.arm_recorded_tool_poses_W = np.array(arm_tool_poses)
     return result, artifacts
 
 
@@ -281,6 +294,13 @@ def _tool_pose(task: TaskDiagram, context) -> np.ndarray:
     """(4, 4) measured tool-tip pose in world."""
     plant_context = task.plant.GetMyContextFromRoot(context)
     return task.robot.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4()
+
+
+def _arm_tool_poses(task: TaskDiagram, context) -> np.ndarray:
+    """(A, 4, 4) every arm's measured tool-tip pose in world (the single-arm tasks: A = 1)."""
+    plant_context = task.plant.GetMyContextFromRoot(context)
+    robots = [arm.robot for arm in task.arms] if task.arms else [task.robot]
+    return np.array([robot.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4() for robot in robots])
 
 
 def scripted_status_fn(task: TaskDiagram):
@@ -388,16 +408,20 @@ def servo_status_fn(task: TaskDiagram):
     return status
 
 
-def sense_initial_clouds(scenario: Scenario, params: RetractionParams, workdir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Renders the scene before anything moves (tool parked) -> (object, context) clouds."""
-    sensing = MakeRetractionDiagram(scenario, params, mesh_dir=workdir / "sensing", attach_grasp=False)
+def sense_initial_clouds(scenario: Scenario, params, workdir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Renders the scene before anything moves (tools parked) -> (object, context) clouds.
+
+    The diagram of ``scenario.task`` (:func:`defgoal_sys.diagram.MakeTaskDiagram`: the
+    wrapping scene with both PSMs parked, else the retraction scene).
+    """
+    sensing = MakeTaskDiagram(scenario, params, mesh_dir=workdir / "sensing", attach_grasp=False)
     context = sensing.diagram.CreateDefaultContext()
     InitializeTaskContext(sensing, context)
     return _clouds(sensing, context)
 
 
 def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarray, context_cloud_W: np.ndarray,
-                        *, fixed_goal_W: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        *, fixed_goal_W: np.ndarray | None = None, num_arms: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Runs the GoalPredictor and GraspSelector systems on the initial clouds.
 
     Args:
@@ -406,9 +430,13 @@ def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarr
         object_cloud_W: (N, 3) initial tissue cloud.
         context_cloud_W: (M, 3) initial context cloud.
         fixed_goal_W: Optional oracle goal (skips the prediction).
+        num_arms: Manipulation points to select (wrapping: 2).
 
     Returns:
-        ``(goal_cloud_W (K, 3), p_grasp_W (3,))``.
+        ``(goal_cloud_W (K, 3), p_grasp_W)``: ``(3,)`` for one arm, else ``(num_arms, 3)``.
+
+    Raises:
+        ValueError: If the selector returns another number of points than ``num_arms``.
     """
     from defgoal_sys.systems.goal_predictor import GoalPredictor
     from defgoal_sys.systems.grasp_selector import GraspSelector
@@ -419,12 +447,53 @@ def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarr
     predictor.GetInputPort("context_cloud_W").FixValue(predictor_context, context_cloud_W)
     predictor.ExecuteInitializationEvents(predictor_context)
     goal = np.array(predictor.GetOutputPort("goal_cloud_W").Eval(predictor_context), np.float32)
-    selector = GraspSelector(grasp_selector)
+    if num_arms == 1:
+        selector = GraspSelector(grasp_selector)
+        selector_context = selector.CreateDefaultContext()
+        selector.GetInputPort("object_cloud_W").FixValue(selector_context, object_cloud_W)
+        selector.GetInputPort("goal_cloud_W").FixValue(selector_context, goal)
+        p_grasp = selector.GetOutputPort("p_grasp_W").Eval(selector_context)[:3].copy()
+        return goal, p_grasp
+    selector = GraspSelector(grasp_selector, num_arms=num_arms)
     selector_context = selector.CreateDefaultContext()
     selector.GetInputPort("object_cloud_W").FixValue(selector_context, object_cloud_W)
     selector.GetInputPort("goal_cloud_W").FixValue(selector_context, goal)
-    p_grasp = selector.GetOutputPort("p_grasp_W").Eval(selector_context)[:3].copy()
-    return goal, p_grasp
+    points = np.array(selector.GetOutputPort("p_grasp_W").Eval(selector_context), float)
+    return goal, points.reshape(num_arms, 3)
+
+
+def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagram, *, goal_predictor, servo,
+                 grasp_selector, policy_name: str, oracle_goal_W: np.ndarray | None, num_arms: int | None,
+                 progress) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram, np.ndarray, np.ndarray]:
+    """Senses the scene, plans goal and grasp, builds ``make_diagram(workdir, grasp, policy_builder)``
+    with the learned policy and runs it (the part every learned task shares).
+
+    Args:
+        start: ``time.perf_counter()`` at the episode's start (build time counts from it).
+        num_arms: Manipulation points to plan (``None``: the single-arm default).
+
+    Returns:
+        ``(result, artifacts, task, goal_W, p_grasp_W)`` with the initial clouds, build
+        and wall times filled in.
+    """
+    from defgoal_sys.diagram import LearnedPolicyBuilder
+
+    arms = {} if num_arms is None else {"num_arms": num_arms}
+    with episode_workdir() as workdir:
+        object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
+        goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,
+                                            fixed_goal_W=oracle_goal_W, **arms)
+        task = make_diagram(workdir / "episode", p_grasp, LearnedPolicyBuilder(
+            goal_predictor=goal_predictor, servo=servo, servo_config=scenario.servo, fixed_goal_W=goal))
+        build_time = time.perf_counter() - start
+        result, artifacts = run_episode(
+            task, seed=seed, policy_name=policy_name, max_steps=scenario.servo.max_steps + 2,
+            control_period_s=scenario.servo.control_period_s, settle_time_s=scenario.servo.settle_time_s,
+            status_fn=servo_status_fn(task), progress=progress)
+    artifacts.initial_object_cloud, artifacts.context_cloud = object_cloud, context_cloud
+    result.build_time_s = build_time
+    result.wall_time_s = time.perf_counter() - start
+    return result, artifacts, task, goal, p_grasp
 
 
 def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
@@ -453,27 +522,15 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     Returns:
         ``(result, artifacts, params)``.
     """
-    from defgoal_sys.diagram import LearnedPolicyBuilder
     from defgoal_sys.ops.chamfer import chamfer_distance
 
     start = time.perf_counter()
     params = sample_task_params(scenario, seed)
-    with episode_workdir() as workdir:
-        object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
-        goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,
-                                            fixed_goal_W=oracle_goal_W)
-        task = MakeRetractionDiagram(
-            scenario, params, mesh_dir=workdir / "episode", grasp_point_W=p_grasp, meshcat=meshcat,
-            policy_builder=LearnedPolicyBuilder(goal_predictor=goal_predictor, servo=servo,
-                                                servo_config=scenario.servo, fixed_goal_W=goal))
-        build_time = time.perf_counter() - start
-        result, artifacts = run_episode(
-            task, seed=seed, policy_name=policy_name, max_steps=scenario.servo.max_steps + 2,
-            control_period_s=scenario.servo.control_period_s, settle_time_s=scenario.servo.settle_time_s,
-            status_fn=servo_status_fn(task), progress=progress)
-    artifacts.initial_object_cloud, artifacts.context_cloud = object_cloud, context_cloud
-    result.build_time_s = build_time
-    result.wall_time_s = time.perf_counter() - start
+    result, artifacts, _, goal, p_grasp = _run_learned(
+        scenario, seed, params, start, lambda workdir, grasp, policy_builder: MakeRetractionDiagram(
+            scenario, params, mesh_dir=workdir, grasp_point_W=grasp, meshcat=meshcat, policy_builder=policy_builder),
+        goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector, policy_name=policy_name,
+        oracle_goal_W=oracle_goal_W, num_arms=None, progress=progress)
     result.extra["goal_source"] = "oracle" if oracle_goal_W is not None else "predicted"
     result.extra["p_grasp_W"] = [float(v) for v in p_grasp]
     if len(artifacts.final_object_cloud):
@@ -498,5 +555,65 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
                 from defgoal_sys.tasks.hand_retraction import GOAL_REACHED_MEAN_NN_M
 
                 result.extra["goal_reached"] = bool(reached.mean_nn_m[0] < GOAL_REACHED_MEAN_NN_M)
+    artifacts.goal_cloud_W = goal
+    return result, artifacts, params
+
+
+def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
+                         policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
+                         meshcat: Meshcat | None = None,
+                         progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
+    """The bimanual learned loop of the wrapping task: sense (both PSMs parked), predict
+    the goal (DefGoalNet), pick both manipulation points (2-arm dense predictor), then
+    servo both arms (2-arm DeformerNet) through their differential IK.
+
+    ``result.success_percentage`` (and ``extra["coverage_percentage"]``) is the final
+    coverage percentage; ``extra`` also holds ``goal_source``, ``arm_names``,
+    ``p_grasp_W`` (arm name -> (3,) m) and the final cloud's distance to the goal
+    (``final_to_goal_*``).
+
+    Args:
+        scenario: The wrapping scenario.
+        seed: Scene seed.
+        goal_predictor: ``predict(current_W, context_W) -> goal_W``.
+        servo: ``predict(current_W, goal_W, p_manip_W (2, 3)) -> (delta_p_W (2, 3), delta_R_W (2, 3, 3))``.
+        grasp_selector: ``predict(current_W, goal_W, mode) -> (2, 3)``.
+        policy_name: Reported policy name.
+        oracle_goal_W: Use this goal instead of the prediction (``--goal oracle``).
+        meshcat: Optional live visualisation.
+        progress: Optional ``f(step, max_steps)``.
+
+    Returns:
+        ``(result, artifacts, params)`` (:class:`defgoal_sys.tasks.wrapping.WrappingParams`).
+
+    Raises:
+        ValueError: If ``scenario`` is not a wrapping one, or a model's arm count is not
+            the scenario's (expected vs got).
+    """
+    from defgoal_sys.ops.chamfer import chamfer_distance
+    from defgoal_sys.tasks.wrapping import sample_wrapping_params
+
+    if scenario.task != "wrapping":
+        raise ValueError(f"run_learned_wrapping: expected a wrapping scenario, got task {scenario.task!r}")
+    num_arms = len(scenario.wrapping.arms)
+    start = time.perf_counter()
+    params = sample_wrapping_params(scenario, seed)
+    result, artifacts, task, goal, p_grasp = _run_learned(
+        scenario, seed, params, start, lambda workdir, grasp, policy_builder: MakeWrappingDiagram(
+            scenario, params, mesh_dir=workdir, grasp_points_W=grasp, meshcat=meshcat, policy_builder=policy_builder),
+        goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector, policy_name=policy_name,
+        oracle_goal_W=oracle_goal_W, num_arms=num_arms, progress=progress)
+    arm_names = [arm.name for arm in task.arms]
+    result.extra["coverage_percentage"] = result.success_percentage
+    result.extra["arm_names"] = arm_names
+    result.extra["goal_source"] = "oracle" if oracle_goal_W is not None else "predicted"
+    result.extra["p_grasp_W"] = {name: [float(v) for v in point] for name, point in zip(arm_names, p_grasp)}
+    if len(artifacts.final_object_cloud):
+        import torch
+
+        final_to_goal = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None],
+                                         torch.from_numpy(goal)[None])
+        result.extra["final_to_goal_chamfer_m2"] = float(final_to_goal.sum_sq_m2[0])
+        result.extra["final_to_goal_mean_nn_mm"] = 1e3 * float(final_to_goal.mean_nn_m[0])
     artifacts.goal_cloud_W = goal
     return result, artifacts, params

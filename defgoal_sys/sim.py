@@ -4,8 +4,10 @@ Logs go to stderr; with ``--json`` the last line on stdout is the episode's JSON
 (``task``, ``policy``, ``seed``, ``success_percentage``, ``sim_time_s``, ``wall_time_s``,
 ``n_tetrahedra``, ``diverged``, ``reason``, ...; ``wrapping`` adds ``coverage_percentage``).
 Exit status: 0 when the episode ran (successful or not, diverged or not), 2 on bad
-arguments, an invalid scenario or a policy that cannot run (``wrapping`` has only the
-scripted demonstrator so far: ``--policy scripted``).
+arguments, an invalid scenario or a policy that cannot run. ``wrapping`` runs the
+bimanual learned loop by default (``models/checkpoints/wrapping_*.pt``; when they are
+missing it exits 2 naming them and the commands that make them), ``--policy scripted``
+the bimanual demonstrator.
 """
 
 import argparse
@@ -21,7 +23,10 @@ LOGGER = logging.getLogger("defgoal_sys.sim")
 POLICIES = ("learned", "scripted", "zenoh")
 TASKS = ("retraction", "hand_retraction", "wrapping")
 # Tasks without a learned pipeline yet: only ``--policy scripted`` runs.
-SCRIPTED_ONLY_TASKS = ("wrapping",)
+SCRIPTED_ONLY_TASKS: tuple[str, ...] = ()
+# Tasks whose default policy is the learned one even without checkpoints (a missing
+# checkpoint is an error, not a silent fall-back to the demonstrator).
+LEARNED_DEFAULT_TASKS = ("wrapping",)
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
 
 
@@ -31,6 +36,29 @@ def shipped_checkpoints_exist(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) 
     from defgoal_sys.services.models import checkpoint_path
 
     return all(checkpoint_path(task, service, checkpoint_dir).is_file() for service in SERVICES)
+
+
+def missing_checkpoints(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) -> list[Path]:
+    """The learned pipeline's checkpoints of ``task`` that are not in ``checkpoint_dir``."""
+    from defgoal_sys.services.keys import SERVICES
+    from defgoal_sys.services.models import checkpoint_path
+
+    return [path for path in (checkpoint_path(task, service, checkpoint_dir) for service in SERVICES)
+            if not path.is_file()]
+
+
+def wrapping_checkpoint_commands(checkpoint_dir: Path = CHECKPOINT_DIR) -> list[str]:
+    """The commands that make the wrapping task's three checkpoints (data, then training)."""
+    python = ".venv/bin/python -m defgoal_sys"
+    out = Path(checkpoint_dir)
+    return [
+        f"{python}.collect wrapping --demos 100 --out data/wrapping_train --workers 2",
+        f"{python}.collect servo --scenario diagrams/wrapping.yaml --demos 100 --out data/wrapping_servo_train "
+        "--workers 2",
+        f"{python}.train goal --data data/wrapping_train --demos 100 --out {out / 'wrapping_defgoalnet.pt'}",
+        f"{python}.train servo --data data/wrapping_servo_train --out {out / 'wrapping_deformernet.pt'}",
+        f"{python}.train grasp --data data/wrapping_train --demos 100 --out {out / 'wrapping_dense_predictor.pt'}",
+    ]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -110,7 +138,7 @@ def _run(args, scenario, policy: str, meshcat, progress):
     from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction, run_scripted_wrapping
 
     if args.task == "wrapping":
-        return run_scripted_wrapping(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
+        return _run_wrapping(args, scenario, policy, meshcat, progress)
     if policy == "scripted":
         return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
     oracle = reference = None
@@ -121,17 +149,33 @@ def _run(args, scenario, policy: str, meshcat, progress):
         reference = run_scripted_retraction(scenario, args.seed)[1].final_object_cloud
         oracle = reference if args.goal == "oracle" else None
     if policy == "learned":
-        from defgoal_sys.nets.errors import CheckpointError
-        from defgoal_sys.services.models import ModelLoadError, load_pipelines
-
-        try:
-            pipelines = load_pipelines(args.task, args.checkpoints)
-        except (CheckpointError, ModelLoadError) as error:
-            raise PolicyUnavailable(f"cannot load the learned pipeline: {error}") from error
+        pipelines = _load_learned(args)
         return run_learned_retraction(
             scenario, args.seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
             grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, reference_goal_W=reference,
             meshcat=meshcat, progress=progress)[0]
+    return _run_over_zenoh(args, lambda goal, servo, grasp: run_learned_retraction(
+        scenario, args.seed, goal_predictor=goal, servo=servo, grasp_selector=grasp, policy_name="zenoh",
+        oracle_goal_W=oracle, reference_goal_W=reference, meshcat=meshcat, progress=progress)[0])
+
+
+def _load_learned(args):
+    """The task's goal, action and grasp-point pipelines from ``args.checkpoints``."""
+    from defgoal_sys.nets.errors import CheckpointError
+    from defgoal_sys.services.models import ModelLoadError, load_pipelines
+
+    try:
+        return load_pipelines(args.task, args.checkpoints)
+    except (CheckpointError, ModelLoadError) as error:
+        raise PolicyUnavailable(f"cannot load the learned pipeline: {error}") from error
+
+
+def _run_over_zenoh(args, run_episode_fn):
+    """Runs ``run_episode_fn(goal_client, action_client, grasp_client)`` against the task's services.
+
+    Raises:
+        PolicyUnavailable: If the services are not reachable or fail before the loop starts.
+    """
     from defgoal_sys.client import ActionClient, ClientError, GoalClient, GraspClient, open_client_session
 
     with open_client_session(args.zenoh_config, connect=args.zenoh_connect) as session:
@@ -142,12 +186,43 @@ def _run(args, scenario, policy: str, meshcat, progress):
         except ClientError as error:
             raise PolicyUnavailable(f"Zenoh services for {args.task!r} not reachable: {error}") from error
         try:
-            return run_learned_retraction(
-                scenario, args.seed, goal_predictor=clients[0], servo=clients[1], grasp_selector=clients[2],
-                policy_name="zenoh", oracle_goal_W=oracle, reference_goal_W=reference, meshcat=meshcat,
-                progress=progress)[0]
+            return run_episode_fn(*clients)
         except ClientError as error:  # Before the loop starts (sensing, goal, grasp).
             raise PolicyUnavailable(f"Zenoh service failed: {error}") from error
+
+
+def _run_wrapping(args, scenario, policy: str, meshcat, progress):
+    """``sim wrapping``: the bimanual demonstrator, or the bimanual learned loop (local or Zenoh)."""
+    from defgoal_sys.episode import run_learned_wrapping, run_scripted_wrapping
+
+    if policy == "scripted":
+        return run_scripted_wrapping(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
+    oracle = None
+    if args.goal == "oracle":
+        LOGGER.info("running the demonstrator on seed %d first (its final shape: the oracle goal)", args.seed)
+        oracle = run_scripted_wrapping(scenario, args.seed)[1].final_object_cloud
+        if len(oracle) == 0:
+            raise PolicyUnavailable(f"--goal oracle: the demonstrator's final cloud of seed {args.seed} is empty "
+                                    "(hidden from the camera): no oracle goal")
+    if policy == "learned":
+        missing = missing_checkpoints(args.task, args.checkpoints)
+        if missing:
+            commands = "\n  ".join(wrapping_checkpoint_commands(args.checkpoints))
+            raise PolicyUnavailable(
+                f"the learned wrapping loop needs 3 checkpoints, missing {len(missing)}: "
+                f"{', '.join(str(path) for path in missing)}; make them with:\n  {commands}\n"
+                "(or run the demonstrator: --policy scripted)")
+        pipelines = _load_learned(args)
+        try:
+            return run_learned_wrapping(
+                scenario, args.seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
+                grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, meshcat=meshcat,
+                progress=progress)[0]
+        except ValueError as error:  # E.g. a 1-arm checkpoint under a wrapping_*.pt name.
+            raise PolicyUnavailable(f"the learned wrapping loop cannot run: {error}") from error
+    return _run_over_zenoh(args, lambda goal, servo, grasp: run_learned_wrapping(
+        scenario, args.seed, goal_predictor=goal, servo=servo, grasp_selector=grasp, policy_name="zenoh",
+        oracle_goal_W=oracle, meshcat=meshcat, progress=progress)[0])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
               f"exist yet; got --policy {args.policy or '(default: learned)'}, expected --policy scripted",
               file=sys.stderr)
         return 2
-    policy = args.policy or ("learned" if shipped_checkpoints_exist(args.task, args.checkpoints) else "scripted")
+    policy = args.policy or ("learned" if args.task in LEARNED_DEFAULT_TASKS
+                             or shipped_checkpoints_exist(args.task, args.checkpoints) else "scripted")
     if args.policy is None and policy == "scripted":
         LOGGER.warning("no trained checkpoints in %s: running the scripted demonstrator", args.checkpoints)
     meshcat = _make_meshcat(args.meshcat_port) if (args.meshcat or args.meshcat_wait or args.record) else None

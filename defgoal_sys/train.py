@@ -52,6 +52,7 @@ import torch
 
 from defgoal_sys.constants import (
     BATCH_CURRENT,
+    BATCH_MANIPULATION_POINT,
     BATCH_SEEDS,
     CLOUD_SIZE,
     MANIPULATION_POINT_NEIGHBOURS,
@@ -528,18 +529,35 @@ def _record_selection(args: argparse.Namespace, dataset: DemoDataset) -> tuple[l
     return split_records(seeds, args.val_fraction, args.seed)
 
 
+def _data_num_arms(train: dict[str, np.ndarray], val: dict[str, np.ndarray] | None, command: str) -> int:
+    """The arm count ``A`` of ``(S, A, 3)`` manipulation points (training and validation agree).
+
+    Raises:
+        TrainCliError: If validation has another arm count, or it is not 1 or 2.
+    """
+    num_arms = int(train[BATCH_MANIPULATION_POINT].shape[1])
+    if val is not None and int(val[BATCH_MANIPULATION_POINT].shape[1]) != num_arms:
+        raise TrainCliError(f"{command}: expected the validation data to have {num_arms} arm(s) like the "
+                            f"training data, got {val[BATCH_MANIPULATION_POINT].shape[1]}")
+    if num_arms not in (1, 2):
+        raise TrainCliError(f"{command}: expected data with 1 or 2 arms, got {num_arms}")
+    return num_arms
+
+
 def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]]:
     """Data, config and training call of ``train servo``."""
     dataset = open_dataset(args.data)
     train_records, val_records = _record_selection(args, dataset)
     neighbours = scaled_neighbours(args.num_points)
-    config = DeformerNetConfig.for_num_points(
-        args.num_points, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
-        manipulation_neighbours=neighbours, rotation_weight=args.rotation_weight,
-    )
     pairs = {"num_points": args.num_points, "max_pairs_per_record": args.max_pairs_per_record, "pair_seed": args.seed}
     train = servo_training_arrays(dataset, train_records, **pairs)
     val = servo_training_arrays(dataset, val_records, **pairs) if val_records else None
+    # The arm count comes from the data: (P, A, 3) manipulation points (wrapping: A = 2).
+    config = DeformerNetConfig.for_num_points(
+        args.num_points, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
+        manipulation_neighbours=neighbours, rotation_weight=args.rotation_weight,
+        num_arms=_data_num_arms(train, val, "servo"),
+    )
     if val is not None and len(val[BATCH_SEEDS]) > 8 * MAX_VALIDATION:
         keep = np.sort(np.random.default_rng(args.seed).choice(len(val[BATCH_SEEDS]), 8 * MAX_VALIDATION, replace=False))
         val = {key: value[keep] for key, value in val.items()}
@@ -560,16 +578,17 @@ def prepare_grasp(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
     dataset = open_dataset(args.data)
     train_seeds, val_seeds, pool = _demo_selection(args, dataset)
     neighbours = scaled_neighbours(args.num_points)
-    config = DensePredictorConfig.for_num_points(
-        args.num_points, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
-        grasp_neighbours=neighbours,
-    )
     schedule = _schedule(args, DEFAULT_GRASP_STEPS)
     _LOG.info("grasp: %d training demos, %d validation demos, %d steps",
               len(train_seeds), len(val_seeds), schedule["steps"])
     train = grasp_training_arrays(dataset, train_seeds, num_points=args.num_points)
     train = yaw_augmented(train, args.augment_yaw_copies, args.augment_yaw_deg, args.seed)
     val = grasp_training_arrays(dataset, val_seeds, num_points=args.num_points) if val_seeds else None
+    # The arm count comes from the demos' grasp points (wrapping: 2, 4-class labels).
+    config = DensePredictorConfig.for_num_points(
+        args.num_points, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
+        grasp_neighbours=neighbours, num_arms=_data_num_arms(train, val, "grasp"),
+    )
     identity = _common_identity(args, config)
     identity.update(demos=args.demos, subset_seed=args.subset_seed, train_seeds=train_seeds, val_seeds=val_seeds,
                     **_augmentation_identity(args))

@@ -17,7 +17,15 @@ current = initial object cloud, goal = final object cloud, grasp point =
 ``extras["grasp_point_W"]`` (``(3,)``, metres); the per-point labels are derived from the
 grasp point by the training loop (its 50 nearest current points).
 
-Arrays are single-arm (``A = 1``) and keyed by the :mod:`defgoal_sys.constants` batch keys.
+**Several arms** (the bimanual wrapping task, ``A = 2``): a servo record written by
+``defgoal_sys.tasks.wrapping:run_servo_demonstration`` stores ``(T, A, 4, 4)`` tool poses
+(arm order of ``scene_params["arm_names"]``); each arm's manipulation point, translation
+and rotation are formed as above from its own poses. A wrapping demonstration stores
+``extras["grasp_points_W"]`` ``(A, 3)``; the dense predictor's labels for two arms are its
+4-class scheme (:func:`defgoal_sys.nets.dense_predictor.grasp_labels`).
+
+Arrays are keyed by the :mod:`defgoal_sys.constants` batch keys; the arm axis ``A`` comes
+from the records (1 for the retraction tasks).
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ _LOG = logging.getLogger(__name__)
 
 TOOL_POSES_KEY = "recorded_tool_poses_W"
 GRASP_POINT_KEY = "grasp_point_W"
+GRASP_POINTS_KEY = "grasp_points_W"
 # Tolerance on |R^T R - I| and on the homogeneous row of a stored (float32) tool pose.
 POSE_TOLERANCE = 1e-3
 
@@ -77,12 +86,14 @@ def tool_poses_of(record: DemoRecord) -> np.ndarray:
         record: A servo record with ``T`` waypoint clouds.
 
     Returns:
-        ``(T, 4, 4)`` float64 homogeneous world poses of the tool tip; the rotation blocks
-        are projected onto SO(3) (stored poses are float32).
+        ``(T, 4, 4)`` float64 homogeneous world poses of the tool tip, or ``(T, A, 4, 4)``
+        when the record stores several arms' poses; the rotation blocks are projected onto
+        SO(3) (stored poses are float32).
 
     Raises:
         ServoPairsError: If the extra is missing, has a shape other than
-            ``(num_waypoints, 4, 4)``, or holds something that is not a rigid transform.
+            ``(num_waypoints, 4, 4)`` or ``(num_waypoints, A >= 1, 4, 4)``, or holds
+            something that is not a rigid transform.
     """
     if TOOL_POSES_KEY not in record.extras:
         raise ServoPairsError(
@@ -90,15 +101,18 @@ def tool_poses_of(record: DemoRecord) -> np.ndarray:
             f"extras {sorted(record.extras)}"
         )
     poses = np.asarray(record.extras[TOOL_POSES_KEY], dtype=np.float64)
-    expected = (record.num_waypoints, 4, 4)
+    if poses.ndim == 4:
+        expected = (record.num_waypoints, max(1, poses.shape[1]), 4, 4)
+    else:
+        expected = (record.num_waypoints, 4, 4)
     if poses.shape != expected:
         raise ServoPairsError(
             f"record seed {record.seed}: expected {TOOL_POSES_KEY} of shape {expected} (one pose "
-            f"per waypoint cloud), got {poses.shape}"
+            f"per waypoint cloud; several arms: (T, A, 4, 4)), got {poses.shape}"
         )
-    rotations = poses[:, :3, :3]
-    orthogonality = np.abs(np.swapaxes(rotations, 1, 2) @ rotations - np.eye(3)).max(initial=0.0)
-    bottom = np.abs(poses[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
+    rotations = poses[..., :3, :3]
+    orthogonality = np.abs(np.swapaxes(rotations, -1, -2) @ rotations - np.eye(3)).max(initial=0.0)
+    bottom = np.abs(poses[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
     if orthogonality > POSE_TOLERANCE or bottom > POSE_TOLERANCE or (np.linalg.det(rotations) <= 0).any():
         raise ServoPairsError(
             f"record seed {record.seed}: expected rigid transforms in {TOOL_POSES_KEY} "
@@ -106,7 +120,7 @@ def tool_poses_of(record: DemoRecord) -> np.ndarray:
             f"deviations {orthogonality:.3g} and {bottom:.3g}"
         )
     result = poses.copy()
-    result[:, :3, :3] = _project_to_rotation(rotations)
+    result[..., :3, :3] = _project_to_rotation(rotations)
     return result
 
 
@@ -153,28 +167,32 @@ def servo_pairs_from_record(
 
     Returns:
         ``BATCH_CURRENT``/``BATCH_GOAL`` ``(P, N, 3)`` float32 m,
-        ``BATCH_MANIPULATION_POINT`` ``(P, 1, 3)`` float32 m, ``BATCH_TRANSLATION``
-        ``(P, 1, 3)`` float32 m, ``BATCH_ROTATION`` ``(P, 1, 3, 3)`` float32 and
-        ``BATCH_SEEDS`` ``(P,)`` int64 (the record's seed); ``P`` may be 0.
+        ``BATCH_MANIPULATION_POINT`` ``(P, A, 3)`` float32 m, ``BATCH_TRANSLATION``
+        ``(P, A, 3)`` float32 m, ``BATCH_ROTATION`` ``(P, A, 3, 3)`` float32 and
+        ``BATCH_SEEDS`` ``(P,)`` int64 (the record's seed); ``P`` may be 0; ``A`` = 1 for
+        ``(T, 4, 4)`` tool poses, else their arm count.
 
     Raises:
         ServoPairsError: On missing or malformed tool poses or a bad argument.
     """
     num_points = _check_count(num_points, "num_points", 1)
     poses = tool_poses_of(record)
+    if poses.ndim == 3:
+        poses = poses[:, None]  # (T, A = 1, 4, 4)
+    num_arms = poses.shape[1]
     pairs = pair_indices(record.num_waypoints, max_pairs, seed=_pair_seed(pair_seed, record.seed))
     clouds = [_resampled(cloud, num_points) for cloud in record.waypoint_clouds]
     first, second = pairs[:, 0], pairs[:, 1]
-    positions = poses[:, :3, 3]
-    rotations = poses[:, :3, :3]
-    relative = _project_to_rotation(rotations[second] @ np.swapaxes(rotations[first], 1, 2))
+    positions = poses[:, :, :3, 3]
+    rotations = poses[:, :, :3, :3]
+    relative = _project_to_rotation(rotations[second] @ np.swapaxes(rotations[first], -1, -2))
     empty_clouds = np.zeros((0, num_points, 3), np.float32)
     return {
         BATCH_CURRENT: np.stack([clouds[i] for i in first]) if len(pairs) else empty_clouds,
         BATCH_GOAL: np.stack([clouds[j] for j in second]) if len(pairs) else empty_clouds.copy(),
-        BATCH_MANIPULATION_POINT: positions[first][:, None, :].astype(np.float32),
-        BATCH_TRANSLATION: (positions[second] - positions[first])[:, None, :].astype(np.float32),
-        BATCH_ROTATION: relative.reshape(-1, 1, 3, 3).astype(np.float32),
+        BATCH_MANIPULATION_POINT: positions[first].astype(np.float32),
+        BATCH_TRANSLATION: (positions[second] - positions[first]).astype(np.float32),
+        BATCH_ROTATION: relative.reshape(-1, num_arms, 3, 3).astype(np.float32),
         BATCH_SEEDS: np.full(len(pairs), record.seed, dtype=np.int64),
     }
 
@@ -190,6 +208,9 @@ def _concatenate(parts: list[dict[str, np.ndarray]], what: str) -> dict[str, np.
     total = sum(len(part[BATCH_SEEDS]) for part in parts)
     if total == 0:
         raise ServoPairsError(f"{what}: expected at least one training sample, got 0")
+    arm_counts = sorted({part[BATCH_MANIPULATION_POINT].shape[1] for part in parts})
+    if len(arm_counts) > 1:
+        raise ServoPairsError(f"{what}: expected records with one arm count, got arm counts {arm_counts}")
     return {key: np.concatenate([part[key] for part in parts]) for key in parts[0]}
 
 
@@ -253,12 +274,14 @@ def grasp_training_arrays(
 
     Returns:
         ``BATCH_CURRENT``/``BATCH_GOAL`` ``(S, N, 3)`` float32 m (initial and final
-        clouds), ``BATCH_MANIPULATION_POINT`` ``(S, 1, 3)`` float32 m (demonstrated grasp
-        points) and ``BATCH_SEEDS`` ``(S,)`` int64.
+        clouds), ``BATCH_MANIPULATION_POINT`` ``(S, A, 3)`` float32 m (demonstrated grasp
+        points: ``A`` = 1 from ``extras["grasp_point_W"]``, else from the ``(A, 3)``
+        ``extras["grasp_points_W"]`` of a bimanual demo) and ``BATCH_SEEDS`` ``(S,)`` int64.
 
     Raises:
-        ServoPairsError: If no seeds are given, a seed is unknown or a demo lacks a finite
-            ``(3,)`` ``extras["grasp_point_W"]``.
+        ServoPairsError: If no seeds are given, a seed is unknown, a demo lacks a finite
+            ``(3,)`` ``extras["grasp_point_W"]`` (or ``(A, 3)`` ``extras["grasp_points_W"]``),
+            or the demos have different arm counts.
     """
     num_points = _check_count(num_points, "num_points", 1)
     current, goal, grasp = [], [], []
@@ -266,14 +289,26 @@ def grasp_training_arrays(
     for seed in chosen:
         record = dataset.get(seed)
         point = record.extras.get(GRASP_POINT_KEY)
-        if point is None or np.shape(point) != (3,) or not np.isfinite(point).all():
+        points = record.extras.get(GRASP_POINTS_KEY)
+        if point is None and points is not None:
+            if np.ndim(points) != 2 or np.shape(points)[1:] != (3,) or len(points) < 1 or not np.isfinite(points).all():
+                raise ServoPairsError(
+                    f"demo seed {seed}: expected a finite (A, 3) extras[{GRASP_POINTS_KEY!r}], got shape "
+                    f"{np.shape(points)}"
+                )
+            point = np.asarray(points, dtype=np.float32)
+        elif point is None or np.shape(point) != (3,) or not np.isfinite(point).all():
             got = "missing" if point is None else f"shape {np.shape(point)}"
             raise ServoPairsError(
-                f"demo seed {seed}: expected a finite (3,) extras[{GRASP_POINT_KEY!r}], got {got}"
+                f"demo seed {seed}: expected a finite (3,) extras[{GRASP_POINT_KEY!r}], got {got} "
+                f"(several arms: a finite (A, 3) extras[{GRASP_POINTS_KEY!r}])"
             )
         current.append(_resampled(record.initial_object_cloud, num_points))
         goal.append(_resampled(record.final_object_cloud, num_points))
-        grasp.append(np.asarray(point, dtype=np.float32).reshape(1, 3))
+        grasp.append(np.asarray(point, dtype=np.float32).reshape(-1, 3))
+    arm_counts = sorted({len(points) for points in grasp})
+    if len(arm_counts) > 1:
+        raise ServoPairsError(f"demos in {dataset.path}: expected one arm count, got arm counts {arm_counts}")
     return {
         BATCH_CURRENT: np.stack(current),
         BATCH_GOAL: np.stack(goal),

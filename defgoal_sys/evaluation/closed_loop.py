@@ -11,6 +11,13 @@ grasp ``weights_sha256``, and the scenario's digest); a row whose digests differ
 checkpoints now in ``--checkpoints`` (a retrained model) or from the scenario now loaded
 is stale: it is ignored and its episode run again.
 ``OUT/summary.json`` and ``OUT/success_violin.png`` are rewritten from whatever is done.
+
+``--task wrapping`` (also ``python -m defgoal_sys.evaluate wrapping``): the bimanual loop
+(:func:`defgoal_sys.episode.run_learned_wrapping`, 2-arm servo and grasp models) on the
+held-out wrapping configurations (``data/wrapping_test``); the metric is the coverage
+percentage (``summary.json``: ``*_coverage_pct``; plot ``OUT/coverage_violin.png``, y
+label coverage), the oracle goal is the test demo's final cloud, ``scripted`` the test
+demo's recorded coverage. Output default: ``results/wrapping_closed_loop``.
 """
 
 import argparse
@@ -89,8 +96,27 @@ def _append(path: Path, row: dict) -> None:
         os.fsync(stream.fileno())
 
 
-def summarise(rows: list[dict], variants: list[str]) -> dict:
-    """Success-percentage distribution per variant (percent; mesh vertices)."""
+# Per task: the summary's metric name and the plot's file, y label and title.
+METRICS = {
+    "retraction": ("success", "success_violin.png", "success (% of tissue vertices past plane)",
+                   "Retraction on held-out test configurations"),
+    "hand_retraction": ("success", "success_violin.png", "success (% of tissue vertices past plane)",
+                        "Retraction on held-out test configurations"),
+    "wrapping": ("coverage", "coverage_violin.png", "coverage (% of rays from the tube's middle hitting tissue)",
+                 "Wrapping on held-out test configurations"),
+}
+
+
+def summarise(rows: list[dict], variants: list[str], metric: str = "success") -> dict:
+    """Success-percentage distribution per variant (percent; mesh vertices).
+
+    Args:
+        rows: Episode rows (``success_percentage`` is the task's percentage: wrapping's
+            coverage).
+        variants: Variants to summarise, in order.
+        metric: Name in the summary's keys (``median_<metric>_pct`` ...): ``success``, or
+            ``coverage`` for wrapping.
+    """
     summary = {}
     for variant in variants:
         values = np.array([r["success_percentage"] for r in rows if r["variant"] == variant
@@ -100,9 +126,9 @@ def summarise(rows: list[dict], variants: list[str]) -> dict:
         if len(values) == 0:
             continue
         summary[variant] = {
-            "episodes": int(len(values)), "median_success_pct": float(np.median(values)),
-            "mean_success_pct": float(np.mean(values)), "q25_success_pct": float(np.percentile(values, 25)),
-            "q75_success_pct": float(np.percentile(values, 75)), "min_success_pct": float(values.min()),
+            "episodes": int(len(values)), f"median_{metric}_pct": float(np.median(values)),
+            f"mean_{metric}_pct": float(np.mean(values)), f"q25_{metric}_pct": float(np.percentile(values, 25)),
+            f"q75_{metric}_pct": float(np.percentile(values, 75)), f"min_{metric}_pct": float(values.min()),
             "diverged": int(sum(1 for r in rows if r["variant"] == variant and r.get("diverged"))),
         }
         if len(goal_mm):
@@ -117,8 +143,11 @@ def summarise(rows: list[dict], variants: list[str]) -> dict:
     return summary
 
 
-def plot(rows: list[dict], variants: list[str], path: Path) -> None:
-    """Violin plot of success percentage per variant (like the paper's Fig. 2)."""
+def plot(rows: list[dict], variants: list[str], path: Path,
+         ylabel: str = "success (% of tissue vertices past plane)",
+         title: str = "Retraction on held-out test configurations") -> None:
+    """Violin plot of success percentage per variant (like the paper's Fig. 2; wrapping:
+    coverage, with its own ``ylabel`` and ``title``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -136,9 +165,9 @@ def plot(rows: list[dict], variants: list[str], path: Path) -> None:
     figure, axis = plt.subplots(figsize=(1.6 * len(data) + 2, 4))
     axis.violinplot(data, showmedians=True)
     axis.set_xticks(range(1, len(data) + 1), labels, fontsize=8)
-    axis.set_ylabel("success (% of tissue vertices past plane)")
+    axis.set_ylabel(ylabel)
     axis.set_ylim(-2, 102)
-    axis.set_title("Retraction on held-out test configurations")
+    axis.set_title(title)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
@@ -155,7 +184,7 @@ def _goal_variants(checkpoint_dir: Path, task: str = "retraction") -> dict[str, 
 def main(argv: list[str] | None = None) -> int:
     """Runs (or resumes) the evaluation."""
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.evaluate retraction", description=__doc__.splitlines()[0])
-    parser.add_argument("--task", default="retraction", choices=("retraction", "hand_retraction"),
+    parser.add_argument("--task", default="retraction", choices=tuple(METRICS),
                         help="which task's scenario, checkpoints and defaults")
     parser.add_argument("--out", type=Path, default=None, help="default: results/<task>_closed_loop")
     parser.add_argument("--test-data", type=Path, default=None,
@@ -171,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     args.test_data = args.test_data or Path(f"data/{args.task}_test")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(message)s")
     from defgoal_sys.data.dataset import DemoDataset
-    from defgoal_sys.episode import run_learned_retraction
+    from defgoal_sys.episode import run_learned_retraction, run_learned_wrapping
     from defgoal_sys.nets.deformernet import ServoPipeline
     from defgoal_sys.nets.dense_predictor import GraspPipeline
     from defgoal_sys.nets.processor import GoalPredictorPipeline
@@ -212,16 +241,23 @@ def main(argv: list[str] | None = None) -> int:
         else:
             if variant != "oracle" and variant not in goal_pipelines:
                 goal_pipelines[variant] = GoalPredictorPipeline.from_checkpoint(goal_models[variant])
-            result, _, _ = run_learned_retraction(
-                scenario, seed, goal_predictor=goal_pipelines.get(variant), servo=servo, grasp_selector=grasp,
-                oracle_goal_W=reference if variant == "oracle" else None, reference_goal_W=reference)
+            if args.task == "wrapping":
+                result, _, _ = run_learned_wrapping(
+                    scenario, seed, goal_predictor=goal_pipelines.get(variant), servo=servo, grasp_selector=grasp,
+                    oracle_goal_W=reference if variant == "oracle" else None)
+            else:
+                result, _, _ = run_learned_retraction(
+                    scenario, seed, goal_predictor=goal_pipelines.get(variant), servo=servo, grasp_selector=grasp,
+                    oracle_goal_W=reference if variant == "oracle" else None, reference_goal_W=reference)
             row = {"variant": variant, **json.loads(result.to_json())}
         row["models"] = fingerprints[variant]
         _append(episodes_path, row)
         done[(variant, seed)] = row
     rows = list(done.values())
-    summary = summarise(rows, variants)
+    metric, plot_name, ylabel, title = METRICS[args.task]
+    summary = summarise(rows, variants, metric)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot(rows, variants, args.out / "success_violin.png")
-    print(json.dumps({"evaluate": "retraction", "out": str(args.out), "summary": summary}))
+    plot(rows, variants, args.out / plot_name, ylabel=ylabel, title=title)
+    command = "wrapping" if args.task == "wrapping" else "retraction"
+    print(json.dumps({"evaluate": command, "out": str(args.out), "summary": summary}))
     return 0

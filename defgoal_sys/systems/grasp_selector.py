@@ -50,4 +50,7 @@ class GraspSelector(LeafSystem):
             points = np.asarray(self._selector.predict(current, goal), float)
         else:
             points = np.asarray(self._selector.predict(current, goal, mode=self._mode), float)
+        if points.size != 3 * self._num_arms:
+            raise ValueError(f"GraspSelector: expected {self._num_arms} manipulation point(s), shape "
+                             f"({self._num_arms}, 3), from the selector, got shape {points.shape}")
         output.SetFromVector(points.reshape(-1))

@@ -1,5 +1,7 @@
 """ShapeServo: DeformerNet as a Drake system (closed-loop tool-tip pose commands)."""
 
+from collections.abc import Sequence
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RotationMatrix
@@ -36,9 +38,9 @@ class ShapeServo(LeafSystem):
         input_ports:
         - object_cloud_W
         - goal_cloud_W
-        - X_WE_measured
+        - X_WE_measured (several arms: X_WE_measured_<arm> each)
         output_ports:
-        - X_WE_desired
+        - X_WE_desired (several arms: X_WE_desired_<arm> each)
         - status
 
     Each period the policy (``predict(current_W, goal_W, p_manip_W (A, 3)) ->
@@ -56,13 +58,22 @@ class ShapeServo(LeafSystem):
     and went past it), or after ``max_steps``; then it holds the pose, or, with ``return_to_best``,
     goes back to the measured tool pose at which the goal distance was smallest.
     ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
+
+    **Several arms** (``arm_names``, e.g. ``("left", "right")`` for the wrapping PSMs): the
+    ports are per arm, ``X_WE_measured_<arm>`` and ``X_WE_desired_<arm>`` (in arm order,
+    then ``status``); the policy gets the ``(A, 3)`` measured tool-tip positions and must
+    return ``(A, 3)`` translations and ``(A, 3, 3)`` rotations; each arm's step is bounded
+    on its own; the small-step rule needs every arm's translation to be small; the other
+    rules (goal distance, stall, overshoot, budget) are the same, and ``return_to_best``
+    sends every arm back to its pose at the best goal distance.
     """
 
     def __init__(self, policy, *, control_period_s: float, max_step_m: float = 0.01,
                  max_rotation_rad: float = 0.05, small_step_m: float = 0.006,
                  shape_tolerance_m: float = 0.002, max_steps: int = 100, min_steps: int = 3,
                  stall_steps: int = 0, stall_tolerance_m: float = 0.001, overshoot_tolerance_m: float = 0.0,
-                 return_to_best: bool = False, use_rotation: bool = False) -> None:
+                 return_to_best: bool = False, use_rotation: bool = False,
+                 arm_names: Sequence[str] | None = None) -> None:
         """Declares ports, state and the periodic update.
 
         Args:
@@ -82,8 +93,21 @@ class ShapeServo(LeafSystem):
             return_to_best: On termination, command the tool pose of the best goal
                 distance instead of holding the last one.
             use_rotation: Apply the predicted rotation (else hold the orientation).
+            arm_names: Names of the arms for per-arm ports (``X_WE_measured_<arm>``,
+                ``X_WE_desired_<arm>``); ``None`` = one arm, ports without a suffix.
+
+        Raises:
+            ValueError: If ``arm_names`` is empty, repeats a name or holds a non-string.
         """
         super().__init__()
+        if arm_names is None:
+            self._arm_names, suffixes = (), [""]
+        else:
+            names = list(arm_names)
+            if not names or len(set(names)) != len(names) or not all(isinstance(n, str) and n for n in names):
+                raise ValueError(f"ShapeServo: arm_names: expected distinct non-empty names, got {names!r}")
+            self._arm_names, suffixes = tuple(names), [f"_{name}" for name in names]
+        self._num_arms = len(suffixes)
         self._policy = policy
         self._max_step = float(max_step_m)
         self._max_rotation = float(max_rotation_rad)
@@ -99,26 +123,55 @@ class ShapeServo(LeafSystem):
         empty = AbstractValue.Make(np.zeros((0, 3), np.float32))
         self.DeclareAbstractInputPort("object_cloud_W", empty.Clone())
         self.DeclareAbstractInputPort("goal_cloud_W", empty.Clone())
-        self.DeclareAbstractInputPort("X_WE_measured", AbstractValue.Make(RigidTransform()))
-        self._command_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
+        self._measured_ports = [
+            self.DeclareAbstractInputPort(f"X_WE_measured{suffix}", AbstractValue.Make(RigidTransform()))
+            for suffix in suffixes]
+        self._command_indices = [self.DeclareAbstractState(AbstractValue.Make(RigidTransform())) for _ in suffixes]
         self._status_index = self.DeclareDiscreteState(4)
         # [best goal distance by stall_tolerance_m steps (m), step at which it was reached,
         #  smallest goal distance seen (m), first goal distance measured (m)].
         self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0, np.inf, np.nan]))
-        # Measured tool pose at the smallest goal distance.
-        self._best_pose_index = self.DeclareAbstractState(AbstractValue.Make(RigidTransform()))
-        self.DeclareStateOutputPort("X_WE_desired", self._command_index)
+        # Measured tool pose(s) at the smallest goal distance.
+        self._best_pose_indices = [self.DeclareAbstractState(AbstractValue.Make(RigidTransform())) for _ in suffixes]
+        for suffix, command_index in zip(suffixes, self._command_indices):
+            self.DeclareStateOutputPort(f"X_WE_desired{suffix}", command_index)
         self.DeclareStateOutputPort("status", self._status_index)
         self.DeclareInitializationUnrestrictedUpdateEvent(self.Initialize)
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_sec=control_period_s, offset_sec=control_period_s,
                                                     update=self.UpdateCommand)
 
+    @property
+    def num_arms(self) -> int:
+        """Number of arms commanded (1 without ``arm_names``)."""
+        return self._num_arms
+
+    @property
+    def arm_names(self) -> tuple[str, ...]:
+        """The arms' names (empty for the single-arm ports)."""
+        return self._arm_names
+
+    def _measured(self, context) -> list[RigidTransform]:
+        return [RigidTransform(port.Eval(context)) for port in self._measured_ports]
+
     def Initialize(self, context, state) -> EventStatus:
-        """Starts by holding the measured pose."""
-        X_WE = RigidTransform(self.get_input_port(2).Eval(context))
-        state.get_mutable_abstract_state(int(self._command_index)).set_value(X_WE)
-        state.get_mutable_abstract_state(int(self._best_pose_index)).set_value(RigidTransform(X_WE))
+        """Starts by holding the measured pose(s)."""
+        for X_WE, command_index, best_index in zip(self._measured(context), self._command_indices,
+                                                   self._best_pose_indices):
+            state.get_mutable_abstract_state(int(command_index)).set_value(X_WE)
+            state.get_mutable_abstract_state(int(best_index)).set_value(RigidTransform(X_WE))
         return EventStatus.Succeeded()
+
+    def _policy_step(self, current: np.ndarray, goal: np.ndarray,
+                     poses: list[RigidTransform]) -> tuple[np.ndarray, np.ndarray]:
+        """The policy's ``(A, 3)`` translations and ``(A, 3, 3)`` rotations, shape-checked."""
+        p_manip = np.array([X_WE.translation() for X_WE in poses], np.float32)
+        delta_p, delta_R = self._policy.predict(current, goal, p_manip)
+        delta_p, delta_R = np.asarray(delta_p, float), np.asarray(delta_R, float)
+        if self._num_arms > 1 and (delta_p.shape != (self._num_arms, 3) or delta_R.shape != (self._num_arms, 3, 3)):
+            raise ValueError(
+                f"ShapeServo: expected the policy to return delta_p_W ({self._num_arms}, 3) and delta_R_W "
+                f"({self._num_arms}, 3, 3) for arms {list(self._arm_names)}, got {delta_p.shape} and {delta_R.shape}")
+        return delta_p, delta_R
 
     def _bounded(self, X_WE: RigidTransform, delta_p: np.ndarray, delta_R: np.ndarray) -> RigidTransform:
         step = np.asarray(delta_p, float)
@@ -137,7 +190,7 @@ class ShapeServo(LeafSystem):
         steps, done, reason, _ = context.get_discrete_state(self._status_index).value()
         current = np.array(self.get_input_port(0).Eval(context), np.float32, copy=True)
         goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
-        X_WE = RigidTransform(self.get_input_port(2).Eval(context))
+        poses = self._measured(context)
         error = _chamfer_mean_nn_m(current, goal) if len(current) and len(goal) else float("nan")
         best, best_step, smallest, first = context.get_discrete_state(self._progress_index).value()
         if np.isnan(first) and np.isfinite(error):
@@ -146,7 +199,8 @@ class ShapeServo(LeafSystem):
             best, best_step = error, steps
         if not done and np.isfinite(error) and error < smallest:
             smallest = error
-            state.get_mutable_abstract_state(int(self._best_pose_index)).set_value(RigidTransform(X_WE))
+            for X_WE, best_index in zip(poses, self._best_pose_indices):
+                state.get_mutable_abstract_state(int(best_index)).set_value(RigidTransform(X_WE))
         was_done = bool(done)
         if not done:
             if error < self._tolerance:
@@ -160,18 +214,19 @@ class ShapeServo(LeafSystem):
             elif steps >= self._max_steps:
                 done, reason = 1.0, DONE_STEP_BUDGET
             else:
-                p_manip = X_WE.translation()[None, :].astype(np.float32)
-                delta_p, delta_R = self._policy.predict(current, goal, p_manip)
-                delta_p = np.asarray(delta_p, float)[0]
+                delta_p, delta_R = self._policy_step(current, goal, poses)
+                delta_p, delta_R = delta_p[: self._num_arms], delta_R[: self._num_arms]
                 if steps >= self._min_steps and np.all(np.abs(delta_p) <= self._small_step):
                     done, reason = 1.0, DONE_SMALL_STEP
                 else:
-                    command = self._bounded(X_WE, delta_p, np.asarray(delta_R, float)[0])
-                    state.get_mutable_abstract_state(int(self._command_index)).set_value(command)
+                    for arm, (X_WE, command_index) in enumerate(zip(poses, self._command_indices)):
+                        command = self._bounded(X_WE, delta_p[arm], delta_R[arm])
+                        state.get_mutable_abstract_state(int(command_index)).set_value(command)
                     steps += 1.0
         if done and not was_done and self._return_to_best and reason != DONE_SHAPE_REACHED:
-            state.get_mutable_abstract_state(int(self._command_index)).set_value(
-                RigidTransform(context.get_abstract_state(int(self._best_pose_index)).get_value()))
+            for command_index, best_index in zip(self._command_indices, self._best_pose_indices):
+                state.get_mutable_abstract_state(int(command_index)).set_value(
+                    RigidTransform(context.get_abstract_state(int(best_index)).get_value()))
         state.get_mutable_discrete_state(int(self._status_index)).set_value([steps, done, reason, error])
         state.get_mutable_discrete_state(int(self._progress_index)).set_value([best, best_step, smallest, first])
         return EventStatus.Succeeded()

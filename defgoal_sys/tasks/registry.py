@@ -26,6 +26,8 @@ DEMO_FUNCTIONS: dict[str, str] = {
     "wrapping": "defgoal_sys.tasks.wrapping:run_demonstration",
     # Random tool paths with recorded clouds: DeformerNet training data.
     "servo": "defgoal_sys.tasks.retraction:run_servo_demonstration",
+    # The same for the two wrapping PSMs (also: task servo with --scenario diagrams/wrapping.yaml).
+    "wrapping_servo": "defgoal_sys.tasks.wrapping:run_servo_demonstration",
 }
 
 _PATH_PATTERN = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")

@@ -393,7 +393,9 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
     Args:
         seed: Scene and path seed.
         scenario_path: Scenario YAML of a retraction task (default
-            ``diagrams/retraction.yaml``; ``diagrams/hand_retraction.yaml`` for the hand task).
+            ``diagrams/retraction.yaml``; ``diagrams/hand_retraction.yaml`` for the hand task);
+            ``diagrams/wrapping.yaml`` runs the bimanual random-action episode of
+            :func:`defgoal_sys.tasks.wrapping.run_servo_demonstration` instead.
         overrides: Dotted scenario keys -> values.
 
     Returns:
@@ -412,6 +414,10 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
     # Any retraction-task scenario: the kidney scene by default, or e.g.
     # diagrams/hand_retraction.yaml for the hand task's servo data.
     scenario = load_scenario(scenario_path, task="retraction", overrides=overrides)
+    if scenario.task == "wrapping":  # diagrams/wrapping.yaml: both arms, random bimanual paths.
+        from defgoal_sys.tasks.wrapping import servo_demonstration_record
+
+        return servo_demonstration_record(scenario, seed)
     params = sample_task_params(scenario, seed)
     layout = make_task_layout(scenario, params)
     rng = np.random.default_rng([int(seed), 7001])

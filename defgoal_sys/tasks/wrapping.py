@@ -306,3 +306,114 @@ def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides:
                 "grasp_points_W": np.array([artifacts.arm_grasp_points_W[name] for name in arm_names], np.float32),
                 "tool_tip_trajectories_W": np.array(
                     [artifacts.arm_tool_tip_trajectories_W[name] for name in arm_names], np.float32)})
+
+
+def random_wrapping_waypoints(layout: WrappingLayout, scenario: Scenario, grasp_points_W: np.ndarray,
+                              rng: np.random.Generator) -> np.ndarray:
+    """Random smooth paths for both arms: bimanual DeformerNet training data.
+
+    Each arm follows a random 15-100 % share of its demonstrator involute, drawn to end
+    0-10 % past the demonstrated end angle (so the data covers the wrapping motions,
+    partial ones and a little past the demonstrated end),
+    plus a random smooth delta that is zero at the grasp and grows along the path: a
+    linear drift (up to 1 cm per axis) and a sinusoidal wobble (up to 6 mm, 1-3 half
+    periods). With probability 0.2 an arm skips the involute and follows the random
+    delta alone (lifts, pulls and pushes of its edge), amplified up to 2x. Both arms
+    take the same number of steps, ``wrapping.step_m`` apart on the longest path. The
+    paths never go below the grasp height minus 2 mm (the base is below).
+
+    Args:
+        layout: The scene layout.
+        scenario: The wrapping scenario (``wrapping.step_m``, ``overlap_deg``, clearances).
+        grasp_points_W: (2, 3) the grasped edge points (first arm, second arm), metres.
+        rng: The episode's generator.
+
+    Returns:
+        (2, K, 3) waypoints, world frame, each starting at its grasp point.
+    """
+    w = scenario.wrapping
+    grasp_points_W = np.asarray(grasp_points_W, float)
+    thickness = float(np.ptp(layout.tissue_mesh_W.vertices @ layout.X_WS.rotation().matrix()[:, 2]))
+    end = 0.5 * math.pi + math.radians(w.overlap_deg)
+    dense = []
+    for index, p_grasp in enumerate(grasp_points_W):
+        radius = layout.cylinder_radius_m + w.cylinder_clearance_m + w.final_clearance_m
+        path = involute_path(p_grasp, layout, wrap_radius_m=radius, end_angle_rad=end * float(rng.uniform(1.0, 1.1)),
+                             end_offset_m=index * thickness)
+        share = float(rng.uniform(0.15, 1.0))
+        s = np.linspace(0.0, 1.0, len(path))[:, None]
+        path = _resample(path[: max(2, int(round(share * len(path))))], len(path))
+        random_only = rng.uniform() < 0.2
+        gain = float(rng.uniform(1.0, 2.0)) if random_only else 1.0
+        drift = gain * rng.uniform(-0.01, 0.01, 3)[None, :] * s
+        wobble = gain * rng.uniform(0.0, 0.006, 3)[None, :] * np.sin(np.pi * s * rng.uniform(1.0, 3.0, 3)[None, :])
+        base = np.repeat(p_grasp[None, :], len(path), axis=0) if random_only else path
+        arm_path = base + drift + wobble
+        arm_path[:, 2] = np.maximum(arm_path[:, 2], p_grasp[2] - 0.002)
+        dense.append(arm_path)
+    longest = max(float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))) for path in dense)
+    count = int(min(w.max_steps, max(2, math.ceil(longest / w.step_m) + 1)))
+    return np.stack([_resample(path, count) for path in dense])
+
+
+def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
+    """One bimanual random-action episode for DeformerNet: random paths, clouds recorded.
+
+    Both arms grasp their edges (the demonstrator's grasp points) and follow
+    :func:`random_wrapping_waypoints`. The record's ``waypoint_clouds[i]`` was taken with
+    the arms' tool tips at ``extras["recorded_tool_poses_W"][i]`` (``(T, A, 4, 4)``, world,
+    arm order in ``scene_params["arm_names"]``); any pair ``i < j`` is a training sample
+    (:func:`defgoal_sys.data.servo_pairs.servo_pairs_from_record`, ``A = 2``).
+
+    Args:
+        seed: Scene and path seed.
+        scenario_path: A wrapping scenario YAML (default ``diagrams/wrapping.yaml``).
+        overrides: Dotted scenario keys -> values.
+
+    Returns:
+        A :class:`defgoal_sys.data.record.DemoRecord` (task ``servo``).
+
+    Raises:
+        ValueError: If the scenario is not a wrapping one.
+        RuntimeError: If the simulation diverged.
+    """
+    from defgoal_sys.scenario import load_scenario
+
+    scenario = load_scenario(scenario_path, task="wrapping", overrides=overrides)
+    if scenario.task != "wrapping":
+        raise ValueError(f"wrapping servo data: expected a wrapping scenario, got task {scenario.task!r}")
+    return servo_demonstration_record(scenario, seed)
+
+
+def servo_demonstration_record(scenario: Scenario, seed: int):
+    """The bimanual random-action record of one seed (see :func:`run_servo_demonstration`)."""
+    from defgoal_sys.data.record import DemoRecord
+    from defgoal_sys.diagram import MakeWrappingDiagram
+    from defgoal_sys.episode import episode_workdir, path_status_fn, run_episode
+
+    params = sample_wrapping_params(scenario, seed)
+    layout = make_wrapping_layout(scenario, params)
+    rng = np.random.default_rng([int(seed), 7002])
+    waypoints = random_wrapping_waypoints(layout, scenario, layout.edge_grasp_points_W, rng)
+    demo = scenario.demonstrator
+    with episode_workdir() as workdir:
+        task = MakeWrappingDiagram(scenario, params, mesh_dir=workdir, waypoints_W=waypoints)
+        result, artifacts = run_episode(
+            task, seed=seed, policy_name="random", max_steps=waypoints.shape[1] + 2,
+            control_period_s=demo.control_period_s, settle_time_s=0.1, status_fn=path_status_fn(task),
+            record_every=4)
+    if result.diverged:
+        raise RuntimeError(f"seed {seed}: {result.reason}")
+    keep = [index for index, cloud in enumerate(artifacts.waypoint_clouds) if len(cloud)]
+    clouds = [artifacts.waypoint_clouds[index] for index in keep]
+    poses = artifacts.arm_recorded_tool_poses_W[keep]
+    arm_names = [arm.name for arm in task.arms]
+    return DemoRecord(
+        task="servo", seed=int(seed),
+        initial_object_cloud=artifacts.initial_object_cloud, context_cloud=artifacts.context_cloud,
+        final_object_cloud=artifacts.final_object_cloud, waypoint_clouds=tuple(clouds),
+        success_percentage=float(result.success_percentage), success=True,
+        scene_params={**params.to_dict(), "n_tetrahedra": result.n_tetrahedra, "arm_names": arm_names},
+        extras={"recorded_tool_poses_W": poses.astype(np.float32),
+                "grasp_points_W": np.array([arm.grasp_point_W for arm in task.arms], np.float32),
+                "final_vertices_W": artifacts.final_vertices_W.astype(np.float32)})

@@ -178,3 +178,32 @@ def test_command_line_service_selection() -> None:
         select_services(["goal", "teleport"])
     with pytest.raises(ValueError, match="expected at least one"):
         select_services([])
+
+
+def test_wrapping_action_service_replies_for_both_arms(
+    service_session: zenoh.Session, client_session: zenoh.Session, clouds: dict
+) -> None:
+    """The wrapping task's action service (untrained 2-arm DeformerNet) answers with one
+    translation and rotation per arm, equal to the in-process pipeline; the grasp service
+    gives two points; a 1-arm request is refused with ``bad_shape`` (expected vs got)."""
+    from defgoal_sys.client import ServiceError
+    from defgoal_sys.services.models import load_pipelines
+
+    models = load_pipelines("wrapping", services=("action", "grasp_point"), untrained=True, seed=0)
+    p_manip = clouds["current_W"][[0, -1]].copy()
+    with ServiceServer(service_session, "wrapping", models):
+        action = ActionClient(client_session, "wrapping", timeout=10.0)
+        grasp = GraspClient(client_session, "wrapping", timeout=10.0)
+        action.wait_until_available(timeout=10.0)
+        grasp.wait_until_available(timeout=10.0)
+        delta_p, delta_R = models["action"].predict(clouds["current_W"], clouds["goal_W"], p_manip)
+        got_p, got_R = action.predict(clouds["current_W"], clouds["goal_W"], p_manip)
+        assert got_p.shape == (2, 3) and got_R.shape == (2, 3, 3)
+        assert np.array_equal(got_p, np.asarray(delta_p).astype(np.float32))
+        assert np.array_equal(got_R, np.asarray(delta_R).astype(np.float32))
+        points = grasp.predict(clouds["current_W"], clouds["goal_W"])
+        assert points.shape == (2, 3)
+        with pytest.raises(ServiceError) as caught:
+            action.predict(clouds["current_W"], clouds["goal_W"], p_manip[:1])
+        assert caught.value.code == "bad_shape"
+        assert "expected (2, 3)" in caught.value.message and "got (1, 3)" in caught.value.message

@@ -61,3 +61,29 @@ def test_sim_reports_missing_services_clearly():
     completed = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
     assert completed.returncode == 2
     assert "not reachable" in completed.stderr
+
+
+def test_sim_wrapping_runs_the_bimanual_loop_over_the_services():
+    """``sim wrapping --policy zenoh``: untrained 2-arm models served; both arms commanded."""
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "defgoal_sys.services", "goal", "action", "grasp_point", "--task", "wrapping",
+         "--untrained", "--threads", "1", "--listen", endpoint],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        command = [sys.executable, "-m", "defgoal_sys.sim", "wrapping", "--policy", "zenoh", "--seed", "3",
+                   "--zenoh-connect", endpoint, "--json", "--no-progress", "--set", "tissue.divisions=[4,8,1]",
+                   "--set", "servo.max_steps=2"]
+        completed = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
+    finally:
+        process.terminate()
+        try:
+            process.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(timeout=10)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    result = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert result["task"] == "wrapping" and result["policy"] == "zenoh"
+    assert not result["reason"].startswith("policy_error"), result["reason"]
+    assert result["steps"] <= 2 and set(result["p_grasp_W"]) == {"left", "right"}

@@ -98,3 +98,73 @@ def test_without_return_the_servo_holds_where_it_stopped():
 def test_a_rise_before_any_approach_is_not_an_overshoot():
     x_final, reason = _run(AwayThenPush(), overshoot_tolerance_m=0.004, return_to_best=True)
     assert reason == REASONS[DONE_OVERSHOOT] and x_final == pytest.approx(0.05, abs=1e-9)
+
+
+class _PassThrough(LeafSystem):
+    """Measured tool pose = commanded pose (one arm of the bimanual world)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.DeclareAbstractInputPort("X_WE_desired", AbstractValue.Make(RigidTransform()))
+        self.DeclareAbstractOutputPort("X_WE_measured", lambda: AbstractValue.Make(RigidTransform()),
+                                       lambda context, output: output.set_value(
+                                           RigidTransform(self.get_input_port(0).Eval(context))))
+
+
+class TwoArmPush:
+    """Left arm: 5 cm along +x (clipped to the 1 cm step); right arm: 3 mm along -y."""
+
+    def __init__(self, arms: int = 2) -> None:
+        self.arms = arms
+        self.manipulation_points = []
+
+    def predict(self, current_W, goal_W, p_manip_W):
+        self.manipulation_points.append(np.array(p_manip_W))
+        return np.array([[0.05, 0.0, 0.0], [0.0, -0.003, 0.0]])[: self.arms], np.tile(np.eye(3), (self.arms, 1, 1))
+
+
+def _run_two_arms(policy, *, duration_s: float = 0.35, **options):
+    builder = DiagramBuilder()
+    servo = builder.AddSystem(ShapeServo(policy, control_period_s=0.1, max_step_m=0.01, small_step_m=0.001,
+                                         shape_tolerance_m=0.002, max_steps=30, min_steps=1,
+                                         arm_names=["left", "right"], **options))
+    world = builder.AddSystem(CarriedCloud())  # The left arm carries the cloud.
+    right = builder.AddSystem(_PassThrough())
+    builder.Connect(servo.GetOutputPort("X_WE_desired_left"), world.get_input_port(0))
+    builder.Connect(world.GetOutputPort("X_WE_measured"), servo.GetInputPort("X_WE_measured_left"))
+    builder.Connect(servo.GetOutputPort("X_WE_desired_right"), right.get_input_port(0))
+    builder.Connect(right.GetOutputPort("X_WE_measured"), servo.GetInputPort("X_WE_measured_right"))
+    builder.Connect(world.GetOutputPort("object_cloud_W"), servo.GetInputPort("object_cloud_W"))
+    goal = builder.AddSystem(_Constant((BASE + [1.0, 0.0, 0.0]).astype(np.float32)))  # Never reached.
+    builder.Connect(goal.get_output_port(0), servo.GetInputPort("goal_cloud_W"))
+    simulator = Simulator(builder.Build())
+    simulator.AdvanceTo(duration_s)
+    context = servo.GetMyContextFromRoot(simulator.get_context())
+    return servo, context
+
+
+def test_two_arms_have_per_arm_ports_and_bounded_steps():
+    policy = TwoArmPush()
+    servo, context = _run_two_arms(policy)
+    assert servo.num_arms == 2 and servo.arm_names == ("left", "right")
+    names = [servo.get_output_port(i).get_name() for i in range(servo.num_output_ports())]
+    assert names == ["X_WE_desired_left", "X_WE_desired_right", "status"]
+    assert [servo.get_input_port(i).get_name() for i in range(servo.num_input_ports())] == [
+        "object_cloud_W", "goal_cloud_W", "X_WE_measured_left", "X_WE_measured_right"]
+    steps = servo.GetOutputPort("status").Eval(context)[0]
+    assert steps == 3.0
+    # Each arm's step is bounded on its own: left by max_step_m, right unclipped.
+    left = servo.GetOutputPort("X_WE_desired_left").Eval(context).translation()
+    right = servo.GetOutputPort("X_WE_desired_right").Eval(context).translation()
+    assert np.allclose(left, [0.03, 0.0, 0.0], atol=1e-12) and np.allclose(right, [0.0, -0.009, 0.0], atol=1e-12)
+    # The policy saw both measured tool positions, (2, 3), in arm order.
+    assert policy.manipulation_points[-1].shape == (2, 3)
+    assert np.allclose(policy.manipulation_points[-1], [[0.02, 0.0, 0.0], [0.0, -0.006, 0.0]], atol=1e-6)
+
+
+def test_two_arms_refuse_a_one_arm_policy_and_bad_names():
+    with pytest.raises(ValueError, match=r"expected the policy to return delta_p_W \(2, 3\).*got \(1, 3\)"):
+        _run_two_arms(TwoArmPush(arms=1))
+    for names in ([], ["left", "left"], ["left", ""]):
+        with pytest.raises(ValueError, match="arm_names: expected distinct non-empty names"):
+            ShapeServo(ConstantPush(), control_period_s=0.1, arm_names=names)

@@ -188,13 +188,19 @@ def test_scripted_steps_raise_coverage_and_the_jaws_hold_the_edges(coarse_scenar
 
 def test_sim_cli_wrapping(tmp_path):
     base = [sys.executable, "-m", "defgoal_sys.sim", "wrapping", "--no-progress"]
-    refused = subprocess.run(base, cwd=REPO_ROOT, env=cli_env(), capture_output=True, text=True, timeout=120)
+    # The default policy is the learned loop: without its checkpoints, exit 2 naming them
+    # and the commands that make them (no silent fall-back to the demonstrator).
+    empty = ["--checkpoints", str(tmp_path / "no_checkpoints")]
+    refused = subprocess.run(base + empty, cwd=REPO_ROOT, env=cli_env(), capture_output=True, text=True,
+                             timeout=120)
     assert refused.returncode == 2
-    assert "learned policy" in refused.stderr and "does not exist yet" in refused.stderr
+    for name in ("wrapping_defgoalnet.pt", "wrapping_deformernet.pt", "wrapping_dense_predictor.pt"):
+        assert name in refused.stderr
+    assert "collect servo --scenario diagrams/wrapping.yaml" in refused.stderr and "train grasp" in refused.stderr
     assert "--policy scripted" in refused.stderr and "Traceback" not in refused.stderr
-    learned = subprocess.run(base + ["--policy", "learned"], cwd=REPO_ROOT, env=cli_env(), capture_output=True,
-                             text=True, timeout=120)
-    assert learned.returncode == 2 and "does not exist yet" in learned.stderr
+    learned = subprocess.run(base + ["--policy", "learned", *empty], cwd=REPO_ROOT, env=cli_env(),
+                             capture_output=True, text=True, timeout=120)
+    assert learned.returncode == 2 and "missing 3" in learned.stderr
     ran = subprocess.run(base + ["--policy", "scripted", "--seed", "3", "--json", "--set", "tissue.divisions=[4,8,1]"],
                          cwd=REPO_ROOT, env=cli_env(), capture_output=True, text=True, timeout=300)
     assert ran.returncode == 0, ran.stderr[-3000:]

@@ -1,0 +1,236 @@
+"""The bimanual learned loop of the wrapping task: random-action data, 2-arm training,
+the bimanual ShapeServo in the wrapping diagram, ``sim wrapping`` and ``evaluate wrapping``.
+
+Real Drake simulations on the coarse mesh (4 x 8 x 1 cells, 192 tetrahedra). The module
+fixture collects four bimanual random-action records and trains a 2-arm DeformerNet for
+100 steps on them (about a minute), plus a few steps of the dense predictor and
+DefGoalNet on two scripted demonstrations (so that the CLIs find all three checkpoints).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from defgoal_sys.constants import (
+    BATCH_CURRENT,
+    BATCH_MANIPULATION_POINT,
+    BATCH_ROTATION,
+    BATCH_SEEDS,
+    BATCH_TRANSLATION,
+)
+from defgoal_sys.data.dataset import DemoDataset
+from defgoal_sys.data.servo_pairs import (
+    ServoPairsError,
+    grasp_training_arrays,
+    servo_pairs_from_record,
+    servo_training_arrays,
+)
+from defgoal_sys.diagram import LearnedPolicyBuilder, MakeWrappingDiagram
+from defgoal_sys.episode import plan_goal_and_grasp, run_learned_wrapping, run_scripted_wrapping
+from defgoal_sys.nets.deformernet import ServoPipeline
+from defgoal_sys.nets.dense_predictor import GraspPipeline, grasp_labels
+from defgoal_sys.scenario import load_scenario
+from defgoal_sys.scene.psm import PSM_JOINT_LIMITS, PSM_JOINT_NAMES
+from defgoal_sys.services.models import load_pipelines
+from defgoal_sys.tasks import retraction, wrapping
+from defgoal_sys.tasks.registry import resolve_demo_function
+from defgoal_sys.tasks.wrapping import make_wrapping_layout, sample_wrapping_params, wrapping_coverage
+from tests.data.collect_helpers import REPO_ROOT, cli_env
+from tests.train_eval_data import servo_record, write_records
+
+COARSE = {"tissue.divisions": [4, 8, 1]}
+COARSE_SET = ["--set", "tissue.divisions=[4,8,1]"]
+SERVO_SEEDS = (0, 1, 3, 4)  # Seeds whose random bimanual paths do not diverge on the coarse mesh.
+DEMO_SEEDS = (0, 3)
+TEST_SEED = 1_000_001
+NUM_POINTS = 256
+
+
+def _train(arguments: list[str]) -> None:
+    from defgoal_sys.train import main
+
+    assert main([*arguments, "--num-points", str(NUM_POINTS), "--no-progress", "--val-fraction", "0"]) == 0
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("learned_wrapping")
+    # Seed 0 through the ``servo`` task with the wrapping scenario, the others directly.
+    wrapping_yaml = str(REPO_ROOT / "diagrams" / "wrapping.yaml")
+    records = [retraction.run_servo_demonstration(SERVO_SEEDS[0], scenario_path=wrapping_yaml, overrides=COARSE)]
+    records += [wrapping.run_servo_demonstration(seed, overrides=COARSE) for seed in SERVO_SEEDS[1:]]
+    servo_data = write_records(root / "servo", "servo", "train", records)
+    demos = [wrapping.run_demonstration(seed, overrides=COARSE) for seed in DEMO_SEEDS]
+    demo_data = write_records(root / "demos", "wrapping", "train", demos)
+    checkpoints = root / "checkpoints"
+    checkpoints.mkdir()
+    _train(["servo", "--data", str(servo_data), "--out", str(checkpoints / "wrapping_deformernet.pt"),
+            "--steps", "100"])
+    _train(["grasp", "--data", str(demo_data), "--demos", "2", "--out",
+            str(checkpoints / "wrapping_dense_predictor.pt"), "--steps", "5"])
+    _train(["goal", "--data", str(demo_data), "--demos", "2", "--out", str(checkpoints / "wrapping_defgoalnet.pt"),
+            "--steps", "2"])
+    return {"root": root, "records": records, "servo_data": servo_data, "demo_data": demo_data,
+            "checkpoints": checkpoints}
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return load_scenario(task="wrapping", overrides={**COARSE, "servo.max_steps": 14})
+
+
+def _limits() -> tuple[np.ndarray, np.ndarray]:
+    lower = np.array([PSM_JOINT_LIMITS[name][0] for name in PSM_JOINT_NAMES])
+    upper = np.array([PSM_JOINT_LIMITS[name][1] for name in PSM_JOINT_NAMES])
+    return np.tile(lower, 2), np.tile(upper, 2)  # Both arms, left then right.
+
+
+class EdgeGrasp:
+    """A grasp selector returning fixed points (the layout's far-edge middles)."""
+
+    def __init__(self, points_W: np.ndarray) -> None:
+        self.points_W = np.asarray(points_W, float)
+
+    def predict(self, current_W, goal_W, mode="argmax"):
+        return self.points_W
+
+
+def test_bimanual_random_records_give_two_arm_samples(trained: dict) -> None:
+    assert resolve_demo_function("wrapping_servo") is wrapping.run_servo_demonstration
+    for record in trained["records"]:
+        poses = record.extras["recorded_tool_poses_W"]
+        assert record.task == "servo" and record.scene_params["arm_names"] == ["left", "right"]
+        assert poses.shape == (record.num_waypoints, 2, 4, 4) and record.num_waypoints >= 4
+        # The first clouds are taken with the jaws on their grasp points.
+        assert np.abs(poses[0, :, :3, 3] - record.extras["grasp_points_W"]).max() < 0.01
+    record = trained["records"][0]
+    arrays = servo_pairs_from_record(record, num_points=64)
+    count = record.num_waypoints * (record.num_waypoints - 1) // 2
+    assert arrays[BATCH_MANIPULATION_POINT].shape == (count, 2, 3) and arrays[BATCH_TRANSLATION].shape == (count, 2, 3)
+    assert arrays[BATCH_ROTATION].shape == (count, 2, 3, 3)
+    poses = record.extras["recorded_tool_poses_W"].astype(np.float64)
+    i, j = 0, record.num_waypoints - 1
+    row = record.num_waypoints - 2  # Pairs are sorted: (0, 1), ..., (0, T - 1) come first.
+    assert np.allclose(arrays[BATCH_MANIPULATION_POINT][row], poses[i, :, :3, 3], atol=1e-6)
+    assert np.allclose(arrays[BATCH_TRANSLATION][row], poses[j, :, :3, 3] - poses[i, :, :3, 3], atol=1e-6)
+    # The paths mix the wrapping arc and random deltas: both arms travel, mostly upward.
+    travel = poses[-1, :, :3, 3] - poses[0, :, :3, 3]
+    assert np.all(np.linalg.norm(travel, axis=1) > 0.01)
+    # Records of one and of two arms do not mix.
+    one_arm = servo_record(50)
+    two_arms = dataclasses.replace(record, task=one_arm.task)
+    mixed = DemoDataset(write_records(trained["root"] / "mixed", one_arm.task, "train", [one_arm, two_arms]))
+    with pytest.raises(ServoPairsError, match=r"expected records with one arm count, got arm counts \[1, 2\]"):
+        servo_training_arrays(mixed, num_points=64)
+
+
+def test_grasp_arrays_have_two_points_and_four_class_labels(trained: dict) -> None:
+    arrays = grasp_training_arrays(DemoDataset(trained["demo_data"]), num_points=NUM_POINTS)
+    assert arrays[BATCH_MANIPULATION_POINT].shape == (2, 2, 3) and arrays[BATCH_SEEDS].tolist() == list(DEMO_SEEDS)
+    labels = grasp_labels(torch.from_numpy(arrays[BATCH_CURRENT]),
+                          torch.from_numpy(arrays[BATCH_MANIPULATION_POINT]), 20)
+    values = set(labels.unique().tolist())
+    assert {0, 1, 2} <= values <= {0, 1, 2, 3}
+
+
+def test_train_cli_takes_the_arm_count_from_the_data(trained: dict) -> None:
+    servo = ServoPipeline.from_checkpoint(trained["checkpoints"] / "wrapping_deformernet.pt")
+    grasp = GraspPipeline.from_checkpoint(trained["checkpoints"] / "wrapping_dense_predictor.pt")
+    assert servo.num_arms == 2 and grasp.model.config.num_arms == 2 and grasp.model.config.num_classes == 4
+    history = json.loads((trained["checkpoints"] / "wrapping_deformernet.json").read_text())
+    assert history["steps"] == 100
+
+
+def test_bimanual_loop_raises_coverage_within_psm_limits(trained: dict, scenario) -> None:
+    seed = 3
+    _, demo, _ = run_scripted_wrapping(scenario, seed)
+    layout = make_wrapping_layout(scenario, sample_wrapping_params(scenario, seed))
+    initial = wrapping_coverage(layout.tissue_mesh_W.vertices, layout, scenario)
+    servo = ServoPipeline.from_checkpoint(trained["checkpoints"] / "wrapping_deformernet.pt")
+    result, artifacts, _ = run_learned_wrapping(
+        scenario, seed, goal_predictor=None, servo=servo, grasp_selector=EdgeGrasp(layout.edge_grasp_points_W),
+        oracle_goal_W=demo.final_object_cloud)
+    assert not result.diverged, result.reason
+    assert result.extra["goal_source"] == "oracle" and result.extra["arm_names"] == ["left", "right"]
+    assert result.extra["coverage_percentage"] == result.success_percentage
+    # Coverage rises well above the flat layer's (about 44 %); the goal distance falls.
+    assert result.success_percentage > initial + 15.0, (initial, result.to_json())
+    errors = artifacts.policy_status[:, 3]
+    errors = errors[np.isfinite(errors) & (errors > 0)]
+    assert len(errors) >= 5 and errors[-1] < 0.6 * errors[0]
+    # Both arms moved, and every joint stayed in the PSM limits (PD overshoot tolerance).
+    for name in ("left", "right"):
+        path = artifacts.arm_tool_tip_trajectories_W[name]
+        assert np.linalg.norm(path[-1] - path[0]) > 0.02
+    lower, upper = _limits()
+    assert artifacts.joint_positions.shape[1] == 14
+    assert np.all(artifacts.joint_positions >= lower - 0.02) and np.all(artifacts.joint_positions <= upper + 0.02)
+
+
+def test_wrong_arm_counts_fail_clearly(tmp_path: Path) -> None:
+    scenario = load_scenario(task="wrapping", overrides=COARSE)
+    params = sample_wrapping_params(scenario, 0)
+    one_arm = load_pipelines("retraction", services=("action",), untrained=True)["action"]
+    builder = LearnedPolicyBuilder(goal_predictor=None, servo=one_arm, servo_config=scenario.servo,
+                                   fixed_goal_W=np.zeros((8, 3), np.float32))
+    with pytest.raises(ValueError, match="expected a 2-arm servo policy for arms \\['left', 'right'\\], got a 1-arm"):
+        MakeWrappingDiagram(scenario, params, mesh_dir=tmp_path / "a", policy_builder=builder)
+    with pytest.raises(ValueError, match=r"grasp_points_W: expected finite \(2, 3\) points.*got shape \(1, 3\)"):
+        MakeWrappingDiagram(scenario, params, mesh_dir=tmp_path / "b", grasp_points_W=np.zeros((1, 3)))
+    cloud = np.random.default_rng(0).uniform(-0.05, 0.05, (300, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match=r"expected 2 manipulation point\(s\), shape \(2, 3\).*got shape \(1, 3\)"):
+        plan_goal_and_grasp(None, EdgeGrasp(np.zeros((1, 3))), cloud, cloud, fixed_goal_W=cloud, num_arms=2)
+    with pytest.raises(ValueError, match="expected a wrapping scenario, got task 'retraction'"):
+        run_learned_wrapping(load_scenario(task="retraction"), 0, goal_predictor=None, servo=one_arm,
+                             grasp_selector=None)
+
+
+def test_sim_cli_runs_the_learned_wrapping_loop(trained: dict) -> None:
+    command = [sys.executable, "-m", "defgoal_sys.sim", "wrapping", "--no-progress", "--checkpoints",
+               str(trained["checkpoints"]), "--goal", "oracle", "--seed", "3", "--json", *COARSE_SET,
+               "--set", "servo.max_steps=3"]
+    ran = subprocess.run(command, cwd=REPO_ROOT, env=cli_env(), capture_output=True, text=True, timeout=300)
+    assert ran.returncode == 0, ran.stderr[-3000:]
+    line = json.loads(ran.stdout.strip().splitlines()[-1])
+    assert line["task"] == "wrapping" and line["policy"] == "learned" and line["goal_source"] == "oracle"
+    assert line["coverage_percentage"] == line["success_percentage"] and not line["diverged"]
+    assert line["steps"] <= 3 and set(line["p_grasp_W"]) == {"left", "right"}
+
+
+def test_evaluate_wrapping_reports_coverage_and_resumes(trained: dict) -> None:
+    from defgoal_sys.evaluate import main as evaluate_main
+    from defgoal_sys.evaluation.closed_loop import METRICS
+
+    root = trained["root"]
+    test = write_records(root / "test", "wrapping", "test", [wrapping.run_demonstration(TEST_SEED, overrides=COARSE)])
+    checkpoints = root / "eval_checkpoints"
+    checkpoints.mkdir()
+    for name in ("wrapping_deformernet.pt", "wrapping_dense_predictor.pt"):
+        shutil.copy(trained["checkpoints"] / name, checkpoints / name)
+    shutil.copy(trained["checkpoints"] / "wrapping_defgoalnet.pt", checkpoints / "wrapping_defgoalnet_2_0.pt")
+    out = root / "eval"
+    arguments = ["wrapping", "--test-data", str(test), "--checkpoints", str(checkpoints), "--out", str(out),
+                 "--seeds", "1", *COARSE_SET, "--set", "servo.max_steps=2"]
+    assert evaluate_main(arguments) == 0
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [row["variant"] for row in rows] == ["defgoalnet_2_0", "oracle", "scripted"]
+    assert all(row["seed"] == TEST_SEED for row in rows)
+    assert rows[0]["coverage_percentage"] == rows[0]["success_percentage"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary) == {"defgoalnet_2_0", "oracle", "scripted"}
+    assert summary["scripted"]["median_coverage_pct"] > 90.0 and "median_success_pct" not in summary["oracle"]
+    assert (out / "coverage_violin.png").stat().st_size > 0 and METRICS["wrapping"][2].startswith("coverage")
+    # Resuming runs nothing new.
+    assert evaluate_main(arguments) == 0
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 3
+    assert evaluate_main(["wrapping", "--task", "wrapping"]) == 2
