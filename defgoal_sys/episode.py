@@ -462,6 +462,21 @@ def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarr
     return goal, points.reshape(num_arms, 3)
 
 
+def _report_final_to_goal(result: EpisodeResult, artifacts: EpisodeArtifacts, goal: np.ndarray) -> None:
+    """Adds ``final_to_goal_chamfer_m2`` (m^2) and ``final_to_goal_mean_nn_mm`` (mm): the final
+    camera cloud against the goal the servo drove to (nothing when the final cloud is empty)."""
+    if not len(artifacts.final_object_cloud):
+        return
+    import torch
+
+    from defgoal_sys.ops.chamfer import chamfer_distance
+
+    final_to_goal = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None],
+                                     torch.from_numpy(goal)[None])
+    result.extra["final_to_goal_chamfer_m2"] = float(final_to_goal.sum_sq_m2[0])
+    result.extra["final_to_goal_mean_nn_mm"] = 1e3 * float(final_to_goal.mean_nn_m[0])
+
+
 def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagram, *, goal_predictor, servo,
                  grasp_selector, policy_name: str, oracle_goal_W: np.ndarray | None, num_arms: int | None,
                  progress) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram, np.ndarray, np.ndarray]:
@@ -533,13 +548,7 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
         oracle_goal_W=oracle_goal_W, num_arms=None, progress=progress)
     result.extra["goal_source"] = "oracle" if oracle_goal_W is not None else "predicted"
     result.extra["p_grasp_W"] = [float(v) for v in p_grasp]
-    if len(artifacts.final_object_cloud):
-        import torch
-
-        final_to_goal = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None],
-                                         torch.from_numpy(goal)[None])
-        result.extra["final_to_goal_chamfer_m2"] = float(final_to_goal.sum_sq_m2[0])
-        result.extra["final_to_goal_mean_nn_mm"] = 1e3 * float(final_to_goal.mean_nn_m[0])
+    _report_final_to_goal(result, artifacts, goal)
     if reference_goal_W is not None:
         import torch
 
@@ -590,7 +599,6 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
         ValueError: If ``scenario`` is not a wrapping one, or a model's arm count is not
             the scenario's (expected vs got).
     """
-    from defgoal_sys.ops.chamfer import chamfer_distance
     from defgoal_sys.tasks.wrapping import sample_wrapping_params
 
     if scenario.task != "wrapping":
@@ -608,12 +616,6 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     result.extra["arm_names"] = arm_names
     result.extra["goal_source"] = "oracle" if oracle_goal_W is not None else "predicted"
     result.extra["p_grasp_W"] = {name: [float(v) for v in point] for name, point in zip(arm_names, p_grasp)}
-    if len(artifacts.final_object_cloud):
-        import torch
-
-        final_to_goal = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None],
-                                         torch.from_numpy(goal)[None])
-        result.extra["final_to_goal_chamfer_m2"] = float(final_to_goal.sum_sq_m2[0])
-        result.extra["final_to_goal_mean_nn_mm"] = 1e3 * float(final_to_goal.mean_nn_m[0])
+    _report_final_to_goal(result, artifacts, goal)
     artifacts.goal_cloud_W = goal
     return result, artifacts, params
