@@ -3,18 +3,23 @@
     .venv/bin/python bench/control_loop.py [--steps 30] [--threads 1] [--untrained] [--no-reference]
 
 On a built retraction episode diagram (default resolution) it times, per control step:
-``sense`` (render depth + labels, back-project, segment and downsample the tissue cloud),
+``sense`` (render depth + labels, back-project, segment and downsample the tissue cloud;
+on the reference path with the FPS from index 0 the extractor ran before it used
+``farthest_point_sample_any_start``, timed on the same rendered cloud),
 ``servo`` (DeformerNet pipeline: downsampling, normalisation, network), ``ik`` (one
 differential-IK update) and their sum ``step``; the one-off ``goal`` (DefGoalNet) and
 ``grasp`` (dense predictor) inferences at the episode start are reported too. Each line
 is JSON with p50/p99 in milliseconds and ``path``: ``fast`` is what the sim runs (the
-PointConv per-sample inference path); unless ``--no-reference``, every step also runs the
-servo on the **reference** path (the batched implementation, as before the fast path, and
-the goal downsampled on every call, as before the per-goal cache) on the same cloud,
-alternating the order, and lines with ``path: reference`` report ``servo``,
-``step`` (same sense and IK samples plus the reference servo time), ``goal`` and ``grasp``
-that way; ``servo_max_abs_diff_m`` is the largest difference between the two paths'
-translations. The servo lines also carry ``cpu_p50_ms`` (thread CPU time, less disturbed
+PointConv per-sample inference path, the sensor's and the servo's any-start FPS); unless
+``--no-reference``, the same steps then run again on the **reference** path (the batched
+PointConv implementation, as before the fast path; the goal downsampled on every call,
+as before the per-goal cache; both servo clouds and the sensor's cloud downsampled by FPS
+from index 0, as before the any-start FPS), one path after the other in the same process
+(interleaving them step by step made each evict the other's caches), and lines with
+``path: reference`` report ``sense``, ``servo``, ``ik``, ``step``, ``goal`` and ``grasp``
+that way, with ``ratio_p50_vs_fast``; ``servo_max_abs_diff_m`` is the largest difference
+between the two paths' translations (metres; the paths see different FPS subsets of the
+same cloud, so it is not zero). translations. The servo lines also carry ``cpu_p50_ms`` (thread CPU time, less disturbed
 by other jobs and by the renderer's threads). The shipped checkpoints are used when present.
 """
 
@@ -32,6 +37,7 @@ from defgoal_sys.diagram import InitializeTaskContext, LearnedPolicyBuilder, Mak
 from defgoal_sys.episode import episode_workdir, plan_goal_and_grasp, sense_initial_clouds
 from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.pointconv import reference_inference
+from defgoal_sys.ops.farthest_point_sample import farthest_point_sample_any_start, farthest_point_sample_numpy
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.services.models import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
@@ -59,9 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load_scenario(task="retraction")
     params = sample_retraction_params(scenario, 1_000_000)
     timings: dict[str, list[float]] = {"sense": [], "servo": [], "ik": [], "step": [], "goal": [], "grasp": []}
-    reference: dict[str, list[float]] = {"servo": [], "step": [], "goal": [], "grasp": []}
+    reference: dict[str, list[float]] = {"sense": [], "servo": [], "step": [], "goal": [], "grasp": []}
     servo_cpu: dict[str, list[float]] = {"fast": [], "reference": []}  # thread CPU seconds
     servo_diff = 0.0
+    fast_delta: list[np.ndarray] = []
     with episode_workdir() as workdir:
         object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
         for repeat in range(5):
@@ -87,34 +94,37 @@ def main(argv: list[str] | None = None) -> int:
         ik = task.diagram.GetSubsystemByName("differential_ik")
         ik_context = ik.GetMyMutableContextFromRoot(context)
         X_WE = RigidTransform(task.robot.tool_tip_frame.CalcPoseInWorld(task.plant.GetMyContextFromRoot(context)))
-        for step in range(args.steps):
-            context.SetTime(1e-3 * (step + 1))  # Invalidates the cached render.
-            start = time.perf_counter()
-            cloud = extractor.GetOutputPort("object_cloud_W").Eval(extractor.GetMyContextFromRoot(context))
-            sensed_at = time.perf_counter()
-            grasp_W = X_WE.translation()[None, :].astype(np.float32)
-            reference_s = None
-            if compare and step % 2:
-                reference_s, reference_p = _timed_reference_servo(pipelines, cloud, goal, grasp_W, servo_cpu)
-            sensed, sensed_cpu = time.perf_counter(), time.thread_time()
-            delta_p, _ = pipelines["action"].predict(cloud, goal, grasp_W)
-            inferred = time.perf_counter()
-            servo_cpu["fast"].append(time.thread_time() - sensed_cpu)
-            if compare and not step % 2:
-                reference_s, reference_p = _timed_reference_servo(pipelines, cloud, goal, grasp_W, servo_cpu)
-            # One IK update toward the servo's commanded pose (read through the diagram).
-            ik_start = time.perf_counter()
-            ik.EvalUniquePeriodicDiscreteUpdate(ik_context)
-            done = time.perf_counter()
-            sense_s, servo_s, ik_s = sensed_at - start, inferred - sensed, done - ik_start
-            timings["sense"].append(sense_s)
-            timings["servo"].append(servo_s)
-            timings["ik"].append(ik_s)
-            timings["step"].append(sense_s + servo_s + ik_s)
-            if reference_s is not None:
-                reference["servo"].append(reference_s)
-                reference["step"].append(sense_s + reference_s + ik_s)
-                servo_diff = max(servo_diff, float(np.abs(reference_p - delta_p).max()))
+        # The paths run one after the other (all fast steps, then all reference steps), not
+        # interleaved: alternating them step by step let each evict the other's caches and
+        # buffers, which made both slower than the sim (one path) runs.
+        for path in ("fast", "reference") if compare else ("fast",):
+            target = timings if path == "fast" else reference
+            for step in range(args.steps):
+                context.SetTime(1e-3 * (step + 1))  # Invalidates the cached render.
+                start = time.perf_counter()
+                cloud = extractor.GetOutputPort("object_cloud_W").Eval(extractor.GetMyContextFromRoot(context))
+                sensed_at = time.perf_counter()
+                sense_s = sensed_at - start
+                if path == "reference":
+                    sense_s += _fps_difference_s(extractor, context)
+                grasp_W = X_WE.translation()[None, :].astype(np.float32)
+                if path == "reference":
+                    servo_s, delta_p = _timed_reference_servo(pipelines, cloud, goal, grasp_W, servo_cpu)
+                    servo_diff = max(servo_diff, float(np.abs(fast_delta[step] - delta_p).max()))
+                else:
+                    sensed, sensed_cpu = time.perf_counter(), time.thread_time()
+                    delta_p, _ = pipelines["action"].predict(cloud, goal, grasp_W)
+                    servo_s = time.perf_counter() - sensed
+                    servo_cpu["fast"].append(time.thread_time() - sensed_cpu)
+                    fast_delta.append(delta_p)
+                # One IK update toward the servo's commanded pose (read through the diagram).
+                ik_start = time.perf_counter()
+                ik.EvalUniquePeriodicDiscreteUpdate(ik_context)
+                ik_s = time.perf_counter() - ik_start
+                target["sense"].append(sense_s)
+                target["servo"].append(servo_s)
+                target.setdefault("ik", []).append(ik_s)
+                target["step"].append(sense_s + servo_s + ik_s)
     common = {"bench": "control_loop", "weights": "shipped" if trained else "untrained", "threads": args.threads,
               "n_tetrahedra": task.tissue.num_tetrahedra}
     baseline = statistics.median(timings["step"])
@@ -147,13 +157,32 @@ def _path(pipelines: dict, path: str):
     return stack
 
 
+def _fps_difference_s(extractor, context) -> float:
+    """Seconds the sensor's downsampling took longer before ``farthest_point_sample_any_start``.
+
+    On the tissue cloud just rendered (the images are cached, so nothing is re-rendered):
+    the time of FPS from index 0 (the extractor before the change) minus that of the
+    any-start FPS it runs now, so ``sense`` on the reference path is the measured sense
+    plus this difference.
+    """
+    raw = extractor.RawObjectCloud(extractor.GetMyContextFromRoot(context))
+    size = min(len(raw), extractor.max_points)
+    if size == len(raw):
+        return 0.0
+    start = time.perf_counter()
+    farthest_point_sample_numpy(raw, size)
+    middle = time.perf_counter()
+    farthest_point_sample_any_start(raw, size)
+    return (middle - start) - (time.perf_counter() - middle)
+
+
 def _timed_reference_servo(pipelines: dict, cloud, goal, grasp_W, cpu: dict) -> tuple[float, np.ndarray]:
     """Seconds for one reference-path servo inference and its translation (CPU time into ``cpu``).
 
     The reference is the servo as it was before both speed-ups: the batched PointConv
     path and the goal downsampled on every call (no per-goal cache).
     """
-    uncached = ServoPipeline(pipelines["action"].model, cache_goal=False)
+    uncached = ServoPipeline(pipelines["action"].model, cache_goal=False, fast_downsampling=False)
     with _path(pipelines, "reference"):
         start, start_cpu = time.perf_counter(), time.thread_time()
         delta_p, _ = uncached.predict(cloud, goal, grasp_W)

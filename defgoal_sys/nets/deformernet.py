@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -50,7 +51,7 @@ from defgoal_sys.nets.layers import (
     meta_construction,
     mlp_stack,
 )
-from defgoal_sys.nets.pointconv import PointConvEncoder
+from defgoal_sys.nets.pointconv import LayerGeometry, PointConvEncoder
 from defgoal_sys.nets.processor import (
     CloudNormalizer,
     downsample_indices,
@@ -257,7 +258,8 @@ class DeformerNet(nn.Module):
         materialise_and_initialise(self, config.seed)
 
     def forward(
-        self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor
+        self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor,
+        goal_geometries: Sequence[LayerGeometry] | None = None,
     ) -> DeformerNetOutput:
         """Predicts per-arm pose deltas.
 
@@ -267,6 +269,9 @@ class DeformerNet(nn.Module):
             goal: ``(B, N, 3)`` float32 goal clouds (same frame).
             manipulation: ``(B, N, A)`` float32 manipulation-point flags
                 (:func:`manipulation_channels`).
+            goal_geometries: Optional groupings of ``goal`` for the goal encoder
+                (:meth:`~defgoal_sys.nets.pointconv.PointConvEncoder.compute_geometries`;
+                the servo pipeline reuses them while the goal is unchanged).
 
         Returns:
             :class:`DeformerNetOutput` with translation in mm.
@@ -291,7 +296,8 @@ class DeformerNet(nn.Module):
             )
             raise NetInputError(f"manipulation: expected shape {expected}, got {got}")
         features = torch.cat(
-            [self.current_encoder(current, manipulation.to(current.dtype)), self.goal_encoder(goal)],
+            [self.current_encoder(current, manipulation.to(current.dtype)),
+             self.goal_encoder(goal, geometries=goal_geometries)],
             dim=-1,
         )
         raw = self.head_out(self.head(features)).view(-1, num_arms, 9)
@@ -385,17 +391,26 @@ class ServoPipeline:
         model: A trained :class:`DeformerNet` (put in eval mode, not copied).
         cache_goal: Keep the last goal's downsampling (default); ``False`` downsamples
             every call (the behaviour before the cache, for benchmarks).
+        fast_downsampling: Downsample the current cloud (and a new goal) by exact FPS from
+            a start the kernel picks (default; ~1 ms instead of ~4 ms for 2,048 -> 1,024
+            points, see :func:`~defgoal_sys.nets.processor.downsample_indices`);
+            ``False`` starts at index 0 like the training pairs (and as before).
     """
 
-    def __init__(self, model: DeformerNet, *, cache_goal: bool = True) -> None:
+    def __init__(self, model: DeformerNet, *, cache_goal: bool = True, fast_downsampling: bool = True) -> None:
         if not isinstance(model, DeformerNet):
             raise TypeError(f"model: expected DeformerNet, got {type(model).__name__}")
         self.model = model.eval()
         self._cache_goal = bool(cache_goal)
+        self._any_start = bool(fast_downsampling)
         # (copy of the last goal cloud, its downsampled points): the servo sends the same
         # goal every control step, so its FPS is done once per goal. One tuple, replaced
         # whole, so concurrent callers see either the old or the new pair.
         self._goal_cache: tuple[np.ndarray, np.ndarray] | None = None
+        # (downsampled goal, the normaliser centre (1, 1, 3) float64 it was centred with,
+        # the goal encoder's geometries of it): the goal's FPS/kNN/density work, once per
+        # goal; later steps move the centroids by the change of centre (see predict).
+        self._geometry_cache: tuple[np.ndarray, torch.Tensor, list] | None = None
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike[str]) -> ServoPipeline:
@@ -426,17 +441,42 @@ class ServoPipeline:
         Raises:
             PointCloudError: On invalid inputs.
         """
+        current_c, goal_c, flags, _, _ = self._prepare(current_W, goal_W, p_manip_W)
+        return current_c, goal_c, flags
+
+    def _prepare(self, current_W: np.ndarray, goal_W: np.ndarray, p_manip_W: np.ndarray):
+        """:meth:`prepare`, plus the normaliser and the downsampled goal (world frame)."""
         num_points = self.model.config.num_points
         validate_raw_cloud(current_W, "current_W")
         validate_raw_cloud(goal_W, "goal_W")
         manip = validate_manipulation_points(p_manip_W, self.num_arms, "p_manip_W")
-        current = torch.from_numpy(current_W[downsample_indices(current_W, num_points)])[None]
-        goal = torch.from_numpy(self._downsampled_goal(goal_W, num_points))[None]
+        current_index = downsample_indices(current_W, num_points, any_start=self._any_start)
+        current = torch.from_numpy(current_W[current_index])[None]
+        goal_sampled = self._downsampled_goal(goal_W, num_points)
+        goal = torch.from_numpy(goal_sampled)[None]
         normalizer = CloudNormalizer.from_current(current, fixed_scale_m=self.model.config.input_scale_m)
         current_c = normalizer.normalize(current)
         manip_c = normalizer.normalize(torch.from_numpy(manip)[None]).to(torch.float32)
         flags = manipulation_channels(current_c, manip_c, self.model.config.manipulation_neighbours)
-        return current_c, normalizer.normalize(goal), flags
+        return current_c, normalizer.normalize(goal), flags, normalizer, goal_sampled
+
+    def _goal_geometries(self, goal_sampled: np.ndarray, goal_c: torch.Tensor, normalizer: CloudNormalizer):
+        """The goal encoder's geometries of this step's centred goal (inference mode).
+
+        Computed once per goal (while ``cache_goal``); for later steps the cached ones are
+        moved by ``(mu_first - mu_now) / s``, the change of the normalised goal's position
+        (FPS, kNN and densities are translation invariant). The outputs agree with
+        computing them afresh to float rounding (``tests/nets/test_deformernet.py``).
+        """
+        if not self._cache_goal:
+            return None
+        cached = self._geometry_cache
+        if cached is not None and cached[0].shape == goal_sampled.shape and np.array_equal(cached[0], goal_sampled):
+            offset = ((cached[1] - normalizer.centre) / normalizer.scale).to(torch.float32)
+            return [geometry.translated(offset) for geometry in cached[2]]
+        geometries = self.model.goal_encoder.compute_geometries(goal_c)
+        self._geometry_cache = (goal_sampled.copy(), normalizer.centre.clone(), geometries)
+        return geometries
 
     def _downsampled_goal(self, goal_W: np.ndarray, num_points: int) -> np.ndarray:
         """``goal_W`` downsampled to ``num_points`` (FPS), reused while the goal is unchanged.
@@ -447,11 +487,11 @@ class ServoPipeline:
         their own copy.
         """
         if not self._cache_goal:
-            return goal_W[downsample_indices(goal_W, num_points)]
+            return goal_W[downsample_indices(goal_W, num_points, any_start=self._any_start)]
         cached = self._goal_cache
         if cached is not None and cached[0].shape == goal_W.shape and np.array_equal(cached[0], goal_W):
             return cached[1].copy()
-        sampled = goal_W[downsample_indices(goal_W, num_points)]
+        sampled = goal_W[downsample_indices(goal_W, num_points, any_start=self._any_start)]
         self._goal_cache = (goal_W.copy(), sampled.copy())
         return sampled
 
@@ -473,11 +513,12 @@ class ServoPipeline:
         Raises:
             PointCloudError: On invalid inputs.
         """
-        current, goal, flags = self.prepare(current_W, goal_W, p_manip_W)
+        current, goal, flags, normalizer, goal_sampled = self._prepare(current_W, goal_W, p_manip_W)
         if self.model.training:
             self.model.eval()
         with torch.inference_mode():
-            output = self.model(current, goal, flags)
+            geometries = self._goal_geometries(goal_sampled, goal, normalizer)
+            output = self.model(current, goal, flags, goal_geometries=geometries)
         delta_p_W = output.translation_mm[0].double().numpy() / MM_PER_M
         rotation = gram_schmidt_6d_to_matrix(output.rotation_6d[0].double())
         return delta_p_W, rotation.numpy()

@@ -375,6 +375,21 @@ class LayerGeometry:
     relative_xyz: torch.Tensor
     density_input: torch.Tensor
 
+    def translated(self, offset: torch.Tensor) -> LayerGeometry:
+        """The geometry of the same cloud moved by ``offset``.
+
+        FPS, kNN groups, densities and relative coordinates depend only on differences of
+        coordinates, so a translated cloud has the same ones (to float rounding) and only
+        the centroids move.
+
+        Args:
+            offset: ``(B, 1, 3)`` translation (units of the coordinates).
+
+        Returns:
+            A new geometry with ``new_xyz + offset`` and every other field shared.
+        """
+        return dataclasses.replace(self, new_xyz=self.new_xyz + offset.to(self.new_xyz.dtype))
+
 
 class DensityNet(nn.Module):
     """Maps normalised inverse densities ``(B, 1, L)`` to scales in (0, 1), channels-first."""
@@ -868,14 +883,41 @@ class PointConvEncoder(nn.Module):
         """Width of the global feature vector."""
         return self.layers[-1].out_channels
 
+    def compute_geometries(self, xyz: torch.Tensor) -> list[LayerGeometry]:
+        """Every layer's grouping of a cloud (no gradient), as :meth:`forward_levels` makes it.
+
+        For a cloud that comes back translated (DeformerNet's goal, centred on each
+        step's current cloud), ``[g.translated(offset) for g in geometries]`` passed to
+        :meth:`forward` skips the FPS, kNN and density work.
+
+        Args:
+            xyz: ``(B, N, 3)`` float32 coordinates.
+
+        Returns:
+            One :class:`LayerGeometry` per layer.
+        """
+        geometries = []
+        sq_distances = None
+        for layer in self.layers:
+            if layer._fast_geometry_applies(xyz):
+                geometry, sq_distances = layer._geometry_fast(xyz, sq_distances)
+            else:
+                geometry, sq_distances = layer.geometry(xyz, sq_distances)
+            geometries.append(geometry)
+            xyz = geometry.new_xyz
+        return geometries
+
     def forward_levels(
-        self, xyz: torch.Tensor, features: torch.Tensor | None = None
+        self, xyz: torch.Tensor, features: torch.Tensor | None = None,
+        geometries: Sequence[LayerGeometry] | None = None,
     ) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
         """Runs every layer and keeps each level (for feature propagation).
 
         Args:
             xyz: ``(B, N, 3)`` float32 coordinates.
             features: ``(B, N, C_in)`` float32 features or ``None`` when ``C_in == 0``.
+            geometries: Precomputed groupings of ``xyz`` (:meth:`compute_geometries`), one
+                per layer, or ``None`` to compute them.
 
         Returns:
             ``[(xyz, features), (xyz_1 (B, S_1, 3), f_1 (B, S_1, C_1)), ...,
@@ -889,11 +931,20 @@ class PointConvEncoder(nn.Module):
             raise ValueError(
                 f"PointConvEncoder: expected {self.in_channels} extra feature channels, got {got}"
             )
+        if geometries is not None:
+            geometries = list(geometries)
+            if len(geometries) != len(self.layers) or geometries[0].new_xyz.shape[0] != xyz.shape[0] or (
+                    geometries[0].neighbour_index is not None
+                    and int(geometries[0].neighbour_index.max()) >= xyz.shape[1]):
+                raise ValueError(f"PointConvEncoder: expected {len(self.layers)} geometries of this "
+                                 f"(B, N) = {tuple(xyz.shape[:2])} cloud, got {len(geometries)} others")
         levels: list[tuple[torch.Tensor, torch.Tensor | None]] = [(xyz, features)]
         sq_distances = None
         features = xyz if features is None else torch.cat([xyz, features], dim=-1)
-        for layer in self.layers:
-            if layer._fast_geometry_applies(xyz):
+        for number, layer in enumerate(self.layers):
+            if geometries is not None:
+                geometry = geometries[number]
+            elif layer._fast_geometry_applies(xyz):
                 geometry, sq_distances = layer._geometry_fast(xyz, sq_distances)
             else:
                 geometry, sq_distances = layer.geometry(xyz, sq_distances)
@@ -901,14 +952,16 @@ class PointConvEncoder(nn.Module):
             levels.append((xyz, features))
         return levels
 
-    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor | None = None,
+                geometries: Sequence[LayerGeometry] | None = None) -> torch.Tensor:
         """Encodes clouds into global features.
 
         Args:
             xyz: ``(B, N, 3)`` float32 coordinates.
             features: ``(B, N, C_in)`` float32 features or ``None`` when ``C_in == 0``.
+            geometries: Optional precomputed groupings (see :meth:`forward_levels`).
 
         Returns:
             ``(B, C_last)`` global feature (256 with the default layers).
         """
-        return self.forward_levels(xyz, features)[-1][1].squeeze(1)
+        return self.forward_levels(xyz, features, geometries)[-1][1].squeeze(1)

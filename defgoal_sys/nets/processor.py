@@ -23,7 +23,11 @@ so a float64 round trip is exact to float64 precision and a float32 one to float
 ``M == num_points`` -> unchanged (FPS would only reorder); ``M < num_points`` -> sampling
 with replacement, deterministically: the FPS ordering of all ``M`` points repeated
 cyclically (``order[i % M]``), so every point appears ``floor`` or ``ceil`` of
-``num_points / M`` times and the earliest repeats are the most spread-out points.
+``num_points / M`` times and the earliest repeats are the most spread-out points. With
+``any_start=True`` (:func:`downsample_indices`; the servo's per-step inference) the FPS is
+exact from a start point the kernel picks instead of index 0
+(:func:`~defgoal_sys.ops.farthest_point_sample.farthest_point_sample_any_start`, ~5x
+faster for 2,048 -> 1,024 points): another equally spread subset of the same cloud.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import torch
 from defgoal_sys.constants import CLOUD_SIZE
 from defgoal_sys.nets.defgoalnet import DefGoalNet
 from defgoal_sys.ops.errors import PointCloudError, check_points
-from defgoal_sys.ops.farthest_point_sample import farthest_point_sample_numpy
+from defgoal_sys.ops.farthest_point_sample import farthest_point_sample_any_start, farthest_point_sample_numpy
 
 # Smallest scale (m) used for normalisation; a degenerate current cloud (e.g. a single
 # point) would otherwise divide by zero.
@@ -66,7 +70,7 @@ def validate_raw_cloud(cloud: object, name: str) -> np.ndarray:
     return cloud
 
 
-def downsample_indices(cloud: np.ndarray, num_points: int) -> np.ndarray:
+def downsample_indices(cloud: np.ndarray, num_points: int, *, any_start: bool = False) -> np.ndarray:
     """Indices that turn an ``(M, 3)`` cloud into exactly ``num_points`` points.
 
     See the module docstring for the rule (FPS, identity, or cyclic FPS order).
@@ -74,6 +78,8 @@ def downsample_indices(cloud: np.ndarray, num_points: int) -> np.ndarray:
     Args:
         cloud: ``(M, 3)`` float32 array, ``M >= 1`` (validated by the caller).
         num_points: Target size ``N >= 1``.
+        any_start: For ``M > N``, exact FPS from a start the kernel picks (faster)
+            instead of from index 0.
 
     Returns:
         ``(N,)`` int64 indices into ``M``.
@@ -82,6 +88,8 @@ def downsample_indices(cloud: np.ndarray, num_points: int) -> np.ndarray:
     if size == num_points:
         return np.arange(size, dtype=np.int64)
     if size > num_points:
+        if any_start:
+            return farthest_point_sample_any_start(cloud, num_points)
         return farthest_point_sample_numpy(cloud, num_points)
     order = farthest_point_sample_numpy(cloud, size)
     return order[np.arange(num_points) % size]

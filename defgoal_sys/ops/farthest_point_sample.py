@@ -24,7 +24,10 @@ thread):
 
 fpsample's bucket/KD-tree variants (~10-14 ms for B=8, 5000 -> 512) are exact FPS too but,
 in fpsample 1.0.2, interpret ``start_idx`` in their internal tree order, so the first
-sample is not ``start_index``; they are not used.
+sample is not ``start_index``; the fixed-start front-ends do not use them.
+:func:`farthest_point_sample_any_start` does: exact FPS from a start point the kernel
+picks (deterministic for a given cloud), for callers to whom the start does not matter,
+such as a depth sensor's downsampling (~10x faster for 3,640 -> 2,048 points).
 
 All kernels are deterministic and compute ``dx^2 + dy^2 + dz^2`` in float32 for float32
 (and float16/bfloat16, promoted) input, or float64 for float64 input, so they agree except
@@ -97,6 +100,44 @@ def farthest_point_sample_numpy(points: np.ndarray, k: int, *, start_index: int 
     check_count(k, "k", minimum=1, maximum=num_points, maximum_name="N (number of points)")
     check_count(start_index, "start_index", minimum=0, maximum=num_points - 1, maximum_name="N - 1")
     return _fps_cpu(points[None], int(k), int(start_index))[0]
+
+
+# Height of the KD-line tree of fpsample's bucket FPS (measured fastest at 3-5 for
+# 2k-4k points; 9 is several times slower).
+_BUCKET_TREE_HEIGHT = 5
+
+
+def farthest_point_sample_any_start(points: np.ndarray, k: int) -> np.ndarray:
+    """Farthest point sampling of one cloud from a start point the kernel picks.
+
+    Exact FPS (each next sample is the point farthest from those chosen, in selection
+    order) starting at ``result[0]``, which is deterministic for a given cloud but not
+    chosen by the caller: for float32 input fpsample's bucket KD-line FPS picks it (about
+    10x faster than :func:`farthest_point_sample_numpy` for thousands of points). The
+    result equals ``farthest_point_sample_numpy(points, k, start_index=result[0])`` up to
+    exact distance ties. Clouds with fewer than ``k`` distinct points (where the bucket
+    kernel repeats indices) and float64 clouds take the fixed-start path from index 0.
+
+    Args:
+        points: ``(N, 3)`` float32 or float64 array of coordinates in metres.
+        k: Number of samples, ``1 <= k <= N``.
+
+    Returns:
+        ``(k,)`` int64 array of pairwise distinct indices into ``N`` in selection order.
+
+    Raises:
+        PointCloudError: If ``points`` is not a valid ``(N, 3)`` float array, or ``k`` is
+            out of range.
+    """
+    check_points(points, "points", expected_batched=False)
+    num_points = points.shape[0]
+    check_count(k, "k", minimum=1, maximum=num_points, maximum_name="N (number of points)")
+    if points.dtype == np.float32 and k < num_points:
+        chosen = np.asarray(fpsample.bucket_fps_kdline_sampling(
+            np.ascontiguousarray(points), int(k), _BUCKET_TREE_HEIGHT, start_idx=0), dtype=np.int64)
+        if len(np.unique(chosen)) == k:
+            return chosen
+    return _fps_cpu(points[None], int(k), 0)[0]
 
 
 def _fps_cpu(points: np.ndarray, k: int, start_index: int) -> np.ndarray:

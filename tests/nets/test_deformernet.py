@@ -129,25 +129,74 @@ def test_servo_pipeline_units_frames_and_checks():
         pipeline.predict(current, goal.astype(np.float64), manip)
 
 
-def test_servo_pipeline_goal_downsampling_cache_is_exact():
-    """The per-goal FPS cache gives what downsampling every call gives, and follows goal edits."""
+def _servo_scene(seed: int, current_points: int):
+    """A small untrained DeformerNet and random current/goal clouds (m) with a grasp point."""
     model = DeformerNet(DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, seed=5))
-    cached, uncached = ServoPipeline(model), ServoPipeline(model, cache_goal=False)
-    rng = np.random.default_rng(1)
-    current = (rng.normal(size=(200, 3)) * 0.05).astype(np.float32)
+    rng = np.random.default_rng(seed)
+    current = (rng.normal(size=(current_points, 3)) * 0.05).astype(np.float32)
     goal = (rng.normal(size=(150, 3)) * 0.05).astype(np.float32)
-    manip = current[:1].astype(np.float64)
+    return model, current, goal, current[:1].astype(np.float64)
+
+
+def test_servo_pipeline_fast_downsampling_takes_an_exact_fps_subset():
+    """Fast downsampling: exact FPS from the kernel's start; off: FPS from index 0 (as trained)."""
+    from defgoal_sys.ops.farthest_point_sample import farthest_point_sample_any_start
+    from defgoal_sys.ops.reference import farthest_point_sample_naive
+
+    model, current, goal, manip = _servo_scene(seed=2, current_points=300)
+    fast, exact = ServoPipeline(model), ServoPipeline(model, fast_downsampling=False)
+    for pipeline, index in ((fast, farthest_point_sample_any_start(current, 64)),
+                            (exact, farthest_point_sample_naive(current, 64, 0))):
+        current_n, _, _ = pipeline.prepare(current, goal, manip)
+        chosen = current[index]
+        np.testing.assert_allclose(current_n[0].numpy() * model.config.input_scale_m + chosen.mean(0), chosen,
+                                   atol=1e-6)
+    index = farthest_point_sample_any_start(current, 64)
+    np.testing.assert_array_equal(index, farthest_point_sample_naive(current, 64, int(index[0])))
+    assert index[0] != 0  # this cloud's fast subset starts elsewhere: the two paths differ
+    assert not np.allclose(fast.predict(current, goal, manip)[0], exact.predict(current, goal, manip)[0])
+
+
+def test_servo_pipeline_goal_cache_matches_recomputing_and_follows_goal_edits():
+    """The per-goal cache (FPS and the goal encoder's geometry, moved with the centre each
+    step) gives what recomputing every call gives, to float rounding, and follows edits."""
+    model, current, goal, manip = _servo_scene(seed=1, current_points=200)
+    cached, uncached = ServoPipeline(model), ServoPipeline(model, cache_goal=False)
+    computed = []
+    original = model.goal_encoder.compute_geometries
+    model.goal_encoder.compute_geometries = lambda xyz: computed.append(1) or original(xyz)
     first = cached.predict(current, goal, manip)
-    for _ in range(2):  # served from the cache
-        again = cached.predict(current + np.float32(0.001), goal, manip)
-        expected = uncached.predict(current + np.float32(0.001), goal, manip)
-        np.testing.assert_array_equal(again[0], expected[0])
-        np.testing.assert_array_equal(again[1], expected[1])
+    np.testing.assert_array_equal(first[0], uncached.predict(current, goal, manip)[0])  # first step: same work
+    for shift in (0.001, 0.02, -0.03):  # served from the cache, the current cloud moving
+        moved = current + np.float32(shift) * np.array([1.0, -0.5, 0.3], np.float32)
+        again = cached.predict(moved, goal, manip)
+        expected = uncached.predict(moved, goal, manip)
+        np.testing.assert_allclose(again[0], expected[0], rtol=0, atol=1e-8)  # metres
+        np.testing.assert_allclose(again[1], expected[1], rtol=0, atol=1e-6)  # ~1e-6 rad
+        assert not np.allclose(again[0], first[0], rtol=0, atol=1e-6)
+    assert len(computed) == 1
     goal[:75] += np.float32(0.02)  # edited in place: the cache must not serve the old goal
     edited = cached.predict(current, goal, manip)
     expected = uncached.predict(current, goal, manip)
     np.testing.assert_array_equal(edited[0], expected[0])
-    assert not np.allclose(edited[0], first[0])
+    assert len(computed) == 2 and not np.allclose(edited[0], first[0])
     _, goal_n, _ = cached.prepare(current, goal, manip)
     goal_n.add_(1.0)  # a caller editing its tensor leaves the cache intact
-    np.testing.assert_array_equal(cached.predict(current, goal, manip)[0], expected[0])
+    np.testing.assert_allclose(cached.predict(current, goal, manip)[0], expected[0], rtol=0, atol=1e-8)
+
+
+def test_encoder_with_translated_geometries_matches_computing_them():
+    """A translated cloud's groupings are the untranslated ones with moved centroids."""
+    model = DeformerNet(DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, seed=6))
+    encoder = model.goal_encoder
+    cloud = torch.from_numpy((np.random.default_rng(3).normal(size=(1, 64, 3))).astype(np.float32))
+    offset = torch.tensor([[[0.3, -0.2, 0.1]]])
+    for mode in (torch.no_grad, torch.inference_mode):
+        with mode():
+            geometries = encoder.compute_geometries(cloud)
+            moved = [geometry.translated(offset) for geometry in geometries]
+            torch.testing.assert_close(encoder(cloud + offset, geometries=moved), encoder(cloud + offset),
+                                       rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(encoder(cloud, geometries=geometries), encoder(cloud), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="geometries"), torch.no_grad():
+        encoder(cloud, geometries=geometries[:1])

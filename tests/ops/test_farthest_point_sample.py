@@ -202,3 +202,23 @@ def test_cpu_kernels_agree(
     )
     degenerate = torch.zeros(1, 9, 3)
     assert farthest_point_sample(degenerate, 9).tolist() == [list(range(9))]
+
+
+@pytest.mark.parametrize(("num", "k"), [(3640, 2048), (900, 128), (64, 64)])
+def test_any_start_is_exact_fps_from_its_own_first_sample(rng: np.random.Generator, num: int, k: int) -> None:
+    cloud = (rng.random((num, 3)) * np.array([0.1, 0.08, 0.01])).astype(np.float32)
+    got = fps_module.farthest_point_sample_any_start(cloud, k)
+    assert got.dtype == np.int64 and got.shape == (k,) and len(np.unique(got)) == k
+    np.testing.assert_array_equal(got, farthest_point_sample_naive(cloud, k, int(got[0])))
+    np.testing.assert_array_equal(got, fps_module.farthest_point_sample_any_start(cloud, k))  # deterministic
+
+
+def test_any_start_handles_repeated_points_and_rejects_bad_input(rng: np.random.Generator) -> None:
+    cloud = np.repeat(rng.random((100, 3)).astype(np.float32), 3, axis=0)
+    got = fps_module.farthest_point_sample_any_start(cloud, 200)
+    assert len(np.unique(got)) == 200
+    assert len(np.unique(cloud[got[:100]], axis=0)) == 100  # every distinct point before a repeat
+    with pytest.raises(PointCloudError, match="k"):
+        fps_module.farthest_point_sample_any_start(cloud, 301)
+    with pytest.raises(PointCloudError):
+        fps_module.farthest_point_sample_any_start(np.full((5, 3), np.nan, np.float32), 2)
