@@ -41,7 +41,7 @@ from defgoal_sys.data.dataset import (
     write_meta,
 )
 from defgoal_sys.data.hdf5_format import SPLIT_TEST, SPLIT_TRAIN, demo_file_name
-from defgoal_sys.data.split import held_out_seeds
+from defgoal_sys.data.split import held_out_seeds, spare_held_out_seeds
 from defgoal_sys.data.workers import (
     STATUS_FAILED,
     STATUS_FATAL,
@@ -425,7 +425,9 @@ class _CollectionRun:
     def _seed_source(self) -> Iterator[int]:
         """Yields the seeds still to try, in order."""
         if self.config.test_set:
-            candidates: Iterator[int] = iter(held_out_seeds(self.config.num_demos))
+            # Spares stand in for configurations that could not be simulated (failed).
+            candidates: Iterator[int] = itertools.chain(held_out_seeds(self.config.num_demos),
+                                                        spare_held_out_seeds())
         else:
             candidates = itertools.count(self.config.seed_start)
         for seed in candidates:
@@ -438,7 +440,7 @@ class _CollectionRun:
         """Jobs to keep in flight: two per worker, fewer near the end of a training run."""
         pool = 2 * self.config.workers
         if self.config.test_set:
-            return pool
+            return min(pool, self.missing)
         attempts = self.counts["attempts"]
         rate = (self.counts["new_demos"] / attempts) if attempts else 1.0
         return min(pool, math.ceil(self.missing / max(rate, 0.05)))

@@ -49,6 +49,26 @@ def held_out_seeds(count: int = TEST_SET_SIZE) -> list[int]:
     return list(range(TEST_SEED_OFFSET, TEST_SEED_OFFSET + count))
 
 
+def spare_held_out_seeds(count: int = TEST_SET_SIZE) -> list[int]:
+    """Replacement test seeds, after the :data:`TEST_SET_SIZE` regular ones.
+
+    A held-out configuration whose rollout could not be simulated (the demonstrator's run
+    raised, e.g. diverged) has no recorded outcome; the test-set collector then takes the
+    next spare seed so the test set still reaches its size. Spares are test seeds too.
+
+    Args:
+        count: ``1 <= count <= TEST_SET_SIZE``.
+
+    Returns:
+        ``[TEST_SEED_OFFSET + TEST_SET_SIZE, ..., + count - 1]``.
+    """
+    count = _check_int(count, "count", 1)
+    if count > TEST_SET_SIZE:
+        raise SplitError(f"count: expected <= TEST_SET_SIZE = {TEST_SET_SIZE}, got {count}")
+    first = TEST_SEED_OFFSET + TEST_SET_SIZE
+    return list(range(first, first + count))
+
+
 def train_seeds(count: int, start: int = 0) -> list[int]:
     """``count`` consecutive training seeds from ``start``.
 

@@ -173,6 +173,69 @@ def plot(rows: list[dict], variants: list[str], path: Path,
     plt.close(figure)
 
 
+def _subset_groups(variants: list[str]) -> dict[str, list[str]]:
+    """Goal variants ``defgoalnet_<demos>_<subset>`` grouped by training-set size.
+
+    Returns:
+        ``defgoalnet_<demos>`` -> its variants in order, for sizes with two or more subsets.
+    """
+    groups: dict[str, list[str]] = {}
+    for variant in variants:
+        head, _, subset = variant.rpartition("_")
+        if variant.startswith("defgoalnet_") and head != "defgoalnet" and subset.isdigit():
+            groups.setdefault(head, []).append(variant)
+    return {size: members for size, members in groups.items() if len(members) > 1}
+
+
+def rotation_plan(variants: list[str], seeds: list[int]) -> list[tuple[str, int]]:
+    """Seed-major ``(variant, seed)`` pairs where subsets of one size share the seeds.
+
+    The subsets of a training-set size (e.g. ``defgoalnet_10_0`` ... ``_4``) take turns:
+    the ``i``-th test configuration is run by subset ``i mod n`` only, so that size gets one
+    episode per configuration (every subset on a fifth of them) instead of ``n``.
+
+    Args:
+        variants: Variant names, in order.
+        seeds: Test seeds, in order.
+
+    Returns:
+        The pairs to run, test configuration by configuration.
+    """
+    member_of = {m: (size, members) for size, members in _subset_groups(variants).items() for m in members}
+    plan = []
+    for index, seed in enumerate(seeds):
+        for variant in variants:
+            if variant in member_of:
+                members = member_of[variant][1]
+                if members[index % len(members)] != variant:
+                    continue
+            plan.append((variant, seed))
+    return plan
+
+
+def pooled_rows(rows: list[dict], variants: list[str]) -> tuple[list[dict], list[str]]:
+    """Rows relabelled by training-set size, for the summary and the plot.
+
+    Args:
+        rows: Episode rows.
+        variants: Variant names in order.
+
+    Returns:
+        The rows of the subsets of one size under ``defgoalnet_<demos> (pooled)`` (other
+        rows unchanged), and the variant names in order with each group in its first
+        member's place.
+    """
+    groups = _subset_groups(variants)
+    label_of = {m: f"{size} (pooled)" for size, members in groups.items() for m in members}
+    pooled = [{**row, "variant": label_of.get(row["variant"], row["variant"])} for row in rows]
+    names: list[str] = []
+    for variant in variants:
+        name = label_of.get(variant, variant)
+        if name not in names:
+            names.append(name)
+    return pooled, names
+
+
 def _goal_variants(checkpoint_dir: Path, task: str = "retraction") -> dict[str, Path]:
     """Goal checkpoints named ``<task>_defgoalnet_<demos>[_<subset>].pt``."""
     variants = {}
@@ -194,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variants", nargs="*", default=None,
                         help="subset of variants (default: every goal checkpoint, oracle, scripted)")
     parser.add_argument("--seeds", type=int, default=100, help="test configurations to run")
+    parser.add_argument("--rotate-subsets", action="store_true",
+                        help="the subsets of one training-set size take turns over the test configurations "
+                             "(one episode per configuration and size; see rotation_plan)")
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE")
     args = parser.parse_args(argv)
     args.out = args.out or Path(f"results/{args.task}_closed_loop")
@@ -229,7 +295,8 @@ def main(argv: list[str] | None = None) -> int:
     servo = ServoPipeline.from_checkpoint(servo_path)
     grasp = GraspPipeline.from_checkpoint(grasp_path)
     # Seed-major, so an interrupted run covers every variant on the same configurations.
-    todo = [(v, s) for s in seeds for v in variants if (v, s) not in done]
+    plan = rotation_plan(variants, seeds) if args.rotate_subsets else [(v, s) for s in seeds for v in variants]
+    todo = [pair for pair in plan if pair not in done]
     LOGGER.info("%d episodes done, %d to run (%d variants x %d seeds)", len(done), len(todo), len(variants), len(seeds))
     goal_pipelines = {}
     for variant, seed in tqdm(todo, desc="evaluate retraction", unit="episode"):
@@ -256,8 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     rows = list(done.values())
     metric, plot_name, ylabel, title = METRICS[args.task]
     summary = summarise(rows, variants, metric)
+    pooled, pooled_names = pooled_rows(rows, variants)
+    summary.update({name: value for name, value in summarise(pooled, pooled_names, metric).items()
+                    if name not in summary})
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    plot(rows, variants, args.out / plot_name, ylabel=ylabel, title=title)
+    plot(pooled if args.rotate_subsets else rows, pooled_names if args.rotate_subsets else variants,
+         args.out / plot_name, ylabel=ylabel, title=title)
     command = "wrapping" if args.task == "wrapping" else "retraction"
     print(json.dumps({"evaluate": command, "out": str(args.out), "summary": summary}))
     return 0

@@ -339,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.evaluate goal", description=__doc__.splitlines()[0])
     parser.add_argument("--test-data", type=Path, required=True, help="held-out test dataset directory")
     parser.add_argument("--checkpoints", type=Path, required=True, help="folder of <task>_defgoalnet_*_*.pt")
-    parser.add_argument("--task", default="retraction", choices=("retraction", "hand_retraction"),
+    parser.add_argument("--task", default="retraction", choices=("retraction", "hand_retraction", "wrapping"),
                         help="which checkpoints to evaluate (file-name prefix)")
     parser.add_argument("--train-data", type=Path, required=True, help="training dataset (for the baselines)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")

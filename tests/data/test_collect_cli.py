@@ -65,6 +65,18 @@ def test_test_set_keeps_unsuccessful_rollouts_marked(tmp_path: Path) -> None:
     assert dataset.rejected_seeds == set()
 
 
+def test_test_set_replaces_a_failed_configuration_with_a_spare_seed(tmp_path: Path) -> None:
+    out = tmp_path / "test"
+    failing = TEST_SEED_OFFSET + 6
+    assert outcome_of(failing) == "failed" and outcome_of(TEST_SEED_OFFSET + 100) == "ok"
+    result = run_cli(out, "--test-set", "--workers", "2", demos=8)
+    assert result.returncode == 0, result.stderr[-3000:]
+    dataset = DemoDataset(out)
+    expected = [TEST_SEED_OFFSET + i for i in (0, 1, 2, 3, 4, 5, 7)] + [TEST_SEED_OFFSET + 100]
+    assert dataset.seeds == expected
+    assert [row["seed"] for row in read_jsonl(out / FAILED_LOG)] == [failing]
+
+
 def test_worker_death_is_attributed_in_isolation_and_stale_temporaries_removed(
     tmp_path: Path,
 ) -> None:

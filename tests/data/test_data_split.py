@@ -61,3 +61,14 @@ def test_subset_rejects_test_seeds_and_bad_sizes() -> None:
         subset_seeds([0, 1, 2], 0, 0)
     with pytest.raises(SplitError, match="subset_seed: expected an int, got float"):
         subset_seeds([0, 1, 2], 1, 0.5)  # type: ignore[arg-type]
+
+
+def test_spare_test_seeds_follow_the_regular_ones() -> None:
+    from defgoal_sys.data.split import spare_held_out_seeds
+
+    spares = spare_held_out_seeds(3)
+    assert spares == [1_000_100, 1_000_101, 1_000_102]
+    assert all(is_test_seed(seed) for seed in spares)
+    assert not set(spare_held_out_seeds()) & set(held_out_seeds())
+    with pytest.raises(SplitError, match="expected <= TEST_SET_SIZE"):
+        spare_held_out_seeds(101)

@@ -81,3 +81,25 @@ def test_unknown_variant_is_rejected(setup: dict[str, Path], capsys: pytest.Capt
         _run(setup, setup["root"] / "bad", "defgoalnet_7_7")
     assert exit_info.value.code == 2
     assert "expected names among" in capsys.readouterr().err
+
+
+def test_rotated_subsets_share_the_configurations_and_pool_by_size() -> None:
+    from defgoal_sys.evaluation.closed_loop import pooled_rows, rotation_plan
+
+    variants = ["defgoalnet_10_0", "defgoalnet_10_1", "defgoalnet_10_2", "defgoalnet_100_0", "oracle"]
+    seeds = [7, 8, 9, 10]
+    plan = rotation_plan(variants, seeds)
+    # One 10-demo episode per configuration, subsets in turn; every other variant on every seed.
+    assert [v for v, s in plan if v.startswith("defgoalnet_10_")] == [
+        "defgoalnet_10_0", "defgoalnet_10_1", "defgoalnet_10_2", "defgoalnet_10_0"]
+    assert [s for v, s in plan if v.startswith("defgoalnet_10_")] == seeds
+    assert [s for v, s in plan if v == "defgoalnet_100_0"] == seeds
+    assert [s for v, s in plan if v == "oracle"] == seeds
+    assert len(plan) == 3 * len(seeds)
+
+    rows = [{"variant": v, "seed": s, "success_percentage": float(s)} for v, s in plan]
+    pooled, names = pooled_rows(rows, variants)
+    assert names == ["defgoalnet_10 (pooled)", "defgoalnet_100_0", "oracle"]
+    assert sorted(r["seed"] for r in pooled if r["variant"] == "defgoalnet_10 (pooled)") == seeds
+    # A single subset of a size is not a group.
+    assert rotation_plan(["defgoalnet_100_0"], seeds) == [("defgoalnet_100_0", s) for s in seeds]
