@@ -501,7 +501,8 @@ def MakeTaskDiagram(scenario: Scenario, params, *, mesh_dir: Path, meshcat: Mesh
     return MakeRetractionDiagram(scenario, params, mesh_dir=mesh_dir, meshcat=meshcat, **kwargs)
 
 
-def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: np.ndarray | None = None):
+def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: np.ndarray | None = None,
+                         keep_out=None):
     """A ``policy_builder`` wiring GoalPredictor (DefGoalNet) into ShapeServo (DeformerNet).
 
     With several arms (``handles["arms"]``, the wrapping diagram) the servo is the
@@ -514,6 +515,8 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
         servo: Object with ``predict(current_W, goal_W, p_manip_W)`` (pipeline or client).
         servo_config: The scenario's :class:`defgoal_sys.scenario.ServoConfig`.
         fixed_goal_W: Optional (K, 3) goal replacing the prediction (``--goal oracle``).
+        keep_out: Optional keep-out region for the commanded tool tips
+            (:class:`~defgoal_sys.systems.keep_out.CylinderKeepOut`; see ShapeServo).
 
     Returns:
         ``f(builder, handles) -> ShapeServo``.
@@ -552,7 +555,7 @@ def LearnedPolicyBuilder(*, goal_predictor, servo, servo_config, fixed_goal_W: n
             max_steps=servo_config.max_steps, min_steps=servo_config.min_steps,
             stall_steps=servo_config.stall_steps, stall_tolerance_m=servo_config.stall_tolerance_m,
             overshoot_tolerance_m=servo_config.overshoot_tolerance_m, return_to_best=servo_config.return_to_best,
-            arm_names=[arm.name for arm in arms] if len(arms) > 1 else None))
+            arm_names=[arm.name for arm in arms] if len(arms) > 1 else None, keep_out=keep_out))
         builder.Connect(extractor.GetOutputPort("object_cloud_W"), shape_servo.GetInputPort("object_cloud_W"))
         builder.Connect(predictor.GetOutputPort("goal_cloud_W"), shape_servo.GetInputPort("goal_cloud_W"))
         for tool_pose, (_, _, _, port_name) in zip(tool_poses, measured):

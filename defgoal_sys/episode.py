@@ -498,8 +498,14 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagr
         object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
         goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,
                                             fixed_goal_W=oracle_goal_W, **arms)
+        keep_out = None
+        if scenario.servo.keep_out:
+            from defgoal_sys.systems.keep_out import CylinderKeepOut
+
+            keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=scenario.servo.keep_out_clearance_m)
         task = make_diagram(workdir / "episode", p_grasp, LearnedPolicyBuilder(
-            goal_predictor=goal_predictor, servo=servo, servo_config=scenario.servo, fixed_goal_W=goal))
+            goal_predictor=goal_predictor, servo=servo, servo_config=scenario.servo, fixed_goal_W=goal,
+            keep_out=keep_out))
         build_time = time.perf_counter() - start
         result, artifacts = run_episode(
             task, seed=seed, policy_name=policy_name, max_steps=scenario.servo.max_steps + 2,

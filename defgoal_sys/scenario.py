@@ -267,6 +267,10 @@ class ServoConfig:
     overshoot_tolerance_m: float = 0.0
     return_to_best: bool = False
     settle_time_s: float = 0.3
+    # Keep the commanded tool tips out of a cylinder fitted to the sensed context cloud
+    # (the wrapping tube; systems/keep_out.py), its fitted radius plus keep_out_clearance_m.
+    keep_out: bool = False
+    keep_out_clearance_m: float = 0.003
 
 
 @dataclasses.dataclass
@@ -523,6 +527,10 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.max_steps/min_steps", (servo.max_steps, servo.min_steps), "max_steps >= 1, min_steps >= 0")
     if servo.settle_time_s < 0:
         _fail("servo.settle_time_s", servo.settle_time_s, ">= 0")
+    if not (math.isfinite(servo.keep_out_clearance_m) and servo.keep_out_clearance_m >= 0):
+        _fail("servo.keep_out_clearance_m", servo.keep_out_clearance_m, "a distance >= 0")
+    if servo.keep_out and scenario.task != "wrapping":
+        _fail("servo.keep_out", servo.keep_out, "false outside the wrapping task (it fits the tube)")
     return scenario
 
 

@@ -31,6 +31,8 @@ def test_default_retraction_scenario_loads():
          "cameras[0]", "sees the scene"),
         ({"cameras": []}, "cameras", "at least one camera"),
         ({"demonstrator.sweep_deg": 400}, "demonstrator.sweep_deg", "(0, 170]"),
+        ({"servo.keep_out": True}, "servo.keep_out", "false outside the wrapping task"),
+        ({"servo.keep_out_clearance_m": -0.001}, "servo.keep_out_clearance_m", "a distance >= 0"),
     ],
 )
 def test_invalid_values_name_key_value_and_expectation(overrides, key, fragment):

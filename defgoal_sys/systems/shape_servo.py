@@ -49,7 +49,7 @@ class ShapeServo(LeafSystem):
     current cloud, the goal and the manipulation point (the grasped point moves with the
     tool tip, so it is the measured tool-tip position), and the command becomes the
     measured pose moved by the predicted delta, clipped to ``max_step_m`` /
-    ``max_rotation_rad``. It terminates when every predicted translation component is at
+    ``max_rotation_rad`` (and, with ``keep_out``, moved out of a keep-out region). It terminates when every predicted translation component is at
     most ``small_step_m`` (FACTS: 6 mm), when the mean nearest-neighbour distance to the
     goal is below ``shape_tolerance_m``, when that distance has not improved by
     ``stall_tolerance_m`` for ``stall_steps`` steps, when it has risen more than
@@ -73,7 +73,7 @@ class ShapeServo(LeafSystem):
                  shape_tolerance_m: float = 0.002, max_steps: int = 100, min_steps: int = 3,
                  stall_steps: int = 0, stall_tolerance_m: float = 0.001, overshoot_tolerance_m: float = 0.0,
                  return_to_best: bool = False, use_rotation: bool = False,
-                 arm_names: Sequence[str] | None = None) -> None:
+                 arm_names: Sequence[str] | None = None, keep_out=None) -> None:
         """Declares ports, state and the periodic update.
 
         Args:
@@ -95,6 +95,10 @@ class ShapeServo(LeafSystem):
             use_rotation: Apply the predicted rotation (else hold the orientation).
             arm_names: Names of the arms for per-arm ports (``X_WE_measured_<arm>``,
                 ``X_WE_desired_<arm>``); ``None`` = one arm, ports without a suffix.
+            keep_out: Optional region the commanded tool-tip positions are kept out of:
+                an object with ``project(p_W) -> p_W`` (e.g.
+                :class:`~defgoal_sys.systems.keep_out.CylinderKeepOut`, the wrapping tube),
+                applied to every arm's bounded command.
 
         Raises:
             ValueError: If ``arm_names`` is empty, repeats a name or holds a non-string.
@@ -120,6 +124,7 @@ class ShapeServo(LeafSystem):
         self._stall_tolerance = float(stall_tolerance_m)
         self._overshoot_tolerance = float(overshoot_tolerance_m)
         self._return_to_best = bool(return_to_best)
+        self._keep_out = keep_out
         empty = AbstractValue.Make(np.zeros((0, 3), np.float32))
         self.DeclareAbstractInputPort("object_cloud_W", empty.Clone())
         self.DeclareAbstractInputPort("goal_cloud_W", empty.Clone())
@@ -183,7 +188,10 @@ class ShapeServo(LeafSystem):
             angle_axis = RotationMatrix(delta_R).ToAngleAxis()
             angle = min(angle_axis.angle(), self._max_rotation)
             rotation = RotationMatrix(type(angle_axis)(angle, angle_axis.axis())) @ rotation
-        return RigidTransform(rotation, X_WE.translation() + step)
+        target = X_WE.translation() + step
+        if self._keep_out is not None:
+            target = self._keep_out.project(target)
+        return RigidTransform(rotation, target)
 
     def UpdateCommand(self, context, state) -> EventStatus:
         """One replanning step."""

@@ -1,0 +1,135 @@
+"""A cylindrical keep-out region for the tool tips (a virtual fixture), fitted to a cloud.
+
+In the wrapping task the layer is wrapped around a rigid tube. A servo step that would put
+a grasped edge inside the tube crushes the layer against it; the keep-out moves such a
+commanded tool-tip position radially out to the tube's fitted radius plus a clearance.
+
+The tube is estimated from the perceived context cloud (its partial view), not from the
+simulator's ground truth: the axis is the cloud's principal direction, and the circle in
+the plane across it is an algebraic least-squares fit (Kasa) of the projected points,
+which also fits a partial arc; then all five parameters (axis direction, axis position,
+radius) are refined together by least squares of the points' distances to the surface
+(``scipy.optimize.least_squares``), which removes the bias of a principal direction tilted
+by the partial view.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+# Fewest points a fit accepts.
+MIN_FIT_POINTS = 10
+
+
+@dataclasses.dataclass(frozen=True)
+class CylinderKeepOut:
+    """An infinite cylinder that commanded tool-tip positions are kept out of.
+
+    Attributes:
+        p_WA: ``(3,)`` a point on the axis, world frame, metres.
+        axis_W: ``(3,)`` unit axis direction, world frame.
+        radius_m: Radius of the region (the fitted tube radius plus the clearance), m.
+    """
+
+    p_WA: np.ndarray
+    axis_W: np.ndarray
+    radius_m: float
+
+    @classmethod
+    def FromCloud(cls, cloud_W: np.ndarray, *, clearance_m: float) -> CylinderKeepOut:
+        """Fits the tube to a cloud of its surface and adds ``clearance_m`` to its radius.
+
+        Args:
+            cloud_W: ``(K, 3)`` points on the tube's visible surface, world frame, metres,
+                ``K >= MIN_FIT_POINTS``, spread along the axis more than across it.
+            clearance_m: Extra radius, metres, ``>= 0``.
+
+        Returns:
+            The keep-out region.
+
+        Raises:
+            ValueError: On a cloud of the wrong shape, with non-finite values or too few
+                points, a negative clearance, or a degenerate fit.
+        """
+        cloud = np.asarray(cloud_W, float)
+        if cloud.ndim != 2 or cloud.shape[1] != 3:
+            raise ValueError(f"CylinderKeepOut: expected a (K, 3) cloud, got shape {cloud.shape}")
+        if len(cloud) < MIN_FIT_POINTS:
+            raise ValueError(f"CylinderKeepOut: expected >= {MIN_FIT_POINTS} points, got {len(cloud)}")
+        if not np.all(np.isfinite(cloud)):
+            raise ValueError("CylinderKeepOut: expected finite points, got NaN or inf")
+        if not np.isfinite(clearance_m) or clearance_m < 0:
+            raise ValueError(f"CylinderKeepOut: clearance_m: expected >= 0, got {clearance_m}")
+        centre = cloud.mean(axis=0)
+        _, _, directions = np.linalg.svd(cloud - centre, full_matrices=False)
+        axis, across_u, across_v = directions
+        u, v = (cloud - centre) @ across_u, (cloud - centre) @ across_v
+        design = np.column_stack([2.0 * u, 2.0 * v, np.ones_like(u)])
+        (a, b, c), *_ = np.linalg.lstsq(design, u * u + v * v, rcond=None)
+        radius_sq = c + a * a + b * b
+        if not radius_sq > 0:
+            raise ValueError(f"CylinderKeepOut: the circle fit is degenerate (radius^2 = {radius_sq})")
+        p_WA, axis, radius = _refine(cloud, centre + a * across_u + b * across_v, axis, float(np.sqrt(radius_sq)))
+        return cls(p_WA=p_WA, axis_W=axis, radius_m=radius + float(clearance_m))
+
+    def distance_to_axis(self, p_W: np.ndarray) -> float:
+        """Distance of a point from the axis, metres."""
+        offset = np.asarray(p_W, float) - self.p_WA
+        return float(np.linalg.norm(offset - (offset @ self.axis_W) * self.axis_W))
+
+    def project(self, p_W: np.ndarray) -> np.ndarray:
+        """The point itself if it lies outside the region, else moved radially onto its surface.
+
+        Args:
+            p_W: ``(3,)`` a commanded position, world frame, metres.
+
+        Returns:
+            ``(3,)`` float64 position at least ``radius_m`` from the axis (a point exactly
+            on the axis moves straight up, +z).
+        """
+        p_W = np.asarray(p_W, float)
+        offset = p_W - self.p_WA
+        along = (offset @ self.axis_W) * self.axis_W
+        radial = offset - along
+        distance = float(np.linalg.norm(radial))
+        if distance >= self.radius_m:
+            return p_W.copy()
+        if distance < 1e-9:
+            up = np.array([0.0, 0.0, 1.0])
+            radial = up - (up @ self.axis_W) * self.axis_W
+            distance = float(np.linalg.norm(radial))
+        return self.p_WA + along + radial * (self.radius_m / distance)
+
+
+def _refine(cloud: np.ndarray, p_WA: np.ndarray, axis: np.ndarray, radius: float
+            ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares cylinder fit from an initial guess: ``(p_WA, unit axis, radius)``."""
+    from scipy.optimize import least_squares
+
+    axis = axis / np.linalg.norm(axis)
+    # Parameters: axis tilt (two small angles about the initial axis's normals), the axis
+    # point's shift in the initial normal plane (two lengths) and the radius.
+    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    normal_u = np.cross(axis, helper)
+    normal_u /= np.linalg.norm(normal_u)
+    normal_v = np.cross(axis, normal_u)
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        direction = axis + x[0] * normal_u + x[1] * normal_v
+        return p_WA + x[2] * normal_u + x[3] * normal_v, direction / np.linalg.norm(direction), x[4]
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        point, direction, r = unpack(x)
+        offset = cloud - point
+        radial = offset - np.outer(offset @ direction, direction)
+        return np.linalg.norm(radial, axis=1) - r
+
+    # Robust loss: points of the flat end caps (seen from the camera) are outliers here.
+    solution = least_squares(residuals, np.array([0.0, 0.0, 0.0, 0.0, radius]), x_scale="jac",
+                             loss="soft_l1", f_scale=5e-4)
+    point, direction, r = unpack(solution.x)
+    if not (np.isfinite(r) and r > 0):
+        raise ValueError(f"CylinderKeepOut: the cylinder fit is degenerate (radius {r})")
+    return point, direction, float(r)

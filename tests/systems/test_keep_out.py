@@ -1,0 +1,92 @@
+"""The wrapping tube's keep-out region: the cylinder fit (synthetic and rendered clouds),
+the projection, and ShapeServo keeping its commands out of it in a Drake simulation."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from defgoal_sys.systems.keep_out import CylinderKeepOut
+from tests.systems.test_shape_servo import _run
+
+
+def _tube_points(rng: np.random.Generator, *, radius: float, length: float, yaw: float,
+                 centre: np.ndarray) -> np.ndarray:
+    """A tube's upper 240 degrees of surface and one visible end cap (the cap's points are
+    off the curved surface, like a camera sees them)."""
+    axial = rng.uniform(-length / 2, length / 2, 1500)
+    angle = rng.uniform(math.radians(-30), math.radians(210), 1500)
+    surface = np.column_stack([axial, radius * np.cos(angle), radius * np.sin(angle)])
+    cap_r, cap_a = radius * np.sqrt(rng.uniform(0, 1, 200)), rng.uniform(0, 2 * math.pi, 200)
+    cap = np.column_stack([np.full(200, length / 2), cap_r * np.cos(cap_a), cap_r * np.sin(cap_a)])
+    local = np.vstack([surface, cap])
+    rotation = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+    return (local @ rotation.T + centre).astype(np.float32)
+
+
+def test_fit_recovers_a_partially_seen_tube_with_an_end_cap() -> None:
+    rng = np.random.default_rng(0)
+    centre = np.array([0.01, -0.005, 0.03])
+    cloud = _tube_points(rng, radius=0.0125, length=0.15, yaw=math.radians(20), centre=centre)
+    keep_out = CylinderKeepOut.FromCloud(cloud, clearance_m=0.002)
+    assert abs(keep_out.radius_m - 0.0145) < 3e-4  # fitted 12.5 mm + 2 mm clearance
+    expected_axis = np.array([math.cos(math.radians(20)), math.sin(math.radians(20)), 0.0])
+    assert abs(abs(keep_out.axis_W @ expected_axis) - 1.0) < 1e-4  # within ~1 degree
+    assert keep_out.distance_to_axis(centre) < 3e-4
+
+
+def test_projection_moves_inside_points_onto_the_surface_only() -> None:
+    keep_out = CylinderKeepOut(p_WA=np.zeros(3), axis_W=np.array([1.0, 0.0, 0.0]), radius_m=0.01)
+    outside = np.array([0.3, 0.0, 0.02])
+    np.testing.assert_array_equal(keep_out.project(outside), outside)
+    np.testing.assert_allclose(keep_out.project(np.array([0.2, 0.003, -0.004])), [0.2, 0.006, -0.008], atol=1e-12)
+    np.testing.assert_allclose(keep_out.project(np.array([0.1, 0.0, 0.0])), [0.1, 0.0, 0.01], atol=1e-12)
+
+
+@pytest.mark.parametrize(("cloud", "clearance", "fragment"), [
+    (np.zeros((20, 2)), 0.0, "(K, 3)"),
+    (np.zeros((5, 3)), 0.0, ">= 10 points"),
+    (np.full((20, 3), np.nan), 0.0, "finite"),
+    (np.random.default_rng(1).normal(size=(50, 3)), -0.001, "clearance_m"),
+])
+def test_bad_clouds_fail_clearly(cloud: np.ndarray, clearance: float, fragment: str) -> None:
+    with pytest.raises(ValueError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+        CylinderKeepOut.FromCloud(cloud, clearance_m=clearance)
+
+
+def test_fit_on_the_rendered_wrapping_context_cloud(tmp_path: Path) -> None:
+    from defgoal_sys.episode import sense_initial_clouds
+    from defgoal_sys.scenario import load_scenario
+    from defgoal_sys.tasks.wrapping import sample_wrapping_params
+
+    scenario = load_scenario(task="wrapping", overrides={"tissue.divisions": [4, 8, 1]})
+    params = sample_wrapping_params(scenario, 3)
+    _, context_cloud = sense_initial_clouds(scenario, params, tmp_path)
+    keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=0.0)
+    assert abs(keep_out.radius_m - params.cylinder_radius_m) < 1.5e-3  # rendered, downsampled view
+    axis = np.array([math.cos(params.yaw_rad), math.sin(params.yaw_rad), 0.0])
+    assert abs(abs(keep_out.axis_W @ axis) - 1.0) < 1e-3
+
+
+def test_shape_servo_keeps_its_commands_out_of_the_region() -> None:
+    """The constant +x push drives the tool through a cylinder across its path (axis along
+    y at x = 3 cm, 4 mm below the path); with the keep-out every command stays outside it,
+    and the tool slides over the top and past it."""
+    keep_out = CylinderKeepOut(p_WA=np.array([0.03, 0.0, -0.004]), axis_W=np.array([0.0, 1.0, 0.0]),
+                               radius_m=0.012)
+    commands: list[np.ndarray] = []
+
+    class RecordingPush:
+        def predict(self, current_W, goal_W, p_manip_W):
+            commands.append(np.array(p_manip_W[0], float))  # measured = last command
+            return np.array([[0.01, 0.0, 0.0]]), np.eye(3)[None]
+
+    _run(RecordingPush(), keep_out=keep_out)
+    distances = [keep_out.distance_to_axis(p) for p in commands[1:]]
+    assert min(distances) >= 0.012 - 1e-9 and max(p[0] for p in commands) > 0.04  # went past it
+    commands.clear()
+    _run(RecordingPush())
+    assert min(keep_out.distance_to_axis(p) for p in commands[1:]) < 0.012  # without: through it
