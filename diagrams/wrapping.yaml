@@ -77,3 +77,8 @@ cameras:
 demonstrator:
   control_period_s: 0.05
   settle_time_s: 0.5
+
+servo:                         # the learned bimanual loop (other keys: ServoConfig defaults)
+  max_step_m: 0.004            # per arm and 0.1 s period; at 0.01 m, 1 of 6 oracle episodes diverged
+  keep_out: false              # true: keep the tool tips out of the tube fitted to the context cloud
+  keep_out_clearance_m: 0.003
