@@ -41,6 +41,7 @@ from defgoal_sys.nets.dense_predictor import GraspPipeline, grasp_labels
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.psm import PSM_JOINT_LIMITS, PSM_JOINT_NAMES
 from defgoal_sys.services.models import load_pipelines
+from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 from defgoal_sys.tasks import retraction, wrapping
 from defgoal_sys.tasks.registry import resolve_demo_function
 from defgoal_sys.tasks.wrapping import make_wrapping_layout, sample_wrapping_params, wrapping_coverage
@@ -175,6 +176,27 @@ def test_bimanual_loop_raises_coverage_within_psm_limits(trained: dict, scenario
     lower, upper = _limits()
     assert artifacts.joint_positions.shape[1] == 14
     assert np.all(artifacts.joint_positions >= lower - 0.02) and np.all(artifacts.joint_positions <= upper + 0.02)
+
+
+@pytest.mark.skipif(not shipped_checkpoints_exist("wrapping", CHECKPOINT_DIR),
+                    reason="trained wrapping checkpoints are not in models/checkpoints")
+def test_shipped_models_wrap_the_tube() -> None:
+    """The shipped DefGoalNet, 2-arm DeformerNet and dense predictor, closed loop on a
+    coarse mesh of a scene they were not trained on: coverage rises from the flat layer's."""
+    scenario = load_scenario(task="wrapping", overrides={**COARSE, "servo.max_steps": 25})
+    seed = 1_000_002  # a held-out configuration
+    layout = make_wrapping_layout(scenario, sample_wrapping_params(scenario, seed))
+    initial = wrapping_coverage(layout.tissue_mesh_W.vertices, layout, scenario)
+    pipelines = load_pipelines("wrapping", CHECKPOINT_DIR)
+    result, artifacts, _ = run_learned_wrapping(
+        scenario, seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
+        grasp_selector=pipelines["grasp_point"])
+    assert not result.diverged, result.reason
+    assert result.extra["goal_source"] == "predicted"
+    assert result.success_percentage > initial + 30.0, (initial, result.to_json())
+    errors = artifacts.policy_status[:, 3]
+    errors = errors[np.isfinite(errors) & (errors > 0)]
+    assert errors[-1] < 0.6 * errors[0]
 
 
 def test_wrong_arm_counts_fail_clearly(tmp_path: Path) -> None:
