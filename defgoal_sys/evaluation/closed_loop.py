@@ -102,7 +102,7 @@ METRICS = {
                    "Retraction on held-out test configurations"),
     "hand_retraction": ("success", "success_violin.png", "success (% of tissue vertices past plane)",
                         "Retraction on held-out test configurations"),
-    "wrapping": ("coverage", "coverage_violin.png", "coverage (% of rays from the tube's middle hitting tissue)",
+    "wrapping": ("coverage", "coverage_violin.png", "coverage (% of the tube's rays\nhitting tissue)",
                  "Wrapping on held-out test configurations"),
 }
 
