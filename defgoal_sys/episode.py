@@ -368,6 +368,35 @@ def path_status_fn(task: TaskDiagram):
     return status
 
 
+def run_random_action_episode(make_task, *, seed: int, num_waypoints: int, control_period_s: float,
+                              status_fn_of) -> tuple[TaskDiagram, EpisodeResult, EpisodeArtifacts, list[int]]:
+    """Runs one random-action episode (DeformerNet training data), recording every 4th step.
+
+    Args:
+        make_task: ``f(workdir) -> TaskDiagram`` whose scripted policy walks the random path.
+        seed: Scene seed.
+        num_waypoints: Waypoints of the path (the step budget is two more).
+        control_period_s: Control period of the path, s.
+        status_fn_of: ``f(task) -> status_fn`` (e.g. :func:`scripted_status_fn`).
+
+    Returns:
+        ``(task, result, artifacts, keep)``: ``keep`` indexes the recorded clouds that are
+        not empty.
+
+    Raises:
+        RuntimeError: If the simulation diverged (the collector logs the seed as failed).
+    """
+    with episode_workdir() as workdir:
+        task = make_task(workdir)
+        result, artifacts = run_episode(
+            task, seed=seed, policy_name="random", max_steps=num_waypoints + 2,
+            control_period_s=control_period_s, settle_time_s=0.1, status_fn=status_fn_of(task),
+            record_every=4)
+    if result.diverged:
+        raise RuntimeError(f"seed {seed}: {result.reason}")
+    return task, result, artifacts, [index for index, cloud in enumerate(artifacts.waypoint_clouds) if len(cloud)]
+
+
 def run_scripted_wrapping(scenario: Scenario, seed: int, *, meshcat: Meshcat | None = None,
                           progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
     """Samples a wrapping scene and runs the bimanual scripted demonstrator on it.

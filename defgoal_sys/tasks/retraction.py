@@ -406,7 +406,7 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
     """
     from defgoal_sys.data.record import DemoRecord
     from defgoal_sys.diagram import MakeRetractionDiagram
-    from defgoal_sys.episode import episode_workdir, run_episode, scripted_status_fn
+    from defgoal_sys.episode import run_random_action_episode, scripted_status_fn
     from defgoal_sys.scenario import load_scenario
 
     from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
@@ -425,16 +425,11 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
     p_grasp = farthest_point_from_plane(top, layout, band_m=float(rng.uniform(0.005, 0.02)))
     demo = scenario.demonstrator
     waypoints = random_servo_waypoints(layout, p_grasp, rng, step_m=demo.step_m, max_steps=demo.max_steps)
-    with episode_workdir() as workdir:
-        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir, grasp_point_W=p_grasp,
-                                     demonstrator_waypoints_W=waypoints)
-        result, artifacts = run_episode(
-            task, seed=seed, policy_name="random", max_steps=len(waypoints) + 2,
-            control_period_s=demo.control_period_s, settle_time_s=0.1, status_fn=scripted_status_fn(task),
-            record_every=4)
-    if result.diverged:
-        raise RuntimeError(f"seed {seed}: {result.reason}")
-    keep = [index for index, cloud in enumerate(artifacts.waypoint_clouds) if len(cloud)]
+    _, result, artifacts, keep = run_random_action_episode(
+        lambda workdir: MakeRetractionDiagram(scenario, params, mesh_dir=workdir, grasp_point_W=p_grasp,
+                                              demonstrator_waypoints_W=waypoints),
+        seed=seed, num_waypoints=len(waypoints), control_period_s=demo.control_period_s,
+        status_fn_of=scripted_status_fn)
     clouds = [artifacts.waypoint_clouds[index] for index in keep]
     poses = artifacts.recorded_tool_poses_W[keep]
     return DemoRecord(

@@ -389,22 +389,17 @@ def servo_demonstration_record(scenario: Scenario, seed: int):
     """The bimanual random-action record of one seed (see :func:`run_servo_demonstration`)."""
     from defgoal_sys.data.record import DemoRecord
     from defgoal_sys.diagram import MakeWrappingDiagram
-    from defgoal_sys.episode import episode_workdir, path_status_fn, run_episode
+    from defgoal_sys.episode import path_status_fn, run_random_action_episode
 
     params = sample_wrapping_params(scenario, seed)
     layout = make_wrapping_layout(scenario, params)
     rng = np.random.default_rng([int(seed), 7002])
     waypoints = random_wrapping_waypoints(layout, scenario, layout.edge_grasp_points_W, rng)
     demo = scenario.demonstrator
-    with episode_workdir() as workdir:
-        task = MakeWrappingDiagram(scenario, params, mesh_dir=workdir, waypoints_W=waypoints)
-        result, artifacts = run_episode(
-            task, seed=seed, policy_name="random", max_steps=waypoints.shape[1] + 2,
-            control_period_s=demo.control_period_s, settle_time_s=0.1, status_fn=path_status_fn(task),
-            record_every=4)
-    if result.diverged:
-        raise RuntimeError(f"seed {seed}: {result.reason}")
-    keep = [index for index, cloud in enumerate(artifacts.waypoint_clouds) if len(cloud)]
+    task, result, artifacts, keep = run_random_action_episode(
+        lambda workdir: MakeWrappingDiagram(scenario, params, mesh_dir=workdir, waypoints_W=waypoints),
+        seed=seed, num_waypoints=waypoints.shape[1], control_period_s=demo.control_period_s,
+        status_fn_of=path_status_fn)
     clouds = [artifacts.waypoint_clouds[index] for index in keep]
     poses = artifacts.arm_recorded_tool_poses_W[keep]
     arm_names = [arm.name for arm in task.arms]

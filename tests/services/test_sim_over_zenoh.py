@@ -1,5 +1,6 @@
 """``python -m defgoal_sys.sim retraction --policy zenoh``: the closed loop across processes."""
 
+import contextlib
 import json
 import socket
 import subprocess
@@ -17,12 +18,12 @@ def _free_port() -> int:
         return sock.getsockname()[1]
 
 
-@pytest.fixture()
-def service_endpoint():
+@contextlib.contextmanager
+def _served(*arguments: str):
+    """A ``python -m defgoal_sys.services ARGUMENTS --listen ENDPOINT`` process; yields ENDPOINT."""
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     process = subprocess.Popen(
-        [sys.executable, "-m", "defgoal_sys.services", "goal", "action", "--task", "retraction",
-         "--allow-untrained", "--threads", "1", "--listen", endpoint],
+        [sys.executable, "-m", "defgoal_sys.services", *arguments, "--threads", "1", "--listen", endpoint],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         yield endpoint
@@ -33,6 +34,12 @@ def service_endpoint():
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait(timeout=10)
+
+
+@pytest.fixture()
+def service_endpoint():
+    with _served("goal", "action", "--task", "retraction", "--allow-untrained") as endpoint:
+        yield endpoint
 
 
 def test_sim_runs_the_loop_with_goals_and_actions_from_the_services(service_endpoint):
@@ -65,23 +72,11 @@ def test_sim_reports_missing_services_clearly():
 
 def test_sim_wrapping_runs_the_bimanual_loop_over_the_services():
     """``sim wrapping --policy zenoh``: untrained 2-arm models served; both arms commanded."""
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "defgoal_sys.services", "goal", "action", "grasp_point", "--task", "wrapping",
-         "--untrained", "--threads", "1", "--listen", endpoint],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
+    with _served("goal", "action", "grasp_point", "--task", "wrapping", "--untrained") as endpoint:
         command = [sys.executable, "-m", "defgoal_sys.sim", "wrapping", "--policy", "zenoh", "--seed", "3",
                    "--zenoh-connect", endpoint, "--json", "--no-progress", "--set", "tissue.divisions=[4,8,1]",
                    "--set", "servo.max_steps=2"]
         completed = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=10)
     assert completed.returncode == 0, completed.stderr[-3000:]
     result = json.loads(completed.stdout.strip().splitlines()[-1])
     assert result["task"] == "wrapping" and result["policy"] == "zenoh"
