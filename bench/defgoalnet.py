@@ -16,6 +16,12 @@ a freshly initialised one; timings hardly depend on the weights).
   forward on prepared ``(1, 512, 3)`` inputs), ``pipeline_presampled`` (clouds that already
   have 512 points, as the sim's cloud extractor and goal service hand them over; no FPS) and
   ``pipeline_raw`` (3,000 + 2,000-point clouds, FPS included).
+* ``native_kernels``: the fast path with the compiled C kernels
+  (:mod:`defgoal_sys.nets.native`: weight net x density net, weighted neighbour sum) and
+  with its torch implementation of the same steps, one after the other in the same run:
+  ``torch``/``native`` timings, ``ratio_p50`` (torch / native), ``max_abs_diff`` of the
+  outputs, ``available`` (false when the kernels could not be built: both then run torch).
+  Cases ``net_only`` and ``pipeline_presampled`` as above.
 * ``first_call``: wall time of the first ``predict`` after loading, in a fresh process per
   path (no compilation or caches are involved; the first call pays one-off allocations).
 * ``pipeline_inference``: :class:`GoalPredictorPipeline.predict` on raw clouds (3,000-point
@@ -56,7 +62,8 @@ import torch
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, CLOUD_SIZE
 from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
 from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
-from defgoal_sys.nets.pointconv import reference_inference
+from defgoal_sys.nets import native
+from defgoal_sys.nets.pointconv import native_kernels, reference_inference
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.nets.synthetic import box_surface_points
 from defgoal_sys.nets.training import GoalDataset
@@ -212,6 +219,48 @@ def bench_first_call(untrained: bool) -> None:
         print(json.dumps({"bench": "defgoalnet", "what": "first_call", "path": path, **line}), flush=True)
 
 
+def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
+    """Prints the ``native_kernels`` lines: the fast path with and without the C kernels.
+
+    The two variants run one after the other (not interleaved, so neither evicts the other's
+    caches between calls), torch first.
+    """
+    pipeline, weights = load_pipeline(untrained)
+    current_512, context_512 = raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE)
+    current_n, context_n, _ = pipeline.prepare(current_512, context_512)
+
+    def net() -> np.ndarray:
+        with torch.inference_mode():
+            return pipeline.model(current_n, context_n).numpy().copy()
+
+    cases = {"net_only": net, "pipeline_presampled": lambda: pipeline.predict(current_512, context_512)}
+    for name, function in cases.items():
+        with native_kernels(pipeline.model, False):
+            torch_path = measure(function, repeats)
+            torch_out = np.asarray(function())
+        with native_kernels(pipeline.model, True):
+            native_path = measure(function, repeats)
+            native_out = np.asarray(function())
+        print(
+            json.dumps(
+                {
+                    "bench": "defgoalnet",
+                    "what": "native_kernels",
+                    "case": name,
+                    "weights": weights,
+                    "available": native.available(),
+                    "threads": torch.get_num_threads(),
+                    "torch": torch_path,
+                    "native": native_path,
+                    "ratio_p50": round(torch_path["p50_ms"] / native_path["p50_ms"], 3),
+                    "target_ms": TARGET_MS,
+                    "max_abs_diff": float(np.abs(torch_out - native_out).max()),
+                }
+            ),
+            flush=True,
+        )
+
+
 def demo_arrays(rng: np.random.Generator, count: int) -> dict[str, np.ndarray]:
     """``count`` synthetic demos of 512 points (timings do not depend on the content)."""
     pairs = [raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE) for _ in range(count)]
@@ -334,6 +383,7 @@ def main() -> None:
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
     bench_before_after(args.repeats, rng, args.untrained)
+    bench_native(args.repeats, rng, args.untrained)
     bench_first_call(args.untrained)
     bench_inference(args.repeats, rng, args.untrained)
     if not args.skip_train:

@@ -16,8 +16,9 @@ done
 log() { echo "[setup] $*" >&2; }
 
 # 1. Debian packages: Drake's headless VTK renderer needs EGL + Mesa (it can segfault
-#    without them); the MeshCat browser test needs chromium.
-apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri)
+#    without them); a C compiler builds the PointConv kernels (step 4); the MeshCat browser
+#    test needs chromium.
+apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri gcc libc6-dev)
 if [ "$want_test" = 1 ]; then apt_packages+=(chromium); fi
 missing=()
 for pkg in "${apt_packages[@]}"; do
@@ -59,5 +60,10 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
   log "installing defgoal_sys${extras} into .venv"
   .venv/bin/python -m pip install -q -e ".${extras}"
   echo "$digest" > "$stamp"
+fi
+# 4. The compiled PointConv kernels (cached per source and CPU; the networks fall back to
+#    their torch code, with a warning, if this fails).
+if ! .venv/bin/python -m defgoal_sys.nets.native >/dev/null; then
+  log "warning: building the PointConv kernels failed; inference uses the slower torch path"
 fi
 log "ready: .venv/bin/python"

@@ -50,6 +50,15 @@ product of the first layer's statistics, and keeps its large temporaries in per-
 buffers (allocating them per call cost thousands of page faults per forward). The
 batched implementation above stays the reference path: training (autograd) always uses
 it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
+
+**Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
+is present), the fast path hands four steps to it: the kNN selection (the same sets, ties
+broken by the lower index, members in another order), the weight net times the density
+net in one call, the first layer's GroupNorm sums, and the weighted sum over each group
+(gathering, shifting and rectifying the neighbours' features on the fly, without the
+``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
+(``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
+:func:`native_kernels`, keeps the torch implementation.
 """
 
 from __future__ import annotations
@@ -65,6 +74,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from defgoal_sys.nets import native
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import GroupNorm1, LinearNormReLU, PointwiseMLP, mlp_stack
 from defgoal_sys.ops.farthest_point_sample import (
@@ -335,7 +345,20 @@ def _linear_group_norm_relu(
 
 
 @contextlib.contextmanager
-def reference_inference(module: nn.Module) -> Iterator[None]:
+def _layer_flag(module: nn.Module, name: str, value: bool) -> Iterator[None]:
+    """Sets the boolean attribute ``name`` of every PointConv layer in ``module`` for the block."""
+    layers = [m for m in module.modules() if isinstance(m, PointConvSetAbstraction)]
+    previous = [getattr(layer, name) for layer in layers]
+    for layer in layers:
+        setattr(layer, name, value)
+    try:
+        yield
+    finally:
+        for layer, old in zip(layers, previous, strict=True):
+            setattr(layer, name, old)
+
+
+def reference_inference(module: nn.Module) -> contextlib.AbstractContextManager[None]:
     """Runs every PointConv layer inside ``module`` on the reference path for the block.
 
     The reference path is the batched implementation used for training (and, before the
@@ -344,15 +367,17 @@ def reference_inference(module: nn.Module) -> Iterator[None]:
     Args:
         module: Any module (e.g. a :class:`~defgoal_sys.nets.defgoalnet.DefGoalNet`).
     """
-    layers = [m for m in module.modules() if isinstance(m, PointConvSetAbstraction)]
-    previous = [layer.fast_inference for layer in layers]
-    for layer in layers:
-        layer.fast_inference = False
-    try:
-        yield
-    finally:
-        for layer, value in zip(layers, previous, strict=True):
-            layer.fast_inference = value
+    return _layer_flag(module, "fast_inference", False)
+
+
+def native_kernels(module: nn.Module, enabled: bool) -> contextlib.AbstractContextManager[None]:
+    """Turns the compiled kernels of the fast path on or off for every layer in ``module``.
+
+    Args:
+        module: Any module (e.g. a :class:`~defgoal_sys.nets.defgoalnet.DefGoalNet`).
+        enabled: Whether layers may use :mod:`defgoal_sys.nets.native` (when available).
+    """
+    return _layer_flag(module, "use_native", enabled)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -421,6 +446,9 @@ class PointConvSetAbstraction(nn.Module):
         # Whether no-grad CPU float32 calls take the per-sample fast path (see
         # :meth:`_forward_fast`); ``False`` keeps the reference path (:func:`reference_inference`).
         self.fast_inference = True
+        # Whether the fast path may use the compiled kernels (:mod:`defgoal_sys.nets.native`)
+        # when they are available; ``False`` keeps its torch implementation.
+        self.use_native = True
         widths = config.mlp
         self.first_linear = nn.Linear(3 + in_channels, widths[0])
         self.first_norm = GroupNorm1(widths[0])
@@ -476,7 +504,8 @@ class PointConvSetAbstraction(nn.Module):
             return self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density), next_sq
 
     def _grouping(self, xyz: torch.Tensor, new_xyz: torch.Tensor, centroid_index: torch.Tensor | None,
-                  centroid_rows: torch.Tensor, inverse_density: torch.Tensor) -> LayerGeometry:
+                  centroid_rows: torch.Tensor, inverse_density: torch.Tensor,
+                  native_selection: bool = False) -> LayerGeometry:
         """kNN groups of the centroids and their relative coordinates and densities.
 
         Args:
@@ -485,8 +514,17 @@ class PointConvSetAbstraction(nn.Module):
             centroid_index: ``(B, S)`` centroid indices, or ``None`` when every point is one.
             centroid_rows: ``(B, S, N)`` squared distances of the centroids to every point.
             inverse_density: ``(B, N)`` inverse kernel density of every point.
+            native_selection: Select the kNN with :func:`defgoal_sys.nets.native.knn_select`
+                (the same sets, ties broken by the lower index) instead of
+                :func:`smallest_indices`.
         """
-        neighbour_index = smallest_indices(centroid_rows, self.config.k)
+        if native_selection:
+            k = self.config.k
+            neighbour_index = torch.empty(*centroid_rows.shape[:2], k, dtype=torch.int64)
+            for item in range(centroid_rows.shape[0]):
+                native.knn_select(centroid_rows[item], k, out=neighbour_index[item])
+        else:
+            neighbour_index = smallest_indices(centroid_rows, self.config.k)
         grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
         return LayerGeometry(
             new_xyz=new_xyz,
@@ -538,7 +576,9 @@ class PointConvSetAbstraction(nn.Module):
                 for item in range(batch_size):
                     torch.index_select(sq_distances[item], 0, centroid_index[item], out=centroid_rows[item])
                     torch.index_select(centroid_rows[item], 1, centroid_index[item], out=next_sq[item])
-            return self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density), next_sq
+            native_selection = self.use_native and native.available()
+            geometry = self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density, native_selection)
+            return geometry, next_sq
 
     def _fast_geometry_applies(self, xyz: torch.Tensor) -> bool:
         """Whether :meth:`_geometry_fast` may replace :meth:`geometry` for this call."""
@@ -736,6 +776,8 @@ class PointConvSetAbstraction(nn.Module):
         index = geometry.neighbour_index[item]  # (S, K)
         num_centroids, group_size = index.shape
         length = num_centroids * group_size
+        if self._native_applies(length):
+            return self._features_native_one(point_input, geometry, item)
         # Weight net and density net, channels-first (C, L) with L = S K (s-major).
         weights = geometry.relative_xyz[item].reshape(length, 3).t()
         weight_blocks = zip(self.weight_net.linears, self.weight_net.norms, strict=True)
@@ -769,6 +811,50 @@ class PointConvSetAbstraction(nn.Module):
         result = torch.addmm(aggregate.linear.bias, combined.view(num_centroids, -1), aggregate.linear.weight.t())
         return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
 
+    def _native_applies(self, length: int) -> bool:
+        """Whether the compiled kernels (:mod:`defgoal_sys.nets.native`) can run this layer."""
+        return (
+            self.use_native
+            and length % native.LANES == 0
+            and self.first_linear.out_features % native.LANES == 0
+            and WEIGHT_NET_OUT == native.WEIGHT_OUT
+            and max(WEIGHT_NET_HIDDEN + DENSITY_NET_HIDDEN) <= native.MAX_WIDTH
+            and native.available()
+        )
+
+    def _features_native_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
+        """:meth:`_features_fast_one` with the compiled kernels (same function, float rounding).
+
+        :func:`~defgoal_sys.nets.native.neighbour_weights` evaluates the weight and density
+        nets in one call and :func:`~defgoal_sys.nets.native.combine` the gathered,
+        shifted, rectified features times those weights, without the ``(S K, C)`` gather.
+        """
+        index = geometry.neighbour_index[item].contiguous()  # (S, K)
+        num_centroids, group_size = index.shape
+        length = num_centroids * group_size
+        relative = _scratch("native_relative", (3, length))
+        relative.copy_(geometry.relative_xyz[item].reshape(length, 3).t())
+        density = geometry.density_input[item].reshape(length).contiguous()
+        density_net = self.density_net
+        weights = native.neighbour_weights(
+            relative, density,
+            native.mlp_parameters(self.weight_net, self.weight_net.linears, self.weight_net.norms),
+            native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
+            (density_net.out.weight.detach(), float(density_net.out.bias.detach())),
+            out=_scratch("native_weights", (length, WEIGHT_NET_OUT)),
+        )
+        scaled_points, centroid_shift = self._first_layer_affine_one(
+            point_input, geometry.new_xyz[item], index, native_sums=True
+        )
+        channels = scaled_points.shape[-1]
+        combined = native.combine(
+            scaled_points, centroid_shift.contiguous(), index, weights,
+            out=_scratch("combined", (num_centroids, WEIGHT_NET_OUT, channels)),
+        )
+        aggregate = self.aggregate
+        result = torch.addmm(aggregate.linear.bias, combined.view(num_centroids, -1), aggregate.linear.weight.t())
+        return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
+
     def _group_all_fast_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
         """:meth:`_forward_fast` of a group-all layer for batch item ``item``: ``(N, C_out)`` -> ``(1, C_out)``.
 
@@ -796,7 +882,7 @@ class PointConvSetAbstraction(nn.Module):
         return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
 
     def _first_layer_affine_one(
-        self, point_input: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor
+        self, point_input: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor, native_sums: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`_first_layer_affine` for one cloud, without the incidence matrix.
 
@@ -805,12 +891,16 @@ class PointConvSetAbstraction(nn.Module):
         ``sum X = n . rowsum(P) - K (sum_s c_s) . (sum_c W_xyz[c])`` and
         ``sum X^2 = n . |P|^2 - 2 sum_{s,k} c_s . Y_idx(s,k) + K sum_s c_s^T G c_s`` with
         ``Y = P W_xyz`` (``(N, 3)``) and ``n`` the neighbour counts (``bincount``): only
-        three channels per neighbour are gathered. Float64 like the reference.
+        three channels per neighbour are gathered. Float64 like the reference. With
+        ``native_sums`` the compiled :func:`~defgoal_sys.nets.native.group_statistics`
+        sums ``X`` and ``X^2`` directly instead (``S K C`` terms, vectorised), which costs
+        less than the closed form's dozen small torch/NumPy operations.
 
         Args:
             point_input: ``(N, 3 + C_in)`` coordinates and features.
             new_xyz: ``(S, 3)`` centroids.
-            index: ``(S, K)`` neighbour indices.
+            index: ``(S, K)`` neighbour indices (contiguous when ``native_sums``).
+            native_sums: Use the compiled kernel for the sums (it must be available).
 
         Returns:
             ``scaled_points (N, C1)`` and ``centroid_shift (S, C1)``.
@@ -822,15 +912,36 @@ class PointConvSetAbstraction(nn.Module):
         per_point = torch.addmm(
             linear.bias, point_input, linear.weight.t(), out=_scratch("per_point", (num_points, channels))
         )  # (N, C) = P
+        per_centroid = torch.mm(
+            new_xyz, linear.weight[:, :3].t(), out=_scratch("per_centroid", (num_centroids, channels))
+        )  # (S, C) = Q
+        if native_sums:
+            sum_x, sum_x2 = native.group_statistics(per_point, per_centroid, index)
+        else:
+            sum_x, sum_x2 = self._first_layer_sums(per_point, new_xyz, index)
+        gamma, beta = _float64_parameters(norm, "weight", "bias")
+        total = num_centroids * group_size * channels
+        mean = sum_x / total
+        scale = gamma / math.sqrt(max(sum_x2 / total - mean * mean, 0.0) + norm.eps)  # (C,)
+        scale_32 = torch.from_numpy(scale.astype(np.float32))
+        shift = torch.from_numpy((beta - scale * mean).astype(np.float32))  # (C,)
+        centroid_shift = torch.addcmul(shift, per_centroid, scale_32, value=-1.0)  # (S, C)
+        return per_point.mul_(scale_32), centroid_shift
+
+    def _first_layer_sums(
+        self, per_point: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor
+    ) -> tuple[float, float]:
+        """The closed-form sums of :meth:`_first_layer_affine_one` (``sum X``, ``sum X^2``)."""
+        num_points = per_point.shape[0]
+        num_centroids, group_size = index.shape
         flat_index = index.reshape(-1)
         counts = torch.bincount(flat_index, minlength=num_points).numpy().astype(np.float64)  # (N,)
-        projected = per_point @ linear.weight[:, :3]  # (N, 3) = Y
+        projected = per_point @ self.first_linear.weight[:, :3]  # (N, 3) = Y
         projected_sums = projected.index_select(0, flat_index).view(num_centroids, group_size, 3).sum(1)
         row_sums = per_point.sum(-1).numpy().astype(np.float64)  # (N,)
         row_squares = torch.linalg.vecdot(per_point, per_point).numpy().astype(np.float64)  # (N,)
         # Small float64 algebra in NumPy (S x 3 and 3 x 3 terms).
-        (weight,) = _float64_parameters(linear, "weight")
-        gamma, beta = _float64_parameters(norm, "weight", "bias")
+        (weight,) = _float64_parameters(self.first_linear, "weight")
         xyz_weight = weight[:, :3]  # (C, 3)
         centroids = new_xyz.numpy().astype(np.float64)  # (S, 3)
         sum_x = counts @ row_sums - group_size * (centroids.sum(0) @ xyz_weight.sum(0))
@@ -839,13 +950,7 @@ class PointConvSetAbstraction(nn.Module):
             - 2.0 * float((centroids * projected_sums.numpy()).sum())
             + group_size * float(((centroids @ (xyz_weight.T @ xyz_weight)) * centroids).sum())
         )
-        total = num_centroids * group_size * channels
-        mean = sum_x / total
-        scale = gamma / math.sqrt(max(sum_x2 / total - mean * mean, 0.0) + norm.eps)  # (C,)
-        shift = torch.from_numpy((beta - scale * mean).astype(np.float32))  # (C,)
-        scaled_xyz_weight = torch.from_numpy((xyz_weight * scale[:, None]).astype(np.float32))
-        centroid_shift = torch.addmm(shift, new_xyz, scaled_xyz_weight.t(), alpha=-1.0)  # (S, C)
-        return per_point.mul_(torch.from_numpy(scale.astype(np.float32))), centroid_shift
+        return float(sum_x), float(sum_x2)
 
 
 class PointConvEncoder(nn.Module):

@@ -2,7 +2,8 @@
 
 The reference path is the batched implementation that training uses (and that inference
 used before the fast path existed); :func:`reference_inference` selects it. The fast path
-must compute the same function: identical centroids and kNN sets (distances bit-identical),
+must compute the same function: identical centroids and kNN sets (distances bit-identical;
+the compiled kNN selection lists a group's members in another order),
 features equal to float rounding, and on the shipped checkpoints the same pipeline outputs
 within 1e-5 m.
 """
@@ -88,8 +89,11 @@ def test_chunked_distances_are_bit_identical(monkeypatch, points, columns, batch
         (PointConvLayerConfig(npoint=40, k=12, mlp=(16,), bandwidth=0.2), 97, 3),
     ],
 )
-def test_fast_geometry_gives_the_same_grouping(config, points, batch):
+@pytest.mark.parametrize("use_native", [False, True])
+def test_fast_geometry_gives_the_same_grouping(config, points, batch, use_native):
+    """Same centroids and kNN sets; the compiled selection may list a group in another order."""
     layer = _layer(config, 3)
+    layer.use_native = use_native
     xyz = _cloud(batch, points, seed=3)
     with torch.no_grad():
         expected, expected_next = layer.geometry(xyz)
@@ -98,10 +102,21 @@ def test_fast_geometry_gives_the_same_grouping(config, points, batch):
     assert (fast.centroid_index is None) == (expected.centroid_index is None)
     if expected.centroid_index is not None:
         assert torch.equal(fast.centroid_index, expected.centroid_index)
-    assert torch.equal(fast.neighbour_index, expected.neighbour_index)
-    assert torch.equal(fast.relative_xyz, expected.relative_xyz)
     assert torch.equal(fast_next, expected_next)
-    torch.testing.assert_close(fast.density_input, expected.density_input, rtol=1e-6, atol=1e-7)
+
+    def in_index_order(geometry):
+        order = geometry.neighbour_index.argsort(dim=-1)
+        def take(values):
+            return torch.gather(values, 2, order.unsqueeze(-1).expand(*order.shape, values.shape[-1]))
+        return geometry.neighbour_index.gather(2, order), take(geometry.relative_xyz), take(geometry.density_input)
+
+    fast_index, fast_relative, fast_density = in_index_order(fast) if use_native else (
+        fast.neighbour_index, fast.relative_xyz, fast.density_input)
+    expected_index, expected_relative, expected_density = in_index_order(expected) if use_native else (
+        expected.neighbour_index, expected.relative_xyz, expected.density_input)
+    assert torch.equal(fast_index, expected_index)
+    assert torch.equal(fast_relative, expected_relative)
+    torch.testing.assert_close(fast_density, expected_density, rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize(("in_width", "widths"), [(3, (8, 8, 16)), (1, (16, 8)), (16, (4, 24))])

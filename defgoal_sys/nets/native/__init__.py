@@ -1,0 +1,349 @@
+"""Compiled PointConv inner loops (``pointconv_kernels.c``), built on first use and cached.
+
+The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls four kernels through
+``ctypes`` when they are available, and its torch/NumPy implementation otherwise:
+
+* :func:`knn_select` -- the ``k`` smallest entries of every row (the kNN grouping), ties
+  broken by the lower index.
+* :func:`neighbour_weights` -- the weight net times the density net's scale per neighbour,
+  with GroupNorm statistics over the whole cloud, in one call.
+* :func:`combine` -- ``sum_k weights * relu(points[index] + shift)`` per centroid.
+* :func:`group_statistics` -- sum and sum of squares of ``points[index] - offsets`` (the
+  first layer's GroupNorm statistics).
+
+Build: the C file is compiled with the system C compiler (``$CC``, else ``cc``) as
+``-O3 -march=native -mprefer-vector-width=512 -fPIC -shared`` into a cache directory
+(``$DEFGOAL_SYS_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/defgoal_sys/native``, else
+``~/.cache/defgoal_sys/native``). The file name carries a digest of the source, the flags,
+the compiler version and the CPU's feature flags, so a changed source or machine builds
+anew; the library is written to a temporary name and renamed, so concurrent processes never
+load a half-written file. Nothing is downloaded. ``scripts/setup.sh`` builds it once
+(``python -m defgoal_sys.nets.native``); a process that finds no compiler logs one warning
+and keeps the torch path. ``DEFGOAL_SYS_NATIVE=0`` turns the kernels off.
+
+The kernels take contiguous CPU buffers of one cloud and check sizes; callers (the fast
+path) have validated values (no NaN) already. They compute what the torch path computes,
+to float rounding: ``tests/nets/test_native_kernels.py`` compares them with it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+LOGGER = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("pointconv_kernels.c")
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared")
+ENABLE_VARIABLE = "DEFGOAL_SYS_NATIVE"
+CACHE_VARIABLE = "DEFGOAL_SYS_NATIVE_CACHE"
+# Sizes the C code supports (see pointconv_kernels.c).
+MAX_WIDTH = 16
+LANES = 16
+WEIGHT_OUT = 16
+
+
+class NativeKernelError(RuntimeError):
+    """The compiled kernels could not be built, or a kernel rejected its sizes."""
+
+
+def _compiler() -> str | None:
+    compiler = os.environ.get("CC") or "cc"
+    return shutil.which(compiler)
+
+
+def _cpu_flags() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def cache_dir() -> Path:
+    """Directory that holds the built libraries."""
+    if os.environ.get(CACHE_VARIABLE):
+        return Path(os.environ[CACHE_VARIABLE])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "defgoal_sys" / "native"
+
+
+def library_path(compiler: str) -> Path:
+    """Where the library for this source, compiler and CPU lives in :func:`cache_dir`."""
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=False).stdout
+    digest = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), version.encode(), _cpu_flags().encode()):
+        digest.update(part)
+        digest.update(b"\0")
+    return cache_dir() / f"pointconv_kernels_{digest.hexdigest()[:16]}.so"
+
+
+def build(force: bool = False) -> Path:
+    """Compiles the kernels into the cache (if not there yet) and returns the library path.
+
+    Args:
+        force: Rebuild even if the cached library exists.
+
+    Raises:
+        NativeKernelError: No C compiler, or the compiler failed (its output is included).
+    """
+    compiler = _compiler()
+    if compiler is None:
+        raise NativeKernelError(f"no C compiler found (tried ${{CC}} or 'cc' on PATH) to build {SOURCE.name}")
+    target = library_path(compiler)
+    if target.exists() and not force:
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
+        temporary = Path(scratch) / target.name
+        result = subprocess.run(
+            [compiler, *FLAGS, "-o", str(temporary), str(SOURCE), "-lm"],
+            capture_output=True, text=True, check=False,
+        )
+        if result.returncode != 0:
+            raise NativeKernelError(
+                f"building {SOURCE.name} failed ({compiler}, exit {result.returncode}):\n{result.stderr.strip()}"
+            )
+        os.replace(temporary, target)
+    LOGGER.info("built %s", target)
+    return target
+
+
+_FLOAT_P = ctypes.POINTER(ctypes.c_float)
+_FLOAT_PP = ctypes.POINTER(_FLOAT_P)
+_INT64_P = ctypes.POINTER(ctypes.c_int64)
+_UINT32_P = ctypes.POINTER(ctypes.c_uint32)
+_INT_P = ctypes.POINTER(ctypes.c_int)
+_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+
+
+@functools.cache
+def _library() -> ctypes.CDLL | None:
+    """The loaded library, or ``None`` when disabled or unbuildable (logged once)."""
+    if os.environ.get(ENABLE_VARIABLE, "1") == "0":
+        LOGGER.info("compiled PointConv kernels disabled by %s=0", ENABLE_VARIABLE)
+        return None
+    try:
+        library = ctypes.CDLL(str(build()))
+    except (NativeKernelError, OSError) as error:
+        LOGGER.warning("compiled PointConv kernels unavailable, using the torch path: %s", error)
+        return None
+    library.knn_select.argtypes = [_FLOAT_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _UINT32_P, _INT64_P]
+    library.knn_select.restype = ctypes.c_int
+    mlp = [ctypes.c_int, _INT_P, _FLOAT_PP, _FLOAT_PP, _FLOAT_PP, _FLOAT_PP, _DOUBLE_P]
+    library.neighbour_weights.argtypes = [_FLOAT_P, _FLOAT_P, ctypes.c_int64, *mlp, *mlp, _FLOAT_P, ctypes.c_float,
+                                          _FLOAT_P]
+    library.neighbour_weights.restype = ctypes.c_int
+    library.combine.argtypes = [_FLOAT_P, _FLOAT_P, _INT64_P, _FLOAT_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _FLOAT_P]
+    library.combine.restype = ctypes.c_int
+    library.group_statistics.argtypes = [_FLOAT_P, _FLOAT_P, _INT64_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+                                         _DOUBLE_P]
+    library.group_statistics.restype = ctypes.c_int
+    return library
+
+
+def available() -> bool:
+    """Whether the compiled kernels can be used in this process."""
+    return _library() is not None
+
+
+def _pointer(tensor: torch.Tensor, dtype: torch.dtype, name: str) -> ctypes._Pointer:
+    if tensor.dtype != dtype or tensor.device.type != "cpu" or not tensor.is_contiguous():
+        raise ValueError(f"native kernel: {name} must be a contiguous CPU {dtype} tensor, got "
+                         f"{tensor.dtype} on {tensor.device} (contiguous={tensor.is_contiguous()})")
+    kind = {torch.float32: ctypes.c_float, torch.int64: ctypes.c_int64}[dtype]
+    return ctypes.cast(tensor.data_ptr(), ctypes.POINTER(kind))
+
+
+def _check(status: int, kernel: str) -> None:
+    if status != 0:
+        raise NativeKernelError(f"{kernel}: unsupported sizes")
+
+
+def knn_select(rows: torch.Tensor, k: int, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Indices of the ``k`` smallest entries of every row, ties broken by the lower index.
+
+    Args:
+        rows: ``(S, N)`` contiguous float32 values (e.g. squared distances), no NaN.
+        k: ``1 <= k <= N``.
+        out: Optional contiguous ``(S, k)`` int64 result buffer.
+
+    Returns:
+        ``(S, k)`` int64 indices into ``N``, in no set order within a row.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    if rows.ndim != 2 or not 1 <= k <= rows.shape[1]:
+        raise ValueError(f"knn_select: expected (S, N) rows and 1 <= k <= N, got {tuple(rows.shape)} and k={k}")
+    if out is None:
+        out = torch.empty(rows.shape[0], k, dtype=torch.int64)
+    if out.shape != (rows.shape[0], k):
+        raise ValueError(f"knn_select: expected out {(rows.shape[0], k)}, got {tuple(out.shape)}")
+    keys = torch.empty(rows.shape[1] + LANES, dtype=torch.int32)
+    status = library.knn_select(_pointer(rows, torch.float32, "rows"), rows.shape[0], rows.shape[1], k,
+                                ctypes.cast(keys.data_ptr(), _UINT32_P), _pointer(out, torch.int64, "out"))
+    _check(status, "knn_select")
+    return out
+
+
+class MlpParameters:
+    """The ctypes view of a Linear -> GroupNorm(1) -> ReLU stack's parameters.
+
+    Built from the module's tensors (float32 copies, float64 eps); rebuilt by the caller
+    when the parameters change (see :func:`mlp_parameters`).
+    """
+
+    def __init__(self, linears: Sequence[torch.nn.Linear], norms: Sequence[torch.nn.GroupNorm]) -> None:
+        widths = [linear.out_features for linear in linears]
+        if not 1 <= len(widths) <= 4 or max(widths) > MAX_WIDTH or linears[0].in_features > MAX_WIDTH:
+            raise ValueError(f"native kernel: expected 1-4 blocks of width <= {MAX_WIDTH}, got widths {widths}")
+        self._arrays = []
+
+        def floats(tensors: Sequence[torch.Tensor]) -> ctypes.Array:
+            arrays = [np.ascontiguousarray(t.detach().numpy(), dtype=np.float32) for t in tensors]
+            self._arrays.extend(arrays)
+            return (_FLOAT_P * len(arrays))(*[a.ctypes.data_as(_FLOAT_P) for a in arrays])
+
+        self.depth = len(widths)
+        self.widths = (ctypes.c_int * len(widths))(*widths)
+        self.weights = floats([linear.weight for linear in linears])
+        self.biases = floats([linear.bias for linear in linears])
+        self.gammas = floats([norm.weight for norm in norms])
+        self.betas = floats([norm.bias for norm in norms])
+        self.eps = (ctypes.c_double * len(widths))(*[float(norm.eps) for norm in norms])
+
+    def arguments(self) -> tuple:
+        """The seven ctypes arguments of one MLP in ``neighbour_weights``."""
+        return (self.depth, self.widths, self.weights, self.biases, self.gammas, self.betas, self.eps)
+
+
+def mlp_parameters(module: torch.nn.Module, linears: Sequence[torch.nn.Linear],
+                   norms: Sequence[torch.nn.GroupNorm]) -> MlpParameters:
+    """:class:`MlpParameters` of ``module``, cached until one of its parameters changes.
+
+    The cache key is every parameter's identity and version counter (optimiser steps and
+    ``load_state_dict`` bump it), as for :func:`defgoal_sys.nets.pointconv._float64_parameters`.
+    """
+    tensors = [p for layer in (*linears, *norms) for p in (layer.weight, layer.bias)]
+    key = tuple((id(t), t._version) for t in tensors)
+    cache = module.__dict__.get("_native_mlp_cache")
+    if cache is None or cache[0] != key:
+        cache = (key, MlpParameters(linears, norms), tensors)
+        module.__dict__["_native_mlp_cache"] = cache
+    return cache[1]
+
+
+def neighbour_weights(relative: torch.Tensor, density: torch.Tensor, weight_net: MlpParameters,
+                      density_net: MlpParameters, density_out: tuple[torch.Tensor, float],
+                      out: torch.Tensor | None = None) -> torch.Tensor:
+    """Weight-net outputs times density-net scales for every neighbour of one cloud.
+
+    Args:
+        relative: ``(3, L)`` contiguous float32 neighbour-minus-centroid coordinates
+            (channels-first), ``L`` a multiple of 16.
+        density: ``(L,)`` contiguous float32 normalised inverse densities.
+        weight_net: The weight net's parameters (last width 16).
+        density_net: The density net's hidden blocks.
+        density_out: The density net's final ``Linear(width, 1)`` as (contiguous float32
+            weight ``(1, width)``, bias).
+        out: Optional contiguous ``(L, 16)`` float32 buffer.
+
+    Returns:
+        ``(L, 16)`` float32 weights, neighbour-major (the layout :func:`combine` reads).
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    length = relative.shape[-1]
+    if relative.shape != (3, length) or density.shape != (length,) or length < 1 or length % LANES:
+        raise ValueError(f"neighbour_weights: expected (3, L) and (L,) with L a multiple of {LANES}, "
+                         f"got {tuple(relative.shape)} and {tuple(density.shape)}")
+    if out is None:
+        out = torch.empty(length, WEIGHT_OUT)
+    if out.shape != (length, WEIGHT_OUT):
+        raise ValueError(f"neighbour_weights: expected out ({length}, {WEIGHT_OUT}), got {tuple(out.shape)}")
+    out_weight, out_bias = density_out
+    status = library.neighbour_weights(
+        _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"), length,
+        *weight_net.arguments(), *density_net.arguments(),
+        _pointer(out_weight, torch.float32, "density_out weight"), float(out_bias),
+        _pointer(out, torch.float32, "out"),
+    )
+    _check(status, "neighbour_weights")
+    return out
+
+
+def combine(points: torch.Tensor, shift: torch.Tensor, index: torch.Tensor, weights: torch.Tensor,
+            out: torch.Tensor) -> torch.Tensor:
+    """``out[s, w, c] = sum_k weights[s K + k, w] * relu(points[index[s, k], c] + shift[s, c])``.
+
+    Args:
+        points: ``(N, C)`` contiguous float32, ``C`` a multiple of 16.
+        shift: ``(S, C)`` contiguous float32.
+        index: ``(S, K)`` contiguous int64 indices into ``N`` (not checked: callers pass kNN
+            indices of this cloud).
+        weights: ``(S K, 16)`` contiguous float32 (as :func:`neighbour_weights` writes them).
+        out: ``(S, 16, C)`` contiguous float32 result buffer.
+
+    Returns:
+        ``out``.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_centroids, group_size = index.shape
+    channels = points.shape[1]
+    if (shift.shape != (num_centroids, channels) or weights.shape != (num_centroids * group_size, WEIGHT_OUT)
+            or out.shape != (num_centroids, WEIGHT_OUT, channels) or channels % LANES):
+        raise ValueError(f"combine: inconsistent shapes points {tuple(points.shape)}, shift {tuple(shift.shape)}, "
+                         f"index {tuple(index.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}")
+    status = library.combine(
+        _pointer(points, torch.float32, "points"), _pointer(shift, torch.float32, "shift"),
+        _pointer(index, torch.int64, "index"), _pointer(weights, torch.float32, "weights"),
+        num_centroids, group_size, channels, _pointer(out, torch.float32, "out"),
+    )
+    _check(status, "combine")
+    return out
+
+
+def group_statistics(points: torch.Tensor, offsets: torch.Tensor, index: torch.Tensor) -> tuple[float, float]:
+    """Sum and sum of squares of ``points[index[s, k], c] - offsets[s, c]`` over ``s, k, c``.
+
+    Args:
+        points: ``(N, C)`` contiguous float32, ``C`` a multiple of 16.
+        offsets: ``(S, C)`` contiguous float32.
+        index: ``(S, K)`` contiguous int64 indices into ``N`` (not checked, as in :func:`combine`).
+
+    Returns:
+        ``(sum, sum_of_squares)`` as floats (float64 accumulation across centroids).
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_centroids, group_size = index.shape
+    channels = points.shape[1]
+    if offsets.shape != (num_centroids, channels) or channels % LANES:
+        raise ValueError(f"group_statistics: inconsistent shapes points {tuple(points.shape)}, "
+                         f"offsets {tuple(offsets.shape)}, index {tuple(index.shape)}")
+    result = (ctypes.c_double * 2)()
+    status = library.group_statistics(
+        _pointer(points, torch.float32, "points"), _pointer(offsets, torch.float32, "offsets"),
+        _pointer(index, torch.int64, "index"), num_centroids, group_size, channels, result,
+    )
+    _check(status, "group_statistics")
+    return float(result[0]), float(result[1])

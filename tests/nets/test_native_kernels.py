@@ -1,0 +1,208 @@
+"""The compiled PointConv kernels (:mod:`defgoal_sys.nets.native`) against the torch code.
+
+The kernels are built from ``pointconv_kernels.c`` with the system C compiler (the set-up
+script installs one); each must compute what the torch implementation computes, to float
+rounding, and the fast path must give the same layer outputs with and without them.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from defgoal_sys.nets import native
+from defgoal_sys.nets.config import PointConvLayerConfig
+from defgoal_sys.nets.layers import materialise_and_initialise, meta_construction
+from defgoal_sys.nets.pointconv import PointConvSetAbstraction
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _layer(config: PointConvLayerConfig, in_channels: int, seed: int) -> PointConvSetAbstraction:
+    with meta_construction():
+        layer = PointConvSetAbstraction(config, in_channels)
+    materialise_and_initialise(layer, seed)
+    generator = torch.Generator().manual_seed(seed + 1)
+    with torch.no_grad():
+        for module in layer.modules():
+            if isinstance(module, nn.GroupNorm):
+                module.weight.copy_(1.0 + 0.3 * torch.randn(module.weight.shape, generator=generator))
+                module.bias.copy_(0.2 * torch.randn(module.bias.shape, generator=generator))
+    return layer.eval()
+
+
+def _torch_weights(layer: PointConvSetAbstraction, relative: torch.Tensor, density: torch.Tensor) -> torch.Tensor:
+    """Reference: weight net times density-net scale, ``(L, 16)``."""
+    weights = layer.weight_net(relative.unsqueeze(0))[0]  # (16, L)
+    scale = layer.density_net(density.view(1, 1, -1))[0]  # (1, L)
+    return (weights * scale).t()
+
+
+def _native_weights(layer: PointConvSetAbstraction, relative: torch.Tensor, density: torch.Tensor) -> torch.Tensor:
+    density_net = layer.density_net
+    return native.neighbour_weights(
+        relative.contiguous(), density.contiguous(),
+        native.mlp_parameters(layer.weight_net, layer.weight_net.linears, layer.weight_net.norms),
+        native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
+        (density_net.out.weight.detach(), float(density_net.out.bias.detach())),
+    )
+
+
+def test_kernels_build_on_this_machine():
+    assert native.available(), "the C kernels did not build (is a C compiler installed? see scripts/setup.sh)"
+    path = native.build()
+    assert path.exists() and path.parent == native.cache_dir()
+    assert native.build() == path  # cached: same file, not rebuilt
+
+
+@pytest.mark.parametrize("length", [16, 4096, 16384])
+def test_neighbour_weights_match_torch(length):
+    layer = _layer(PointConvLayerConfig(npoint=512, k=32, mlp=(64,), bandwidth=0.1), 3, seed=length)
+    generator = torch.Generator().manual_seed(length)
+    relative = 0.2 * torch.randn(3, length, generator=generator)
+    density = torch.rand(length, generator=generator).clamp_min(0.05)
+    with torch.no_grad():
+        expected = _torch_weights(layer, relative, density)
+        got = _native_weights(layer, relative, density)
+    assert got.shape == (length, 16)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
+    assert float(expected.abs().max()) > 0.1  # not a comparison of zeros
+
+
+@pytest.mark.parametrize(("rows", "columns", "k"), [(512, 512, 32), (128, 512, 64), (7, 97, 12), (3, 5, 5), (4, 40, 1)])
+def test_knn_select_matches_a_full_sort(rows, columns, k):
+    generator = torch.Generator().manual_seed(columns + k)
+    values = torch.rand(rows, columns, generator=generator) * torch.logspace(-6, 2, rows).unsqueeze(1)
+    values[0, : columns // 2] -= 0.5  # negative values order correctly too
+    got = native.knn_select(values, k)
+    # Reference: a stable sort by value keeps the lower index first among equal values.
+    expected = torch.sort(values, dim=1, stable=True).indices[:, :k]
+    assert torch.equal(got.sort(dim=1).values, expected.sort(dim=1).values)
+
+
+def test_knn_select_breaks_ties_by_the_lower_index():
+    values = torch.tensor([[3.0, 1.0, 1.0, 2.0, 1.0, 1.0, 0.5] + [1.0] * 40 + [0.25]])
+    got = native.knn_select(values, 4).sort(dim=1).values
+    assert got.tolist() == [[1, 2, 6, 47]]  # 0.25, 0.5 and the two lowest-index 1.0s
+    many = torch.ones(2, 100)
+    assert native.knn_select(many, 33).sort(dim=1).values.tolist() == [list(range(33))] * 2
+
+
+def test_group_statistics_match_torch():
+    generator = torch.Generator().manual_seed(5)
+    points = torch.randn(300, 64, generator=generator) + 2.0
+    offsets = torch.randn(50, 64, generator=generator)
+    index = torch.randint(0, 300, (50, 32), generator=generator)
+    values = (points[index] - offsets.unsqueeze(1)).double()
+    total, total_sq = native.group_statistics(points, offsets, index)
+    assert total == pytest.approx(float(values.sum()), rel=1e-5)
+    assert total_sq == pytest.approx(float(values.square().sum()), rel=1e-5)
+
+
+@pytest.mark.parametrize(("centroids", "group", "channels"), [(512, 32, 64), (128, 64, 128), (3, 5, 16)])
+def test_combine_matches_torch(centroids, group, channels):
+    generator = torch.Generator().manual_seed(channels)
+    points = torch.randn(200, channels, generator=generator)
+    shift = torch.randn(centroids, channels, generator=generator)
+    index = torch.randint(0, 200, (centroids, group), generator=generator)
+    weights = torch.rand(centroids * group, 16, generator=generator)
+    grouped = torch.relu(points[index] + shift.unsqueeze(1))  # (S, K, C)
+    expected = weights.view(centroids, group, 16).transpose(1, 2) @ grouped  # (S, 16, C)
+    got = native.combine(points, shift, index, weights, torch.empty(centroids, 16, channels))
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("config", "in_channels"),
+    [
+        (PointConvLayerConfig(npoint=512, k=32, mlp=(64,), bandwidth=0.1), 3),
+        (PointConvLayerConfig(npoint=128, k=64, mlp=(128,), bandwidth=0.2), 64),
+    ],
+)
+def test_fast_path_layer_same_with_and_without_kernels(config, in_channels):
+    layer = _layer(config, in_channels, seed=7)
+    generator = torch.Generator().manual_seed(3)
+    xyz = torch.randn(2, 512, 3, generator=generator) * 0.3
+    features = torch.randn(2, 512, in_channels, generator=generator)
+    with torch.inference_mode():
+        geometry = layer._geometry_fast(xyz)[0]
+        layer.use_native = True
+        assert layer._native_applies(geometry.neighbour_index.shape[1] * geometry.neighbour_index.shape[2])
+        with_kernels = layer(xyz, features, geometry)[1].clone()
+        layer.use_native = False
+        without = layer(xyz, features, geometry)[1].clone()
+    torch.testing.assert_close(with_kernels, without, rtol=1e-4, atol=1e-5)
+
+
+def test_kernels_reject_bad_buffers():
+    layer = _layer(PointConvLayerConfig(npoint=512, k=32, mlp=(64,), bandwidth=0.1), 3, seed=0)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        _native_weights(layer, torch.zeros(3, 20), torch.ones(20))
+    with pytest.raises(ValueError, match=r"expected \(3, L\)"):
+        _native_weights(layer, torch.zeros(20, 3), torch.ones(20))
+    with pytest.raises(ValueError, match="contiguous CPU"):
+        _native_weights(layer, torch.zeros(3, 32, dtype=torch.float64), torch.ones(32))
+    points, shift = torch.zeros(10, 24), torch.zeros(2, 24)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        native.combine(points, shift, torch.zeros(2, 4, dtype=torch.int64), torch.zeros(8, 16), torch.empty(2, 16, 24))
+    with pytest.raises(ValueError, match="contiguous CPU"):
+        native.combine(torch.zeros(10, 16), torch.zeros(2, 16), torch.zeros(2, 4, dtype=torch.int32),
+                       torch.zeros(8, 16), torch.empty(2, 16, 16))
+    with pytest.raises(ValueError, match="1 <= k <= N"):
+        native.knn_select(torch.zeros(3, 5), 6)
+    with pytest.raises(ValueError, match="contiguous CPU"):
+        native.knn_select(torch.zeros(5, 3).t(), 2)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        native.group_statistics(torch.zeros(10, 16), torch.zeros(3, 16), torch.zeros(2, 4, dtype=torch.int64))
+
+
+def _run(code: str, **environment: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, **environment}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, env=env,
+                          timeout=300, check=False)
+
+
+def test_failed_build_reports_the_compiler_and_falls_back(tmp_path):
+    code = (
+        "import json, torch\n"
+        "from defgoal_sys.nets import native\n"
+        "try:\n"
+        "    native.build()\n"
+        "    error = None\n"
+        "except native.NativeKernelError as caught:\n"
+        "    error = str(caught)\n"
+        "print(json.dumps({'error': error, 'available': native.available()}))\n"
+    )
+    result = _run(code, CC="false", DEFGOAL_SYS_NATIVE_CACHE=str(tmp_path / "cache"))
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["available"] is False
+    assert "failed" in report["error"] and "false" in report["error"]
+    assert "using the torch path" in result.stderr
+
+
+def test_disabled_kernels_give_the_same_network_output(tmp_path):
+    code = (
+        "import json, torch\n"
+        "from defgoal_sys.nets import native\n"
+        "from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig\n"
+        "model = DefGoalNet(DefGoalNetConfig()).eval()\n"
+        "generator = torch.Generator().manual_seed(0)\n"
+        "current, context = torch.randn(2, 1, 512, 3, generator=generator) * 0.3\n"
+        "with torch.inference_mode():\n"
+        "    out = model(current, context)\n"
+        "print(json.dumps({'available': native.available(), 'out': out.flatten().tolist()}))\n"
+    )
+    reports = {}
+    for flag in ("1", "0"):
+        result = _run(code, DEFGOAL_SYS_NATIVE=flag)
+        assert result.returncode == 0, result.stderr
+        reports[flag] = json.loads(result.stdout.strip().splitlines()[-1])
+    assert reports["1"]["available"] is True and reports["0"]["available"] is False
+    torch.testing.assert_close(torch.tensor(reports["1"]["out"]), torch.tensor(reports["0"]["out"]),
+                               rtol=1e-4, atol=1e-5)
