@@ -147,6 +147,16 @@ def test_kernels_reject_bad_buffers():
         _native_weights(layer, torch.zeros(20, 3), torch.ones(20))
     with pytest.raises(ValueError, match="contiguous CPU"):
         _native_weights(layer, torch.zeros(3, 32, dtype=torch.float64), torch.ones(32))
+    density_net = layer.density_net
+    with pytest.raises(ValueError, match="weight net"):  # the nets swapped
+        native.neighbour_weights(
+            torch.zeros(3, 32), torch.ones(32),
+            native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
+            native.mlp_parameters(layer.weight_net, layer.weight_net.linears, layer.weight_net.norms),
+            (density_net.out.weight.detach(), 0.0),
+        )
+    with pytest.raises(ValueError, match="chained blocks"):
+        native.MlpParameters([nn.Linear(3, 8), nn.Linear(4, 8)], [nn.GroupNorm(1, 8), nn.GroupNorm(1, 8)])
     points, shift = torch.zeros(10, 24), torch.zeros(2, 24)
     with pytest.raises(ValueError, match="inconsistent shapes"):
         native.combine(points, shift, torch.zeros(2, 4, dtype=torch.int64), torch.zeros(8, 16), torch.empty(2, 16, 24))

@@ -210,8 +210,13 @@ class MlpParameters:
 
     def __init__(self, linears: Sequence[torch.nn.Linear], norms: Sequence[torch.nn.GroupNorm]) -> None:
         widths = [linear.out_features for linear in linears]
-        if not 1 <= len(widths) <= 4 or max(widths) > MAX_WIDTH or linears[0].in_features > MAX_WIDTH:
-            raise ValueError(f"native kernel: expected 1-4 blocks of width <= {MAX_WIDTH}, got widths {widths}")
+        inputs = [linear.in_features for linear in linears]
+        if (not 1 <= len(widths) <= 4 or len(norms) != len(widths) or max(widths + inputs) > MAX_WIDTH
+                or inputs[1:] != widths[:-1] or [norm.num_channels for norm in norms] != widths):
+            raise ValueError(f"native kernel: expected 1-4 chained blocks of width <= {MAX_WIDTH}, got "
+                             f"inputs {inputs}, widths {widths}")
+        self.in_width = inputs[0]
+        self.out_width = widths[-1]
         self._arrays = []
 
         def floats(tensors: Sequence[torch.Tensor]) -> ctypes.Array:
@@ -278,6 +283,12 @@ def neighbour_weights(relative: torch.Tensor, density: torch.Tensor, weight_net:
     if out.shape != (length, WEIGHT_OUT):
         raise ValueError(f"neighbour_weights: expected out ({length}, {WEIGHT_OUT}), got {tuple(out.shape)}")
     out_weight, out_bias = density_out
+    if (weight_net.in_width, weight_net.out_width, density_net.in_width) != (3, WEIGHT_OUT, 1) or (
+            tuple(out_weight.shape) != (1, density_net.out_width)):
+        raise ValueError(f"neighbour_weights: expected a 3 -> ... -> {WEIGHT_OUT} weight net, a 1 -> ... -> w "
+                         f"density net and a (1, w) output weight, got {weight_net.in_width} -> "
+                         f"{weight_net.out_width}, {density_net.in_width} -> {density_net.out_width} and "
+                         f"{tuple(out_weight.shape)}")
     status = library.neighbour_weights(
         _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"), length,
         *weight_net.arguments(), *density_net.arguments(),
