@@ -22,6 +22,9 @@ a freshly initialised one; timings hardly depend on the weights).
   ``torch``/``native`` timings, ``ratio_p50`` (torch / native), ``max_abs_diff`` of the
   outputs, ``available`` (false when the kernels could not be built: both then run torch).
   Cases ``net_only`` and ``pipeline_presampled`` as above.
+* ``native_part``: each compiled kernel (``knn_select`` on 512 x 512 distances with
+  k = 32, ``neighbour_weights`` on 16,384 neighbours, ``combine`` with 64 channels; the
+  shipped network's first layer) beside the torch/NumPy code it replaces, same run.
 * ``first_call``: wall time of the first ``predict`` after loading, in a fresh process per
   path (no compilation or caches are involved; the first call pays one-off allocations).
 * ``pipeline_inference``: :class:`GoalPredictorPipeline.predict` on raw clouds (3,000-point
@@ -63,7 +66,7 @@ from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, CLOU
 from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
 from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
 from defgoal_sys.nets import native
-from defgoal_sys.nets.pointconv import native_kernels, reference_inference
+from defgoal_sys.nets.pointconv import native_kernels, pairwise_sq_distances, reference_inference, smallest_indices
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.nets.synthetic import box_surface_points
 from defgoal_sys.nets.training import GoalDataset
@@ -261,6 +264,54 @@ def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> Non
         )
 
 
+def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
+    """Prints the ``native_part`` lines: each compiled kernel beside the torch/NumPy code it
+    replaces, on the first encoder layer of the shipped network (512 centroids, k = 32,
+    16,384 neighbours, 64 channels)."""
+    if not native.available():
+        return
+    pipeline, weights = load_pipeline(untrained)
+    current_512, _ = raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE)
+    current_n = pipeline.prepare(current_512, current_512)[0]
+    layer = pipeline.model.current_encoder.layers[0]
+    with torch.inference_mode():
+        geometry = layer._geometry_fast(current_n)[0]
+        rows = pairwise_sq_distances(current_n, current_n)[0].contiguous()
+        length = geometry.neighbour_index[0].numel()
+        relative = geometry.relative_xyz[0].reshape(length, 3).t().contiguous()
+        density = geometry.density_input[0].reshape(length).contiguous()
+        wn = native.mlp_parameters(layer.weight_net, layer.weight_net.linears, layer.weight_net.norms)
+        dn = native.mlp_parameters(layer.density_net, layer.density_net.hidden.linears, layer.density_net.hidden.norms)
+        out_layer = (layer.density_net.out.weight.detach(), float(layer.density_net.out.bias.detach()))
+        index = geometry.neighbour_index[0].contiguous()
+        channels = layer.first_linear.out_features
+        points = torch.randn(CLOUD_SIZE, channels, generator=torch.Generator().manual_seed(0))
+        shift = torch.randn(index.shape[0], channels, generator=torch.Generator().manual_seed(1))
+        neighbour_weights = torch.rand(length, 16, generator=torch.Generator().manual_seed(2))
+        combined = torch.empty(index.shape[0], 16, channels)
+        k = layer.config.k
+
+        def torch_combine() -> torch.Tensor:
+            grouped = torch.index_select(points, 0, index.reshape(-1)).view(*index.shape, channels)
+            grouped.add_(shift.unsqueeze(1)).relu_()
+            return torch.bmm(neighbour_weights.view(*index.shape, 16).transpose(1, 2), grouped)
+
+        parts = {
+            "knn_select": (lambda: native.knn_select(rows, k), lambda: smallest_indices(rows[None], k)),
+            "neighbour_weights": (
+                lambda: native.neighbour_weights(relative, density, wn, dn, out_layer),
+                lambda: layer.weight_net(relative[None]) * layer.density_net(density.view(1, 1, -1)),
+            ),
+            "combine": (lambda: native.combine(points, shift, index, neighbour_weights, combined), torch_combine),
+        }
+        for name, (compiled, replaced) in parts.items():
+            torch_path = measure(replaced, repeats)
+            native_path = measure(compiled, repeats)
+            print(json.dumps({"bench": "defgoalnet", "what": "native_part", "part": name, "weights": weights,
+                              "torch": torch_path, "native": native_path,
+                              "ratio_p50": round(torch_path["p50_ms"] / native_path["p50_ms"], 3)}), flush=True)
+
+
 def demo_arrays(rng: np.random.Generator, count: int) -> dict[str, np.ndarray]:
     """``count`` synthetic demos of 512 points (timings do not depend on the content)."""
     pairs = [raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE) for _ in range(count)]
@@ -384,6 +435,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     bench_before_after(args.repeats, rng, args.untrained)
     bench_native(args.repeats, rng, args.untrained)
+    bench_native_parts(args.repeats, rng, args.untrained)
     bench_first_call(args.untrained)
     bench_inference(args.repeats, rng, args.untrained)
     if not args.skip_train:
