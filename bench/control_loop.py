@@ -21,6 +21,7 @@ that way, with ``ratio_p50_vs_fast``; ``servo_max_abs_diff_m`` is the largest di
 between the two paths' translations (metres; the paths see different FPS subsets of the
 same cloud, so it is not zero). translations. The servo lines also carry ``cpu_p50_ms`` (thread CPU time, less disturbed
 by other jobs and by the renderer's threads). The shipped checkpoints are used when present.
+The first line (``what: machine``) names the CPU and its vector extension.
 """
 
 import argparse
@@ -35,6 +36,7 @@ from pydrake.math import RigidTransform
 
 from defgoal_sys.diagram import InitializeTaskContext, LearnedPolicyBuilder, MakeRetractionDiagram
 from defgoal_sys.episode import episode_workdir, plan_goal_and_grasp, sense_initial_clouds
+from defgoal_sys.nets import native
 from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.ops.farthest_point_sample import farthest_point_sample_any_start, farthest_point_sample_numpy
@@ -60,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     compare = not args.no_reference
     torch.set_num_threads(args.threads)
+    print(json.dumps({"bench": "control_loop", "what": "machine", **native.cpu_description(),
+                      "torch": torch.__version__, "threads": args.threads}), flush=True)
     trained = shipped_checkpoints_exist("retraction") and not args.untrained
     pipelines = load_pipelines("retraction", CHECKPOINT_DIR, untrained=not trained)
     scenario = load_scenario(task="retraction")

@@ -16,9 +16,11 @@ a freshly initialised one; timings hardly depend on the weights).
   forward on prepared ``(1, 512, 3)`` inputs), ``pipeline_presampled`` (clouds that already
   have 512 points, as the sim's cloud extractor and goal service hand them over; no FPS) and
   ``pipeline_raw`` (3,000 + 2,000-point clouds, FPS included).
+* ``machine``: the CPU model, its widest vector extension (``vector_isa``) and the lanes the
+  compiled kernels use there; timings from different CPUs are not comparable.
 * ``native_kernels``: the fast path with the compiled C kernels
   (:mod:`defgoal_sys.nets.native`: weight net x density net, weighted neighbour sum) and
-  with its torch implementation of the same steps, one after the other in the same run:
+  with its torch implementation of the same steps, in alternating blocks in the same run:
   ``torch``/``native`` timings, ``ratio_p50`` (torch / native), ``max_abs_diff`` of the
   outputs, ``available`` (false when the kernels could not be built: both then run torch).
   Cases ``net_only`` and ``pipeline_presampled`` as above.
@@ -222,11 +224,36 @@ def bench_first_call(untrained: bool) -> None:
         print(json.dumps({"bench": "defgoalnet", "what": "first_call", "path": path, **line}), flush=True)
 
 
+def measure_blocks(
+    variants: dict[str, Callable[[], object]], repeats: int, rounds: int = 5, warmup: int = 3
+) -> dict[str, dict[str, float]]:
+    """Timings (ms) of several functions in alternating blocks of ``repeats / rounds`` calls.
+
+    Each block runs one function back to back (so it keeps its caches); the blocks take
+    turns, in reversed order every other round, so that a slow phase of a shared or
+    virtual machine falls on every variant alike.
+    """
+    samples: dict[str, tuple[list[float], list[float]]] = {name: ([], []) for name in variants}
+    block = max(1, repeats // rounds)
+    names = list(variants)
+    for round_index in range(rounds):
+        for name in names if round_index % 2 == 0 else names[::-1]:
+            function = variants[name]
+            for _ in range(warmup):
+                function()
+            for _ in range(block):
+                start_wall, start_cpu = time.perf_counter(), time.thread_time()
+                function()
+                samples[name][1].append((time.thread_time() - start_cpu) * 1e3)
+                samples[name][0].append((time.perf_counter() - start_wall) * 1e3)
+    return {name: _stats(*values) for name, values in samples.items()}
+
+
 def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
     """Prints the ``native_kernels`` lines: the fast path with and without the C kernels.
 
-    The two variants run one after the other (not interleaved, so neither evicts the other's
-    caches between calls), torch first.
+    The two variants run in alternating blocks (:func:`measure_blocks`): within a block one
+    variant runs back to back, so neither evicts the other's caches between calls.
     """
     pipeline, weights = load_pipeline(untrained)
     current_512, context_512 = raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE)
@@ -236,14 +263,19 @@ def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> Non
         with torch.inference_mode():
             return pipeline.model(current_n, context_n).numpy().copy()
 
+    def with_kernels(function: Callable[[], object], enabled: bool) -> Callable[[], object]:
+        def run() -> object:
+            with native_kernels(pipeline.model, enabled):
+                return function()
+        return run
+
     cases = {"net_only": net, "pipeline_presampled": lambda: pipeline.predict(current_512, context_512)}
     for name, function in cases.items():
-        with native_kernels(pipeline.model, False):
-            torch_path = measure(function, repeats)
-            torch_out = np.asarray(function())
-        with native_kernels(pipeline.model, True):
-            native_path = measure(function, repeats)
-            native_out = np.asarray(function())
+        timings = measure_blocks(
+            {"torch": with_kernels(function, False), "native": with_kernels(function, True)}, repeats
+        )
+        torch_out = np.asarray(with_kernels(function, False)())
+        native_out = np.asarray(with_kernels(function, True)())
         print(
             json.dumps(
                 {
@@ -253,9 +285,9 @@ def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> Non
                     "weights": weights,
                     "available": native.available(),
                     "threads": torch.get_num_threads(),
-                    "torch": torch_path,
-                    "native": native_path,
-                    "ratio_p50": round(torch_path["p50_ms"] / native_path["p50_ms"], 3),
+                    "torch": timings["torch"],
+                    "native": timings["native"],
+                    "ratio_p50": round(timings["torch"]["p50_ms"] / timings["native"]["p50_ms"], 3),
                     "target_ms": TARGET_MS,
                     "max_abs_diff": float(np.abs(torch_out - native_out).max()),
                 }
@@ -433,6 +465,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
+    print(json.dumps({"bench": "defgoalnet", "what": "machine", **native.cpu_description(),
+                      "torch": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
     bench_before_after(args.repeats, rng, args.untrained)
     bench_native(args.repeats, rng, args.untrained)
     bench_native_parts(args.repeats, rng, args.untrained)

@@ -95,6 +95,12 @@ _CHUNK_ENTRIES = 1 << 18
 _FAST_CHUNK_ENTRIES = 1 << 18
 # Entries per block of rows in the chunked distance/density helpers (512 KiB float32).
 _GEOMETRY_CHUNK_ENTRIES = 1 << 17
+# Row blocks of the chunked distances start on multiples of this many rows. The CPU GEMM
+# (MKL) rounds an entry differently depending on where its row falls in the kernel's row
+# panels: on an AVX2 CPU (6-row panels; 8/16 in other kernels) blocks of 5 or 8 rows gave
+# distances 1 ulp off the unchunked product, blocks of 24 or 48 gave bit-identical ones
+# (tests/nets/test_fast_inference.py); on an AVX-512 CPU every block size did.
+_GEOMETRY_ROW_ALIGNMENT = 48
 
 
 def pairwise_sq_distances(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
@@ -141,7 +147,8 @@ def _pairwise_sq_distances_chunked(
     ``|a|^2 + |b|^2`` then ``baddbmm`` with ``alpha=-2`` and the clamp, on blocks of rows
     that stay in the CPU cache between the three passes instead of streaming the whole
     ``(B, N, M)`` matrix through memory three times; ~2x faster at ``N = M = 1024``).
-    Bit-identity matters: the kNN selection reads these values.
+    Bit-identity matters: the kNN selection reads these values. The blocks start on
+    multiples of ``_GEOMETRY_ROW_ALIGNMENT`` rows, where the GEMM's row panels line up.
 
     Args:
         first: ``(B, N, 3)`` coordinates.
@@ -160,7 +167,8 @@ def _pairwise_sq_distances_chunked(
     result = _scratch(name, (batch_size, num_rows, second.shape[1])) if name else first.new_empty(
         batch_size, num_rows, second.shape[1]
     )
-    rows = max(1, _GEOMETRY_CHUNK_ENTRIES // max(1, batch_size * second.shape[1]))
+    rows = _GEOMETRY_CHUNK_ENTRIES // max(1, batch_size * second.shape[1])
+    rows = max(_GEOMETRY_ROW_ALIGNMENT, rows // _GEOMETRY_ROW_ALIGNMENT * _GEOMETRY_ROW_ALIGNMENT)
     for start in range(0, num_rows, rows):
         block = result[:, start : start + rows]
         torch.add(first_sq[:, start : start + rows], second_sq, out=block)

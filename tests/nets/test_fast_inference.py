@@ -70,7 +70,7 @@ def test_chunked_distances_are_bit_identical(monkeypatch, points, columns, batch
     second = _cloud(batch, columns, seed=2, scale=0.05, offset=offset)
     expected = pairwise_sq_distances(first, second)
     assert torch.equal(pointconv._pairwise_sq_distances_chunked(first, second), expected)
-    monkeypatch.setattr(pointconv, "_GEOMETRY_CHUNK_ENTRIES", 3000)  # many ragged blocks
+    monkeypatch.setattr(pointconv, "_GEOMETRY_CHUNK_ENTRIES", 3000)  # many blocks (of the aligned minimum), the last ragged
     assert torch.equal(pointconv._pairwise_sq_distances_chunked(first, second), expected)
     for bandwidth in (0.1, 0.4):
         torch.testing.assert_close(

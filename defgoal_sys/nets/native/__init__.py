@@ -49,7 +49,8 @@ SOURCE = Path(__file__).with_name("pointconv_kernels.c")
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared")
 ENABLE_VARIABLE = "DEFGOAL_SYS_NATIVE"
 CACHE_VARIABLE = "DEFGOAL_SYS_NATIVE_CACHE"
-# Sizes the C code supports (see pointconv_kernels.c).
+# Sizes the C code supports (see pointconv_kernels.c). LANES is the multiple the callers
+# guarantee; the C code works in 16 lanes with AVX-512 and in 8 otherwise.
 MAX_WIDTH = 16
 LANES = 16
 WEIGHT_OUT = 16
@@ -159,6 +160,26 @@ def _library() -> ctypes.CDLL | None:
 def available() -> bool:
     """Whether the compiled kernels can be used in this process."""
     return _library() is not None
+
+
+def cpu_description() -> dict[str, object]:
+    """The CPU model, its widest vector extension and the kernels' lane count (for benchmarks).
+
+    Returns:
+        ``{"cpu_model": str, "vector_isa": "avx512" | "avx2" | "other", "native_lanes": 16 | 8}``
+        (``native_lanes`` is what the C code compiles to with ``-march=native`` here).
+    """
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    flags = set(_cpu_flags().split())
+    isa = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
+    return {"cpu_model": model, "vector_isa": isa, "native_lanes": 16 if isa == "avx512" else 8}
 
 
 def _pointer(tensor: torch.Tensor, dtype: torch.dtype, name: str) -> ctypes._Pointer:

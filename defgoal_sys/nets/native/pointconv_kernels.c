@@ -1,7 +1,8 @@
 /*
  * Compiled inner loops of the PointConv inference fast path (defgoal_sys.nets.pointconv).
  *
- * Plain C with GCC vector extensions (16 float lanes); no Python or torch headers. The
+ * Plain C with GCC vector extensions (VL float lanes: 16 with AVX-512, else 8); no Python
+ * or torch headers. The
  * loader (defgoal_sys/nets/native/__init__.py) builds this file with the system C compiler
  * and calls it through ctypes on contiguous float32 / int64 buffers. Every function
  * computes a value the torch implementation also computes; tests compare the two.
@@ -16,27 +17,37 @@
 #include <stdint.h>
 #include <string.h>
 
-#define LANES 16
+/*
+ * Vector width in float lanes. With AVX-512's 32 registers the 16-lane accumulators of
+ * combine and the MLP blocks stay in registers; with AVX2's 16 (256-bit) registers they
+ * would spill, so there the kernels work 8 lanes at a time. Callers guarantee sizes that
+ * are multiples of 16, which serve both widths.
+ */
+#if defined(__AVX512F__)
+#define VL 16
+#else
+#define VL 8
+#endif
 #define MAX_WIDTH 16
 #define WEIGHT_OUT 16
 
-typedef float v16 __attribute__((vector_size(64), aligned(4)));
-typedef int32_t i16 __attribute__((vector_size(64), aligned(4)));
+typedef float vf __attribute__((vector_size(VL * 4), aligned(4)));
+typedef int32_t vi __attribute__((vector_size(VL * 4), aligned(4)));
 
 /* ---- kNN selection ---------------------------------------------------------------- */
 
-typedef uint32_t u16 __attribute__((vector_size(64), aligned(4)));
+typedef uint32_t vu __attribute__((vector_size(VL * 4), aligned(4)));
 
 /* Candidates left when the bisection stops and sorts them. */
 #define SELECT_CANDIDATES 32
 
-/* Number of keys[0..count) <= bound; count a multiple of 16. */
+/* Number of keys[0..count) <= bound; count a multiple of VL. */
 static inline __attribute__((always_inline)) int64_t count_at_most(const uint32_t *restrict keys, int64_t count,
                                                                     uint32_t bound) {
-  u16 total = {0};
-  for (int64_t j = 0; j < count; j += LANES) total -= (u16)(*(const u16 *)(keys + j) <= bound);
+  vu total = {0};
+  for (int64_t j = 0; j < count; j += VL) total -= (vu)(*(const vu *)(keys + j) <= bound);
   int64_t sum = 0;
-  for (int lane = 0; lane < LANES; lane++) sum += total[lane];
+  for (int lane = 0; lane < VL; lane++) sum += total[lane];
   return sum;
 }
 
@@ -51,13 +62,13 @@ static inline __attribute__((always_inline)) int64_t count_at_most(const uint32_
 int knn_select(const float *restrict rows, int64_t num_rows, int64_t num_columns, int64_t k,
                uint32_t *restrict keys, int64_t *restrict out) {
   if (k < 1 || k > num_columns) return -1;
-  int64_t padded = (num_columns + LANES - 1) / LANES * LANES;
-  int64_t full = num_columns / LANES * LANES;
+  int64_t padded = (num_columns + VL - 1) / VL * VL;
+  int64_t full = num_columns / VL * VL;
   for (int64_t row = 0; row < num_rows; row++) {
     const float *r = rows + row * num_columns;
-    for (int64_t j = 0; j < full; j += LANES) {
-      u16 bits = *(const u16 *)(r + j);
-      *(u16 *)(keys + j) = bits ^ ((u16)((i16)bits >> 31) | 0x80000000u);
+    for (int64_t j = 0; j < full; j += VL) {
+      vu bits = *(const vu *)(r + j);
+      *(vu *)(keys + j) = bits ^ ((vu)((vi)bits >> 31) | 0x80000000u);
     }
     for (int64_t j = full; j < num_columns; j++) {
       uint32_t bits;
@@ -121,7 +132,7 @@ int knn_select(const float *restrict rows, int64_t num_rows, int64_t num_columns
 
 /*
  * A small MLP of Linear -> GroupNorm(1, C) -> ReLU blocks on channels-first (C_in, L)
- * inputs, evaluated 16 neighbours (vector lanes) at a time. `weights[b]` is
+ * inputs, evaluated VL neighbours (vector lanes) at a time. `weights[b]` is
  * (widths[b], in_width_b) row-major, `biases`, `gammas`, `betas` (widths[b]).
  *
  * Once block b's float64 sum and sum of squares over the cloud are known, its GroupNorm(1)
@@ -143,10 +154,10 @@ typedef struct {
 /* out[o] = W x + b for one block (pre-activation), o < width. Inlined with constant sizes
  * (see linear_lanes) so that the loops unroll and the accumulators stay in registers. */
 static inline __attribute__((always_inline)) void linear_fixed(const float *restrict weight, const float *restrict bias,
-                                                              int width, int in_width, const v16 *restrict x,
-                                                              v16 *restrict out) {
+                                                              int width, int in_width, const vf *restrict x,
+                                                              vf *restrict out) {
   for (int o = 0; o < width; o++) {
-    v16 acc = bias[o] + (v16){0};
+    vf acc = bias[o] + (vf){0};
     const float *w = weight + o * in_width;
     for (int i = 0; i < in_width; i++) acc += w[i] * x[i];
     out[o] = acc;
@@ -154,7 +165,7 @@ static inline __attribute__((always_inline)) void linear_fixed(const float *rest
 }
 
 static void linear_lanes(const float *restrict weight, const float *restrict bias, int width, int in_width,
-                         const v16 *restrict x, v16 *restrict out) {
+                         const vf *restrict x, vf *restrict out) {
 #define LINEAR_CASE(W, I) \
   if (width == (W) && in_width == (I)) { linear_fixed(weight, bias, W, I, x, out); return; }
   LINEAR_CASE(8, 3) LINEAR_CASE(8, 8) LINEAR_CASE(16, 8) LINEAR_CASE(16, 1) LINEAR_CASE(8, 16)
@@ -162,15 +173,15 @@ static void linear_lanes(const float *restrict weight, const float *restrict bia
   linear_fixed(weight, bias, width, in_width, x, out);
 }
 
-static inline v16 relu_lanes(v16 value) {
-  const v16 zero = {0};
-  return (v16)((i16)value & (value > zero));
+static inline vf relu_lanes(vf value) {
+  const vf zero = {0};
+  return (vf)((vi)value & (value > zero));
 }
 
-/* Loads lanes [start, start + 16) of a channels-first (channels, L) array. */
+/* Loads lanes [start, start + VL) of a channels-first (channels, L) array. */
 static inline void load_lanes(const float *restrict source, int64_t length, int channels, int64_t start,
-                              v16 *restrict x) {
-  for (int c = 0; c < channels; c++) x[c] = *(const v16 *)(source + c * length + start);
+                              vf *restrict x) {
+  for (int c = 0; c < channels; c++) x[c] = *(const vf *)(source + c * length + start);
 }
 
 /*
@@ -178,12 +189,12 @@ static inline void load_lanes(const float *restrict source, int64_t length, int 
  * the input lanes `x`, then block `blocks`'s raw pre-activations if `blocks` < depth.
  * Returns the last computed vectors (`pre` or one of the buffers).
  */
-static inline const v16 *evaluate(const Mlp *mlp, int blocks, const v16 *x, v16 *restrict buffer_a,
-                                  v16 *restrict buffer_b, v16 *restrict pre) {
-  const v16 *current = x;
+static inline const vf *evaluate(const Mlp *mlp, int blocks, const vf *x, vf *restrict buffer_a,
+                                  vf *restrict buffer_b, vf *restrict pre) {
+  const vf *current = x;
   int in_width = mlp->in_width;
   for (int block = 0; block < blocks; block++) {
-    v16 *target = block % 2 ? buffer_b : buffer_a;
+    vf *target = block % 2 ? buffer_b : buffer_a;
     int width = mlp->widths[block];
     linear_lanes(mlp->folded_weights[block], mlp->folded_biases[block], width, in_width, current, target);
     for (int o = 0; o < width; o++) target[o] = relu_lanes(target[o]);
@@ -218,19 +229,19 @@ static void fold_block(Mlp *mlp, int block, double sum, double sum_sq, double co
  * neighbours would not fit the CPU cache).
  */
 static void mlp_fold(Mlp *mlp, const float *restrict input, int64_t length) {
-  v16 x[MAX_WIDTH], buffer_a[MAX_WIDTH], buffer_b[MAX_WIDTH], pre[MAX_WIDTH];
+  vf x[MAX_WIDTH], buffer_a[MAX_WIDTH], buffer_b[MAX_WIDTH], pre[MAX_WIDTH];
   for (int block = 0; block < mlp->depth; block++) {
     int width = mlp->widths[block];
     double sum = 0.0, sum_sq = 0.0;
-    for (int64_t start = 0; start < length; start += LANES) {
+    for (int64_t start = 0; start < length; start += VL) {
       load_lanes(input, length, mlp->in_width, start, x);
-      const v16 *values = evaluate(mlp, block, x, buffer_a, buffer_b, pre);
-      v16 lane_sum = {0}, lane_sq = {0};
+      const vf *values = evaluate(mlp, block, x, buffer_a, buffer_b, pre);
+      vf lane_sum = {0}, lane_sq = {0};
       for (int o = 0; o < width; o++) {
         lane_sum += values[o];
         lane_sq += values[o] * values[o];
       }
-      for (int lane = 0; lane < LANES; lane++) {
+      for (int lane = 0; lane < VL; lane++) {
         sum += lane_sum[lane];
         sum_sq += lane_sq[lane];
       }
@@ -276,25 +287,25 @@ int neighbour_weights(const float *restrict relative, const float *restrict dens
   Mlp wn, dn;
   if (mlp_init(&wn, wn_depth, 3, wn_widths, wn_weights, wn_biases, wn_gammas, wn_betas, wn_eps) ||
       mlp_init(&dn, dn_depth, 1, dn_widths, dn_weights, dn_biases, dn_gammas, dn_betas, dn_eps) ||
-      wn_widths[wn_depth - 1] != WEIGHT_OUT || length < 1 || length % LANES)
+      wn_widths[wn_depth - 1] != WEIGHT_OUT || length < 1 || length % VL)
     return -1;
   mlp_fold(&wn, relative, length);
   mlp_fold(&dn, density, length);
   int dn_width = dn_widths[dn_depth - 1];
-  v16 x[MAX_WIDTH], buffer_a[MAX_WIDTH], buffer_b[MAX_WIDTH];
-  for (int64_t start = 0; start < length; start += LANES) {
+  vf x[MAX_WIDTH], buffer_a[MAX_WIDTH], buffer_b[MAX_WIDTH];
+  for (int64_t start = 0; start < length; start += VL) {
     load_lanes(density, length, 1, start, x);
-    const v16 *hidden = evaluate(&dn, dn_depth, x, buffer_a, buffer_b, NULL);
-    v16 logit = dn_out_bias + (v16){0};
+    const vf *hidden = evaluate(&dn, dn_depth, x, buffer_a, buffer_b, NULL);
+    vf logit = dn_out_bias + (vf){0};
     for (int i = 0; i < dn_width; i++) logit += dn_out_weight[i] * hidden[i];
-    v16 scale;
-    for (int lane = 0; lane < LANES; lane++) scale[lane] = 1.0f / (1.0f + expf(-logit[lane]));
+    vf scale;
+    for (int lane = 0; lane < VL; lane++) scale[lane] = 1.0f / (1.0f + expf(-logit[lane]));
     load_lanes(relative, length, 3, start, x);
-    const v16 *weights = evaluate(&wn, wn_depth, x, buffer_a, buffer_b, NULL);
-    v16 block[WEIGHT_OUT];
+    const vf *weights = evaluate(&wn, wn_depth, x, buffer_a, buffer_b, NULL);
+    vf block[WEIGHT_OUT];
     for (int o = 0; o < WEIGHT_OUT; o++) block[o] = weights[o] * scale;
     float *target = out + start * WEIGHT_OUT; /* neighbour-major: (L, WEIGHT_OUT) */
-    for (int lane = 0; lane < LANES; lane++)
+    for (int lane = 0; lane < VL; lane++)
       for (int o = 0; o < WEIGHT_OUT; o++) target[lane * WEIGHT_OUT + o] = block[o][lane];
   }
   return 0;
@@ -302,35 +313,48 @@ int neighbour_weights(const float *restrict relative, const float *restrict dens
 
 /* ---- Weighted neighbour sum ---------------------------------------------------------- */
 
-#define REP16(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7) X(8) X(9) X(10) X(11) X(12) X(13) X(14) X(15)
+#define REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
+#define REP16(X) REP8(X) X(8) X(9) X(10) X(11) X(12) X(13) X(14) X(15)
+/* Weight columns accumulated per pass over a centroid's neighbours: all 16 with AVX-512;
+ * two passes of 8 with AVX2, so that the accumulators, the row and the broadcast weight
+ * fit its 16 vector registers. */
+#if VL == 16
+#define WEIGHT_PASS 16
+#define REP_PASS REP16
+#else
+#define WEIGHT_PASS 8
+#define REP_PASS REP8
+#endif
 
 /*
  * combined[s, w, c] = sum_k weights[s K + k, w] * relu(points[index[s, k], c] + shift[s, c]).
- * Requires channels % 16 == 0 and W == 16. Returns 0, or -1 on unsupported sizes.
+ * Requires channels % VL == 0 and W == 16. Returns 0, or -1 on unsupported sizes.
  */
 int combine(const float *restrict points, const float *restrict shift, const int64_t *restrict index,
             const float *restrict weights, int64_t num_centroids, int64_t group_size, int64_t channels,
             float *restrict out) {
-  if (channels % LANES) return -1;
-  const v16 zero = {0};
+  if (channels % VL) return -1;
+  const vf zero = {0};
   for (int64_t s = 0; s < num_centroids; s++) {
     const int64_t *neighbours = index + s * group_size;
     const float *weight_row = weights + s * group_size * WEIGHT_OUT;
-    for (int64_t block = 0; block < channels; block += LANES) {
-#define DECLARE(w) v16 acc##w = zero;
-      REP16(DECLARE)
+    for (int64_t block = 0; block < channels; block += VL) {
       /* Typed vector loads and stores (the vector types are declared 4-byte aligned): taking
        * the accumulators' addresses (memcpy) would keep them in memory instead of registers. */
-      const v16 centroid_shift = *(const v16 *)(shift + s * channels + block);
-      for (int64_t k = 0; k < group_size; k++) {
-        v16 row = relu_lanes(*(const v16 *)(points + neighbours[k] * channels + block) + centroid_shift);
-        const float *w = weight_row + k * WEIGHT_OUT;
+      const vf centroid_shift = *(const vf *)(shift + s * channels + block);
+      for (int pass = 0; pass < WEIGHT_OUT; pass += WEIGHT_PASS) {
+#define DECLARE(w) vf acc##w = zero;
+        REP_PASS(DECLARE)
+        for (int64_t k = 0; k < group_size; k++) {
+          vf row = relu_lanes(*(const vf *)(points + neighbours[k] * channels + block) + centroid_shift);
+          const float *w = weight_row + k * WEIGHT_OUT + pass;
 #define ACCUMULATE(i) acc##i += w[i] * row;
-        REP16(ACCUMULATE)
+          REP_PASS(ACCUMULATE)
+        }
+        float *target = out + s * WEIGHT_OUT * channels + pass * channels + block;
+#define STORE(i) *(vf *)(target + (i) * channels) = acc##i;
+        REP_PASS(STORE)
       }
-      float *target = out + s * WEIGHT_OUT * channels + block;
-#define STORE(i) *(v16 *)(target + (i) * channels) = acc##i;
-      REP16(STORE)
     }
   }
   return 0;
@@ -339,25 +363,25 @@ int combine(const float *restrict points, const float *restrict shift, const int
 /*
  * Sum and sum of squares of every x = points[index[s, k], c] - offsets[s, c] over all s, k, c
  * (the first PointConv layer's GroupNorm statistics): float32 per centroid, float64 across
- * centroids, written to result[0] and result[1]. Requires channels % 16 == 0. Returns 0, or
+ * centroids, written to result[0] and result[1]. Requires channels % VL == 0. Returns 0, or
  * -1 on unsupported sizes.
  */
 int group_statistics(const float *restrict points, const float *restrict offsets, const int64_t *restrict index,
                      int64_t num_centroids, int64_t group_size, int64_t channels, double *restrict result) {
-  if (channels % LANES) return -1;
+  if (channels % VL) return -1;
   double sum = 0.0, sum_sq = 0.0;
   for (int64_t s = 0; s < num_centroids; s++) {
     const int64_t *neighbours = index + s * group_size;
-    v16 lane_sum = {0}, lane_sq = {0};
-    for (int64_t block = 0; block < channels; block += LANES) {
-      const v16 offset = *(const v16 *)(offsets + s * channels + block);
+    vf lane_sum = {0}, lane_sq = {0};
+    for (int64_t block = 0; block < channels; block += VL) {
+      const vf offset = *(const vf *)(offsets + s * channels + block);
       for (int64_t k = 0; k < group_size; k++) {
-        v16 value = *(const v16 *)(points + neighbours[k] * channels + block) - offset;
+        vf value = *(const vf *)(points + neighbours[k] * channels + block) - offset;
         lane_sum += value;
         lane_sq += value * value;
       }
     }
-    for (int lane = 0; lane < LANES; lane++) {
+    for (int lane = 0; lane < VL; lane++) {
       sum += lane_sum[lane];
       sum_sq += lane_sq[lane];
     }
