@@ -299,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     todo = [pair for pair in plan if pair not in done]
     LOGGER.info("%d episodes done, %d to run (%d variants x %d seeds)", len(done), len(todo), len(variants), len(seeds))
     goal_pipelines = {}
-    for variant, seed in tqdm(todo, desc="evaluate retraction", unit="episode"):
+    for variant, seed in tqdm(todo, desc=f"evaluate {args.task}", unit="episode"):
         record = test.get(seed)
         reference = np.asarray(record.final_object_cloud, np.float32)
         if variant == "scripted":
