@@ -25,8 +25,9 @@ a freshly initialised one; timings hardly depend on the weights).
   outputs, ``available`` (false when the kernels could not be built: both then run torch).
   Cases ``net_only`` and ``pipeline_presampled`` as above.
 * ``native_part``: each compiled kernel (``knn_select`` on 512 x 512 distances with
-  k = 32, ``neighbour_weights`` on 16,384 neighbours, ``combine`` with 64 channels; the
-  shipped network's first layer) beside the torch/NumPy code it replaces, same run.
+  k = 32, ``neighbour_weights`` on 16,384 neighbours, ``combine`` with 64 channels,
+  ``inverse_density`` on 512 x 512 distances; the shipped network's first layer) beside
+  the torch/NumPy code it replaces, same run.
 * ``first_call``: wall time of the first ``predict`` after loading, in a fresh process per
   path (no compilation or caches are involved; the first call pays one-off allocations).
 * ``pipeline_inference``: :class:`GoalPredictorPipeline.predict` on raw clouds (3,000-point
@@ -68,7 +69,13 @@ from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, CLOU
 from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
 from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
 from defgoal_sys.nets import native
-from defgoal_sys.nets.pointconv import native_kernels, pairwise_sq_distances, reference_inference, smallest_indices
+from defgoal_sys.nets.pointconv import (
+    _inverse_kernel_density_chunked,
+    native_kernels,
+    pairwise_sq_distances,
+    reference_inference,
+    smallest_indices,
+)
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.nets.synthetic import box_surface_points
 from defgoal_sys.nets.training import GoalDataset
@@ -335,6 +342,10 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
                 lambda: layer.weight_net(relative[None]) * layer.density_net(density.view(1, 1, -1)),
             ),
             "combine": (lambda: native.combine(points, shift, index, neighbour_weights, combined), torch_combine),
+            "inverse_density": (
+                lambda: native.inverse_density(rows, layer.config.bandwidth),
+                lambda: _inverse_kernel_density_chunked(rows[None], layer.config.bandwidth),
+            ),
         }
         for name, (compiled, replaced) in parts.items():
             torch_path = measure(replaced, repeats)

@@ -52,7 +52,8 @@ batched implementation above stays the reference path: training (autograd) alway
 it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
 
 **Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
-is present), the fast path hands four steps to it: the kNN selection (the same sets, ties
+is present), the fast path hands five steps to it: the inverse densities (a vectorised
+``exp`` fused with the scaling, clamp and mean), the kNN selection (the same sets, ties
 broken by the lower index, members in another order), the weight net times the density
 net in one call, the first layer's GroupNorm sums, and the weighted sum over each group
 (gathering, shifting and rectifying the neighbours' features on the fly, without the
@@ -548,7 +549,8 @@ class PointConvSetAbstraction(nn.Module):
         """:meth:`geometry` for no-grad CPU float32 inference, with the same grouping.
 
         Distances and densities come from the chunked helpers (distances bit-identical,
-        so the kNN sets are the same), FPS calls the same compiled kernel per cloud without
+        so the kNN sets are the same; with the compiled kernels the densities come from
+        :func:`~defgoal_sys.nets.native.inverse_density`, equal to a few float32 ulp), FPS calls the same compiled kernel per cloud without
         re-validating, and the centroid rows and sub-matrix are gathered into reused
         buffers (:func:`_scratch`). The returned distance matrix is such a buffer, valid
         until the next fast-path layer of that size runs; the encoder only hands it to the
@@ -568,7 +570,13 @@ class PointConvSetAbstraction(nn.Module):
             batch_size, num_points, _ = xyz.shape
             if sq_distances is None:
                 sq_distances = _pairwise_sq_distances_chunked(xyz, xyz, name=f"sq_{num_points}")
-            inverse_density = _inverse_kernel_density_chunked(sq_distances, self.config.bandwidth)
+            native_kernels_on = self.use_native and native.available()
+            if native_kernels_on:
+                inverse_density = torch.empty(batch_size, num_points)
+                for item in range(batch_size):
+                    native.inverse_density(sq_distances[item], self.config.bandwidth, out=inverse_density[item])
+            else:
+                inverse_density = _inverse_kernel_density_chunked(sq_distances, self.config.bandwidth)
             centroid_index = None
             new_xyz, centroid_rows, next_sq = xyz, sq_distances, sq_distances
             npoint = self.config.npoint
@@ -584,8 +592,7 @@ class PointConvSetAbstraction(nn.Module):
                 for item in range(batch_size):
                     torch.index_select(sq_distances[item], 0, centroid_index[item], out=centroid_rows[item])
                     torch.index_select(centroid_rows[item], 1, centroid_index[item], out=next_sq[item])
-            native_selection = self.use_native and native.available()
-            geometry = self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density, native_selection)
+            geometry = self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density, native_kernels_on)
             return geometry, next_sq
 
     def _fast_geometry_applies(self, xyz: torch.Tensor) -> bool:

@@ -18,7 +18,7 @@ from torch import nn
 from defgoal_sys.nets import native
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import materialise_and_initialise, meta_construction
-from defgoal_sys.nets.pointconv import PointConvSetAbstraction
+from defgoal_sys.nets.pointconv import PointConvSetAbstraction, inverse_kernel_density, pairwise_sq_distances
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -117,6 +117,27 @@ def test_combine_matches_torch(centroids, group, channels):
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize(("points", "columns", "bandwidth"), [(1024, 1024, 0.1), (512, 512, 0.4), (37, 203, 0.02)])
+def test_inverse_density_matches_torch(points, columns, bandwidth):
+    generator = torch.Generator().manual_seed(points)
+    rows = 0.05 * torch.randn(1, points, 3, generator=generator)
+    cloud = 0.05 * torch.randn(1, columns, 3, generator=generator)
+    sq_distances = pairwise_sq_distances(rows, cloud)  # (1, R, M); 203 columns leave a scalar tail
+    expected = inverse_kernel_density(sq_distances, bandwidth)[0]
+    got = native.inverse_density(sq_distances[0].contiguous(), bandwidth)
+    torch.testing.assert_close(got, expected, rtol=1e-6, atol=0)
+
+
+def test_inverse_density_exp_is_accurate_over_the_clamped_range():
+    # One column per row: the result is 1 / exp(max(-d, -80)) with factor -1 (h = 1/sqrt(2)).
+    exponents = torch.linspace(-80.0, 0.0, 200_001)
+    got = native.inverse_density((-exponents).reshape(-1, 1).contiguous(), 2.0 ** -0.5).double()
+    expected = torch.exp(-exponents.double())
+    assert float(((got - expected).abs() / expected).max()) < 3e-7  # a few float32 ulp
+    below = native.inverse_density(torch.tensor([[1e4]]), 2.0 ** -0.5)  # clamped at exp(-80)
+    assert float(below) == pytest.approx(float(torch.exp(torch.tensor(80.0, dtype=torch.float64))), rel=1e-6)
+
+
 @pytest.mark.parametrize(
     ("config", "in_channels"),
     [
@@ -169,6 +190,12 @@ def test_kernels_reject_bad_buffers():
         native.knn_select(torch.zeros(5, 3).t(), 2)
     with pytest.raises(ValueError, match="inconsistent shapes"):
         native.group_statistics(torch.zeros(10, 16), torch.zeros(3, 16), torch.zeros(2, 4, dtype=torch.int64))
+    with pytest.raises(ValueError, match=r"expected \(R, M\) distances"):
+        native.inverse_density(torch.zeros(4), 0.1)
+    with pytest.raises(ValueError, match="bandwidth > 0"):
+        native.inverse_density(torch.zeros(4, 4), 0.0)
+    with pytest.raises(ValueError, match="contiguous CPU"):
+        native.inverse_density(torch.zeros(4, 4, dtype=torch.float64), 0.1)
 
 
 def _run(code: str, **environment: str) -> subprocess.CompletedProcess:

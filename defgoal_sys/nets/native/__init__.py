@@ -1,6 +1,6 @@
 """Compiled PointConv inner loops (``pointconv_kernels.c``), built on first use and cached.
 
-The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls four kernels through
+The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls five kernels through
 ``ctypes`` when they are available, and its torch/NumPy implementation otherwise:
 
 * :func:`knn_select` -- the ``k`` smallest entries of every row (the kNN grouping), ties
@@ -10,6 +10,8 @@ The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls four kernels 
 * :func:`combine` -- ``sum_k weights * relu(points[index] + shift)`` per centroid.
 * :func:`group_statistics` -- sum and sum of squares of ``points[index] - offsets`` (the
   first layer's GroupNorm statistics).
+* :func:`inverse_density` -- the inverse Gaussian kernel density of every row of squared
+  distances (a vectorised ``exp``, fused with the scaling, clamp and mean).
 
 Build: the C file is compiled with the system C compiler (``$CC``, else ``cc``) as
 ``-O3 -march=native -mprefer-vector-width=512 -fPIC -shared`` into a cache directory
@@ -154,6 +156,8 @@ def _library() -> ctypes.CDLL | None:
     library.group_statistics.argtypes = [_FLOAT_P, _FLOAT_P, _INT64_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
                                          _DOUBLE_P]
     library.group_statistics.restype = ctypes.c_int
+    library.inverse_density.argtypes = [_FLOAT_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_float, _FLOAT_P]
+    library.inverse_density.restype = ctypes.c_int
     return library
 
 
@@ -379,3 +383,35 @@ def group_statistics(points: torch.Tensor, offsets: torch.Tensor, index: torch.T
     )
     _check(status, "group_statistics")
     return float(result[0]), float(result[1])
+
+
+def inverse_density(sq_distances: torch.Tensor, bandwidth: float, out: torch.Tensor | None = None) -> torch.Tensor:
+    """``1 / mean_j exp(max(-d_ij / (2 h^2), -80))`` for every row of squared distances.
+
+    The same function as :func:`defgoal_sys.nets.pointconv.inverse_kernel_density` (its
+    clamp included), to a few float32 ulp: the kernel's ``exp`` is a polynomial, not
+    libm's.
+
+    Args:
+        sq_distances: ``(R, M)`` contiguous float32 squared distances, no NaN.
+        bandwidth: Kernel bandwidth ``h`` (units of the coordinates), > 0.
+        out: Optional contiguous ``(R,)`` float32 result buffer.
+
+    Returns:
+        ``(R,)`` inverse densities, in ``[1, M]``.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    if sq_distances.ndim != 2 or sq_distances.shape[1] < 1 or not bandwidth > 0:
+        raise ValueError(f"inverse_density: expected (R, M) distances with M >= 1 and a bandwidth > 0, got "
+                         f"{tuple(sq_distances.shape)} and {bandwidth}")
+    if out is None:
+        out = torch.empty(sq_distances.shape[0])
+    if out.shape != (sq_distances.shape[0],):
+        raise ValueError(f"inverse_density: expected out ({sq_distances.shape[0]},), got {tuple(out.shape)}")
+    status = library.inverse_density(_pointer(sq_distances, torch.float32, "sq_distances"), sq_distances.shape[0],
+                                     sq_distances.shape[1], -0.5 / (bandwidth * bandwidth),
+                                     _pointer(out, torch.float32, "out"))
+    _check(status, "inverse_density")
+    return out

@@ -390,3 +390,61 @@ int group_statistics(const float *restrict points, const float *restrict offsets
   result[1] = sum_sq;
   return 0;
 }
+
+/* ---- Inverse kernel density ------------------------------------------------------------ */
+
+/*
+ * exp(x) for x in [-80, 0], VL lanes: x = n ln2 + r with |r| <= ln2 / 2 (n rounded to
+ * nearest by adding and subtracting 1.5 * 2^23; ln2 split into a high part exact in
+ * float and a low part), a degree-7 Taylor polynomial for exp(r) (truncation under 3e-9
+ * relative), times 2^n built in the exponent bits (n >= -116: a normal float). Within a
+ * few ulp of the correctly rounded value on that range (tests compare with torch.exp).
+ */
+static inline vf exp_lanes(vf x) {
+  const vf zero = {0};
+  const vf shifter = zero + 12582912.0f;
+  vf n = (x * 1.44269504088896341f + shifter) - shifter;
+  vf r = x - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  vf p = zero + (1.0f / 5040.0f);
+  p = p * r + (1.0f / 720.0f);
+  p = p * r + (1.0f / 120.0f);
+  p = p * r + (1.0f / 24.0f);
+  p = p * r + (1.0f / 6.0f);
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  return p * (vf)bits;
+}
+
+/*
+ * out[r] = M / sum_j exp(max(factor * rows[r, j], -80)) for every row of `rows` (R, M):
+ * the inverse Gaussian kernel density (factor = -1 / (2 h^2), rows the squared
+ * distances). Float32 lane sums, as torch's mean. Returns 0, or -1 on bad sizes.
+ */
+int inverse_density(const float *restrict rows, int64_t num_rows, int64_t num_columns, float factor,
+                    float *restrict out) {
+  if (num_rows < 0 || num_columns < 1) return -1;
+  const vf zero = {0};
+  const vf floor_value = zero + -80.0f;
+  int64_t full = num_columns / VL * VL;
+  for (int64_t row = 0; row < num_rows; row++) {
+    const float *values = rows + row * num_columns;
+    vf total = zero;
+    for (int64_t j = 0; j < full; j += VL) {
+      vf x = *(const vf *)(values + j) * factor;
+      vi keep = x > floor_value;
+      x = (vf)(((vi)x & keep) | ((vi)floor_value & ~keep));
+      total += exp_lanes(x);
+    }
+    float sum = 0.0f;
+    for (int lane = 0; lane < VL; lane++) sum += total[lane];
+    for (int64_t j = full; j < num_columns; j++) {
+      float x = values[j] * factor;
+      sum += expf(x > -80.0f ? x : -80.0f);
+    }
+    out[row] = (float)num_columns / sum;
+  }
+  return 0;
+}
