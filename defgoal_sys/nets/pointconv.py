@@ -52,10 +52,10 @@ batched implementation above stays the reference path: training (autograd) alway
 it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
 
 **Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
-is present), the fast path hands five steps to it: the inverse densities (a vectorised
+is present), the fast path hands six steps to it: the inverse densities (a vectorised
 ``exp`` fused with the scaling, clamp and mean), the kNN selection (the same sets, ties
-broken by the lower index, members in another order), the weight net times the density
-net in one call, the first layer's GroupNorm sums, and the weighted sum over each group
+broken by the lower index, members in another order) and each group's relative
+coordinates and densities, the weight net times the density net in one call, the first layer's GroupNorm sums, and the weighted sum over each group
 (gathering, shifting and rectifying the neighbours' features on the fly, without the
 ``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
@@ -525,15 +525,23 @@ class PointConvSetAbstraction(nn.Module):
             inverse_density: ``(B, N)`` inverse kernel density of every point.
             native_selection: Select the kNN with :func:`defgoal_sys.nets.native.knn_select`
                 (the same sets, ties broken by the lower index) instead of
-                :func:`smallest_indices`.
+                :func:`smallest_indices`, and gather the groups with
+                :func:`defgoal_sys.nets.native.group_geometry` (bit-identical).
         """
         if native_selection:
             k = self.config.k
-            neighbour_index = torch.empty(*centroid_rows.shape[:2], k, dtype=torch.int64)
-            for item in range(centroid_rows.shape[0]):
+            batch_size, num_centroids = centroid_rows.shape[:2]
+            neighbour_index = torch.empty(batch_size, num_centroids, k, dtype=torch.int64)
+            relative = torch.empty(batch_size, num_centroids, k, 3)
+            density_input = torch.empty(batch_size, num_centroids, k, 1)
+            for item in range(batch_size):
                 native.knn_select(centroid_rows[item], k, out=neighbour_index[item])
-        else:
-            neighbour_index = smallest_indices(centroid_rows, self.config.k)
+                native.group_geometry(xyz[item].contiguous(), new_xyz[item].contiguous(), neighbour_index[item],
+                                      inverse_density[item].contiguous(), relative[item],
+                                      density_input[item].view(num_centroids, k))
+            return LayerGeometry(new_xyz=new_xyz, centroid_index=centroid_index, neighbour_index=neighbour_index,
+                                 relative_xyz=relative, density_input=density_input)
+        neighbour_index = smallest_indices(centroid_rows, self.config.k)
         grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
         return LayerGeometry(
             new_xyz=new_xyz,

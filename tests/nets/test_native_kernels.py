@@ -128,6 +128,19 @@ def test_inverse_density_matches_torch(points, columns, bandwidth):
     torch.testing.assert_close(got, expected, rtol=1e-6, atol=0)
 
 
+def test_group_geometry_is_bit_identical_to_torch():
+    generator = torch.Generator().manual_seed(9)
+    xyz = torch.randn(300, 3, generator=generator) * 0.05 + 0.2
+    new_xyz = xyz[torch.randperm(300, generator=generator)[:40]].contiguous()
+    index = torch.randint(0, 300, (40, 32), generator=generator)
+    inverse_density = torch.rand(300, generator=generator) * 10 + 1
+    relative, density_input = torch.empty(40, 32, 3), torch.empty(40, 32)
+    native.group_geometry(xyz, new_xyz, index, inverse_density, relative, density_input)
+    grouped = inverse_density[index]
+    assert torch.equal(relative, xyz[index] - new_xyz.unsqueeze(1))
+    assert torch.equal(density_input, grouped / grouped.amax(-1, keepdim=True))
+
+
 def test_inverse_density_exp_is_accurate_over_the_clamped_range():
     # One column per row: the result is 1 / exp(max(-d, -80)) with factor -1 (h = 1/sqrt(2)).
     exponents = torch.linspace(-80.0, 0.0, 200_001)
@@ -196,6 +209,9 @@ def test_kernels_reject_bad_buffers():
         native.inverse_density(torch.zeros(4, 4), 0.0)
     with pytest.raises(ValueError, match="contiguous CPU"):
         native.inverse_density(torch.zeros(4, 4, dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match="group_geometry: inconsistent shapes"):
+        native.group_geometry(torch.zeros(10, 3), torch.zeros(2, 3), torch.zeros(2, 4, dtype=torch.int64),
+                              torch.ones(9), torch.empty(2, 4, 3), torch.empty(2, 4))
 
 
 def _run(code: str, **environment: str) -> subprocess.CompletedProcess:

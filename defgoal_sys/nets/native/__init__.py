@@ -1,6 +1,6 @@
 """Compiled PointConv inner loops (``pointconv_kernels.c``), built on first use and cached.
 
-The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls five kernels through
+The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls six kernels through
 ``ctypes`` when they are available, and its torch/NumPy implementation otherwise:
 
 * :func:`knn_select` -- the ``k`` smallest entries of every row (the kNN grouping), ties
@@ -12,6 +12,8 @@ The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls five kernels 
   first layer's GroupNorm statistics).
 * :func:`inverse_density` -- the inverse Gaussian kernel density of every row of squared
   distances (a vectorised ``exp``, fused with the scaling, clamp and mean).
+* :func:`group_geometry` -- each group's coordinates relative to its centroid and its
+  densities over the group maximum (bit-identical to the torch code).
 
 Build: the C file is compiled with the system C compiler (``$CC``, else ``cc``) as
 ``-O3 -march=native -mprefer-vector-width=512 -fPIC -shared`` into a cache directory
@@ -158,6 +160,9 @@ def _library() -> ctypes.CDLL | None:
     library.group_statistics.restype = ctypes.c_int
     library.inverse_density.argtypes = [_FLOAT_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_float, _FLOAT_P]
     library.inverse_density.restype = ctypes.c_int
+    library.group_geometry.argtypes = [_FLOAT_P, _FLOAT_P, _INT64_P, _FLOAT_P, ctypes.c_int64, ctypes.c_int64,
+                                       _FLOAT_P, _FLOAT_P]
+    library.group_geometry.restype = ctypes.c_int
     return library
 
 
@@ -415,3 +420,39 @@ def inverse_density(sq_distances: torch.Tensor, bandwidth: float, out: torch.Ten
                                      _pointer(out, torch.float32, "out"))
     _check(status, "inverse_density")
     return out
+
+
+def group_geometry(xyz: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor, inverse_density: torch.Tensor,
+                   relative: torch.Tensor, density_input: torch.Tensor) -> None:
+    """Relative coordinates and normalised densities of every kNN group, into the buffers.
+
+    ``relative[s, k] = xyz[index[s, k]] - new_xyz[s]`` and ``density_input[s, k] =
+    inverse_density[index[s, k]] / max_k' inverse_density[index[s, k']]``: the same float
+    operations as the torch code, so bit-identical.
+
+    Args:
+        xyz: ``(N, 3)`` contiguous float32 layer input coordinates.
+        new_xyz: ``(S, 3)`` contiguous float32 centroids.
+        index: ``(S, K)`` contiguous int64 indices into ``N`` (not checked, as in :func:`combine`).
+        inverse_density: ``(N,)`` contiguous float32, > 0.
+        relative: ``(S, K, 3)`` contiguous float32 result buffer.
+        density_input: ``(S, K)`` contiguous float32 result buffer.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_centroids, group_size = index.shape
+    if (xyz.ndim != 2 or xyz.shape[1] != 3 or new_xyz.shape != (num_centroids, 3)
+            or inverse_density.shape != (xyz.shape[0],) or relative.shape != (num_centroids, group_size, 3)
+            or density_input.shape != (num_centroids, group_size) or group_size < 1):
+        raise ValueError(f"group_geometry: inconsistent shapes xyz {tuple(xyz.shape)}, new_xyz "
+                         f"{tuple(new_xyz.shape)}, index {tuple(index.shape)}, inverse_density "
+                         f"{tuple(inverse_density.shape)}, relative {tuple(relative.shape)}, density_input "
+                         f"{tuple(density_input.shape)}")
+    status = library.group_geometry(
+        _pointer(xyz, torch.float32, "xyz"), _pointer(new_xyz, torch.float32, "new_xyz"),
+        _pointer(index, torch.int64, "index"), _pointer(inverse_density, torch.float32, "inverse_density"),
+        num_centroids, group_size, _pointer(relative, torch.float32, "relative"),
+        _pointer(density_input, torch.float32, "density_input"),
+    )
+    _check(status, "group_geometry")

@@ -448,3 +448,36 @@ int inverse_density(const float *restrict rows, int64_t num_rows, int64_t num_co
   }
   return 0;
 }
+
+/* ---- Group geometry --------------------------------------------------------------------- */
+
+/*
+ * For every centroid s and neighbour k (j = index[s, k]):
+ *   relative[s, k, :] = xyz[j, :] - new_xyz[s, :]
+ *   density_input[s, k] = inverse_density[j] / max_k' inverse_density[index[s, k']]
+ * The same float operations as the torch code (one subtraction, one division), so the
+ * results are bit-identical. Returns 0, or -1 on bad sizes.
+ */
+int group_geometry(const float *restrict xyz, const float *restrict new_xyz, const int64_t *restrict index,
+                   const float *restrict inverse_density, int64_t num_centroids, int64_t group_size,
+                   float *restrict relative, float *restrict density_input) {
+  if (num_centroids < 0 || group_size < 1) return -1;
+  for (int64_t s = 0; s < num_centroids; s++) {
+    const int64_t *neighbours = index + s * group_size;
+    const float *centre = new_xyz + 3 * s;
+    float *rel = relative + 3 * s * group_size;
+    float *dens = density_input + s * group_size;
+    float largest = -INFINITY;
+    for (int64_t k = 0; k < group_size; k++) {
+      const float *point = xyz + 3 * neighbours[k];
+      rel[3 * k] = point[0] - centre[0];
+      rel[3 * k + 1] = point[1] - centre[1];
+      rel[3 * k + 2] = point[2] - centre[2];
+      float value = inverse_density[neighbours[k]];
+      dens[k] = value;
+      largest = value > largest ? value : largest;
+    }
+    for (int64_t k = 0; k < group_size; k++) dens[k] = dens[k] / largest;
+  }
+  return 0;
+}
