@@ -54,9 +54,9 @@ it, and :func:`reference_inference` selects it for inference (benchmarks, tests)
 **Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
 is present), the fast path hands six steps to it: the inverse densities (a vectorised
 ``exp`` fused with the scaling, clamp and mean), the kNN selection (the same sets, ties
-broken by the lower index, members in another order) and each group's relative
-coordinates and densities, the weight net times the density net in one call, the first layer's GroupNorm sums, and the weighted sum over each group
-(gathering, shifting and rectifying the neighbours' features on the fly, without the
+broken by the lower index, members in another order), each group's relative coordinates
+and densities, the weight net times the density net in one call, the first layer's
+GroupNorm sums, and the weighted sum over each group (gathering, shifting and rectifying the neighbours' features on the fly, without the
 ``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
 :func:`native_kernels`, keeps the torch implementation.
@@ -514,7 +514,7 @@ class PointConvSetAbstraction(nn.Module):
 
     def _grouping(self, xyz: torch.Tensor, new_xyz: torch.Tensor, centroid_index: torch.Tensor | None,
                   centroid_rows: torch.Tensor, inverse_density: torch.Tensor,
-                  native_selection: bool = False) -> LayerGeometry:
+                  use_kernels: bool = False) -> LayerGeometry:
         """kNN groups of the centroids and their relative coordinates and densities.
 
         Args:
@@ -523,12 +523,12 @@ class PointConvSetAbstraction(nn.Module):
             centroid_index: ``(B, S)`` centroid indices, or ``None`` when every point is one.
             centroid_rows: ``(B, S, N)`` squared distances of the centroids to every point.
             inverse_density: ``(B, N)`` inverse kernel density of every point.
-            native_selection: Select the kNN with :func:`defgoal_sys.nets.native.knn_select`
+            use_kernels: Select the kNN with :func:`defgoal_sys.nets.native.knn_select`
                 (the same sets, ties broken by the lower index) instead of
                 :func:`smallest_indices`, and gather the groups with
                 :func:`defgoal_sys.nets.native.group_geometry` (bit-identical).
         """
-        if native_selection:
+        if use_kernels:
             k = self.config.k
             batch_size, num_centroids = centroid_rows.shape[:2]
             neighbour_index = torch.empty(batch_size, num_centroids, k, dtype=torch.int64)
@@ -558,8 +558,8 @@ class PointConvSetAbstraction(nn.Module):
 
         Distances and densities come from the chunked helpers (distances bit-identical,
         so the kNN sets are the same; with the compiled kernels the densities come from
-        :func:`~defgoal_sys.nets.native.inverse_density`, equal to a few float32 ulp), FPS calls the same compiled kernel per cloud without
-        re-validating, and the centroid rows and sub-matrix are gathered into reused
+        :func:`~defgoal_sys.nets.native.inverse_density`, equal to a few float32 ulp),
+        FPS calls the same compiled kernel per cloud without re-validating, and the centroid rows and sub-matrix are gathered into reused
         buffers (:func:`_scratch`). The returned distance matrix is such a buffer, valid
         until the next fast-path layer of that size runs; the encoder only hands it to the
         next layer.

@@ -69,14 +69,19 @@ def _compiler() -> str | None:
     return shutil.which(compiler)
 
 
-def _cpu_flags() -> str:
+def _cpuinfo_value(key: str) -> str | None:
+    """The first ``key : value`` line's value in ``/proc/cpuinfo``, or ``None``."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
+            if line.startswith(key):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor()
+    return None
+
+
+def _cpu_flags() -> str:
+    return _cpuinfo_value("flags") or platform.processor()
 
 
 def cache_dir() -> Path:
@@ -178,14 +183,7 @@ def cpu_description() -> dict[str, object]:
         ``{"cpu_model": str, "vector_isa": "avx512" | "avx2" | "other", "native_lanes": 16 | 8}``
         (``native_lanes`` is what the C code compiles to with ``-march=native`` here).
     """
-    model = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    model = _cpuinfo_value("model name") or platform.processor() or "unknown"
     flags = set(_cpu_flags().split())
     isa = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
     return {"cpu_model": model, "vector_isa": isa, "native_lanes": 16 if isa == "avx512" else 8}
