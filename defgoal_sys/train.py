@@ -22,8 +22,9 @@ Files written beside ``--out`` (e.g. ``models/checkpoints/retraction_defgoalnet_
   (then ``--resume --steps M`` with a larger ``M`` extends the finished run).
 
 Options worth knowing: ``--select-best`` ships the weights with the best validation
-metric (mean-NN Chamfer mm for ``goal``, position RMSE mm for ``servo``, grasp-point error
-mm for ``grasp``), checked every ``--val-every`` steps; ``--augment-yaw-copies K`` adds K
+metric (for ``goal`` the mean-NN Chamfer mm, or the one ``--select-metric`` names; position
+RMSE mm for ``servo``, grasp-point error mm for ``grasp``), checked every ``--val-every``
+steps; ``--augment-yaw-copies K`` adds K
 copies of every training demo turned about the vertical (``goal``, ``grasp``);
 ``--weights-dtype`` (default float16) halves the shipped file.
 
@@ -84,6 +85,9 @@ SELECTION_METRIC = {
     "deformernet": "val_position_rmse_mm",
     "dense_predictor": "val_grasp_error_mm",
 }
+# Validation metrics ``goal --select-metric`` may select DefGoalNet weights by (all mm; see
+# defgoal_sys.nets.training.goal_metrics).
+GOAL_SELECTION_METRICS = ("val_mean_nn_mm", "val_emd_mm", "val_nn_plus_emd_mm")
 # Offset between --seed and the seed of the yaw-augmentation angles.
 AUGMENT_SEED_OFFSET = 104729
 
@@ -152,6 +156,8 @@ class PreparedRun:
         identity: What must match for ``--resume`` (data, seeds, config, data options).
         train: ``(resume_from, checkpoint_path, steps) -> (model, history)``.
         info: Extra plain data for the summary JSON (sample counts, ...).
+        selection_metric: History key (lower is better) ``--select-best`` selects by;
+            ``None``: the kind's :data:`SELECTION_METRIC`.
     """
 
     kind: str
@@ -159,6 +165,7 @@ class PreparedRun:
     identity: dict[str, Any]
     train: Callable[[str | None, str, int], tuple[torch.nn.Module, list[dict[str, float]]]]
     info: dict[str, Any]
+    selection_metric: str | None = None
 
 
 def scaled_neighbours(num_points: int) -> int:
@@ -232,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     goal.add_argument("--demos", type=_positive_int, required=True, help="training demos")
     goal.add_argument("--subset-seed", type=_non_negative_int, default=0)
     goal.add_argument("--emd-weight", type=float, default=1.0, help="loss = Chamfer + w * EMD")
+    goal.add_argument("--select-metric", choices=GOAL_SELECTION_METRICS, default=GOAL_SELECTION_METRICS[0],
+                      help="validation metric --select-best keeps the weights of (mm; nn_plus_emd = mean NN + EMD)")
     _add_augmentation(goal)
     servo = commands.add_parser("servo", help="train DeformerNet")
     _add_common(servo, SERVO_CLOUD_SIZE)
@@ -498,10 +507,10 @@ def prepare_goal(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]]
     identity = _common_identity(args, config)
     identity.update(demos=args.demos, subset_seed=args.subset_seed, train_seeds=train_seeds, val_seeds=val_seeds,
                     train_seeds_from=None if args.train_seeds_from is None else str(args.train_seeds_from),
-                    **_augmentation_identity(args))
+                    select_metric=args.select_metric, **_augmentation_identity(args))
     run = _train_call(train_defgoalnet, train, val, config, schedule, not args.no_progress)
     info = {"available_train_demos": len(pool), "train_samples": len(train[BATCH_SEEDS]), "val_samples": len(val_seeds)}
-    return PreparedRun("defgoalnet", config, identity, run, info), schedule
+    return PreparedRun("defgoalnet", config, identity, run, info, selection_metric=args.select_metric), schedule
 
 
 def split_records(seeds: list[int], fraction: float, seed: int) -> tuple[list[int], list[int]]:
@@ -683,7 +692,7 @@ def train_with_selection(prepared: PreparedRun, schedule: dict[str, int], paths:
         ``(model, history, best)``: the model to ship (the best one when selecting) and
         ``best = {"step", "metric", "value"}`` or ``None``.
     """
-    metric = SELECTION_METRIC[prepared.kind]
+    metric = prepared.selection_metric or SELECTION_METRIC[prepared.kind]
     if not select_best or not prepared.info.get("val_samples"):
         model, history = prepared.train(resume_from, str(paths.partial), schedule["steps"])
         return model, history, None

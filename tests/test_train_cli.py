@@ -66,7 +66,7 @@ def test_goal_writes_checkpoint_config_and_log(datasets: dict[str, Path], tmp_pa
     assert summary["steps"] == 8 and summary["data_dir"] == str(datasets["train"].resolve())
     assert summary["config"]["num_points"] == 32 and summary["config"]["emd_weight"] == 1.0
     assert set(summary["final_losses"]) == {"train_loss", "train_chamfer", "train_emd"}
-    assert set(summary["final_validation"]) == {"val_chamfer_m2", "val_mean_nn_mm"}
+    assert set(summary["final_validation"]) == {"val_chamfer_m2", "val_mean_nn_mm", "val_emd_mm", "val_nn_plus_emd_mm"}
     assert summary["wall_seconds"] > 0 and summary["torch_threads"] == 1 and not summary["resumed"]
     assert printed["checkpoint"] == str(out) and printed["final_validation"] == summary["final_validation"]
     # Validation improves within 8 steps on this easy data (a run that does not learn fails).
@@ -253,6 +253,40 @@ def test_select_best_ships_the_best_validated_weights(datasets: dict[str, Path],
     again = goal_metrics(predict_goal_dataset(model, data), data.goal_world)["mean_nn_mm"]
     assert again == pytest.approx(val[best_step], rel=1e-6)
     assert not RunPaths.from_out(out).best.exists()
+
+
+def test_select_metric_picks_the_weights_of_the_named_validation_metric(datasets: dict[str, Path], tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "emd.pt"
+    args = ["--val-every", "2", "--log-every", "2", "--select-best", "--weights-dtype", "float32", "--lr", "3e-3",
+            "--select-metric", "val_emd_mm"]
+    assert main(_goal_args(datasets["train"], out, *args, steps=6)) == 0
+    summary = json.loads(RunPaths.from_out(out).summary.read_text())
+    val = {e["step"]: e for e in summary["history"] if "val_emd_mm" in e}
+    assert sorted(val) == [2, 4, 6] and summary["select_metric"] == "val_emd_mm"
+    for entry in val.values():
+        assert entry["val_nn_plus_emd_mm"] == pytest.approx(entry["val_mean_nn_mm"] + entry["val_emd_mm"])
+    best_step = min(val, key=lambda step: val[step]["val_emd_mm"])
+    assert summary["selected"] == {"step": best_step, "metric": "val_emd_mm", "value": val[best_step]["val_emd_mm"]}
+    model, _, _ = load_checkpoint(out, "defgoalnet")
+    data = GoalDataset.from_arrays(DemoDataset(datasets["train"]).goal_training_arrays(summary["val_seeds"], 32), 32)
+    again = goal_metrics(predict_goal_dataset(model, data), data.goal_world)["emd_mm"]
+    assert again == pytest.approx(val[best_step]["val_emd_mm"], rel=1e-6)
+    with pytest.raises(SystemExit) as exit_info:
+        main(_goal_args(datasets["train"], tmp_path / "x.pt", "--select-metric", "val_chamfer_m2"))
+    assert exit_info.value.code == 2 and "argument --select-metric: invalid choice" in capsys.readouterr().err
+
+
+def test_goal_metrics_report_exact_emd_in_mm() -> None:
+    generator = torch.Generator().manual_seed(0)
+    goal = torch.rand(2, 64, 3, generator=generator) * 0.1
+    shuffled = goal[:, torch.randperm(64, generator=generator)]
+    same = goal_metrics(shuffled, goal)
+    assert same["emd_mm"] == pytest.approx(0.0, abs=1e-6) and same["mean_nn_mm"] == pytest.approx(0.0, abs=1e-6)
+    # A rigid shift by 2 mm moves every point 2 mm and the optimal assignment keeps the pairing.
+    shifted = goal_metrics(goal + torch.tensor([0.002, 0.0, 0.0]), goal)
+    assert shifted["emd_mm"] == pytest.approx(2.0, rel=1e-4)
+    assert shifted["nn_plus_emd_mm"] == pytest.approx(shifted["mean_nn_mm"] + 2.0, rel=1e-4)
 
 
 def test_yaw_augmentation_turns_whole_scenes_about_the_vertical(datasets: dict[str, Path]) -> None:

@@ -71,6 +71,7 @@ from defgoal_sys.nets.errors import ConfigError, NetInputError
 from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.nets.processor import CloudNormalizer
 from defgoal_sys.ops.chamfer import chamfer_distance
+from defgoal_sys.ops.earth_movers_distance import earth_movers_distance
 
 _LOG = logging.getLogger(__name__)
 
@@ -512,13 +513,21 @@ def goal_metrics(predicted_world: torch.Tensor, goal_world: torch.Tensor) -> dic
         goal_world: ``(S, N, 3)`` ground truth, metres.
 
     Returns:
-        ``chamfer_m2`` (mean over samples of the paper's Chamfer, m^2) and ``mean_nn_mm``
-        (mean nearest-neighbour distance, mm).
+        Means over the samples of ``chamfer_m2`` (the paper's Chamfer, m^2), ``mean_nn_mm``
+        (mean nearest-neighbour distance, mm), ``emd_mm`` (exact earth mover's distance:
+        mean matched distance of the optimal one-to-one assignment, mm) and
+        ``nn_plus_emd_mm`` (``mean_nn_mm + emd_mm``: one score for both the Chamfer and
+        the EMD metrics of the evaluation, mm).
     """
-    distance = chamfer_distance(predicted_world.float(), goal_world.float())
+    predicted, goal = predicted_world.detach().float(), goal_world.detach().float()
+    distance = chamfer_distance(predicted, goal)
+    mean_nn_mm = float(distance.mean_nn_m.mean()) * 1000.0
+    emd_mm = float(earth_movers_distance(predicted, goal).mean()) * 1000.0
     return {
         "chamfer_m2": float(distance.sum_sq_m2.mean()),
-        "mean_nn_mm": float(distance.mean_nn_m.mean()) * 1000.0,
+        "mean_nn_mm": mean_nn_mm,
+        "emd_mm": emd_mm,
+        "nn_plus_emd_mm": mean_nn_mm + emd_mm,
     }
 
 
@@ -558,8 +567,9 @@ def train_defgoalnet(
             ``(S, N, 3)`` world-frame arrays (metres, ``N = config.num_points``).
         config: Network and optimiser configuration (``config.seed`` seeds the init).
         steps: Total optimisation steps.
-        val_data: Same layout, validated every ``val_every`` steps: ``val_chamfer_m2``
-            (m^2) and ``val_mean_nn_mm`` (mm), world frame.
+        val_data: Same layout, validated every ``val_every`` steps, world frame:
+            ``val_chamfer_m2`` (m^2), ``val_mean_nn_mm``, ``val_emd_mm`` and
+            ``val_nn_plus_emd_mm`` (mm; see :func:`goal_metrics`).
         log_every: Steps per history entry.
         val_every: Steps per validation (default ``log_every``).
         data_seed: Minibatch-order seed (default ``config.seed + DATA_SEED_OFFSET``).
