@@ -24,9 +24,9 @@ Files written beside ``--out`` (e.g. ``models/checkpoints/retraction_defgoalnet_
 Options worth knowing: ``--select-best`` ships the weights with the best validation
 metric (for ``goal`` the mean-NN Chamfer mm, or the one ``--select-metric`` names; position
 RMSE mm for ``servo``, grasp-point error mm for ``grasp``), checked every ``--val-every``
-steps; ``--augment-yaw-copies K`` adds K
-copies of every training demo turned about the vertical (``goal``, ``grasp``);
-``--weights-dtype`` (default float16) halves the shipped file.
+steps; ``--augment-yaw-copies K`` adds K copies of every training demo turned about the
+vertical (``goal``, ``grasp``); ``--weights-dtype`` (default float16) halves the shipped
+file.
 
 Bad input (missing or empty dataset, ``--demos`` above what is available, a mismatching
 resume) exits with status 2 and a one-line ``error: ...`` message on stderr. The last
@@ -239,7 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     goal.add_argument("--demos", type=_positive_int, required=True, help="training demos")
     goal.add_argument("--subset-seed", type=_non_negative_int, default=0)
     goal.add_argument("--emd-weight", type=float, default=1.0, help="loss = Chamfer + w * EMD")
-    goal.add_argument("--select-metric", choices=GOAL_SELECTION_METRICS, default=GOAL_SELECTION_METRICS[0],
+    goal.add_argument("--select-metric", choices=GOAL_SELECTION_METRICS, default=SELECTION_METRIC["defgoalnet"],
                       help="validation metric --select-best keeps the weights of (mm; nn_plus_emd = mean NN + EMD)")
     _add_augmentation(goal)
     servo = commands.add_parser("servo", help="train DeformerNet")
