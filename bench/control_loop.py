@@ -19,8 +19,8 @@ from index 0, as before the any-start FPS), one path after the other in the same
 ``path: reference`` report ``sense``, ``servo``, ``ik``, ``step``, ``goal`` and ``grasp``
 that way, with ``ratio_p50_vs_fast``; ``servo_max_abs_diff_m`` is the largest difference
 between the two paths' translations (metres; the paths see different FPS subsets of the
-same cloud, so it is not zero). translations. The servo lines also carry ``cpu_p50_ms`` (thread CPU time, less disturbed
-by other jobs and by the renderer's threads). The shipped checkpoints are used when present.
+same cloud, so it is not zero). The servo lines also carry ``cpu_p50_ms`` (thread CPU
+time, less disturbed by other jobs and by the renderer's threads). The shipped checkpoints are used when present.
 The first line (``what: machine``) names the CPU and its vector extension.
 """
 

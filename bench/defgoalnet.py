@@ -28,6 +28,13 @@ a freshly initialised one; timings hardly depend on the weights).
   k = 32, ``neighbour_weights`` on 16,384 neighbours, ``combine`` with 64 channels,
   ``inverse_density`` on 512 x 512 distances; the shipped network's first layer) beside
   the torch/NumPy code it replaces, same run.
+* ``flop_floor``: the forward's arithmetic counted from the layer sizes
+  (``multiply_adds_m``: matrix products, weighted neighbour sums, weight and density nets;
+  ``forward_mflop`` = 2 x their sum) at the best rate this core reaches on float32 matrix
+  products in the same run (``matrix_product_gflop_per_s``, three shapes, two of them the
+  aggregate products'): ``floor_ms`` is the forward's time if every operation ran at that
+  rate and nothing else took any; ``net_only`` is measured beside it, ``net_only_vs_floor``
+  their ratio and ``floor_vs_target`` the floor over the 10 ms target.
 * ``first_call``: wall time of the first ``predict`` after loading, in a fresh process per
   path (no compilation or caches are involved; the first call pays one-off allocations).
 * ``pipeline_inference``: :class:`GoalPredictorPipeline.predict` on raw clouds (3,000-point
@@ -70,6 +77,7 @@ from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
 from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
 from defgoal_sys.nets import native
 from defgoal_sys.nets.pointconv import (
+    WEIGHT_NET_OUT,
     _inverse_kernel_density_chunked,
     native_kernels,
     pairwise_sq_distances,
@@ -317,7 +325,8 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
         geometry = layer._geometry_fast(current_n)[0]
         rows = pairwise_sq_distances(current_n, current_n)[0].contiguous()
         length = geometry.neighbour_index[0].numel()
-        relative = geometry.relative_xyz[0].reshape(length, 3).t().contiguous()
+        relative = geometry.relative_xyz[0].reshape(length, 3).contiguous()  # as the kernel takes it
+        relative_channels_first = relative.t().contiguous()  # as the torch weight net takes it
         density = geometry.density_input[0].reshape(length).contiguous()
         wn = native.mlp_parameters(layer.weight_net, layer.weight_net.linears, layer.weight_net.norms)
         dn = native.mlp_parameters(layer.density_net, layer.density_net.hidden.linears, layer.density_net.hidden.norms)
@@ -339,7 +348,7 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
             "knn_select": (lambda: native.knn_select(rows, k), lambda: smallest_indices(rows[None], k)),
             "neighbour_weights": (
                 lambda: native.neighbour_weights(relative, density, wn, dn, out_layer),
-                lambda: layer.weight_net(relative[None]) * layer.density_net(density.view(1, 1, -1)),
+                lambda: layer.weight_net(relative_channels_first[None]) * layer.density_net(density.view(1, 1, -1)),
             ),
             "combine": (lambda: native.combine(points, shift, index, neighbour_weights, combined), torch_combine),
             "inverse_density": (
@@ -353,6 +362,72 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
             print(json.dumps({"bench": "defgoalnet", "what": "native_part", "part": name, "weights": weights,
                               "torch": torch_path, "native": native_path,
                               "ratio_p50": round(torch_path["p50_ms"] / native_path["p50_ms"], 3)}), flush=True)
+
+
+def forward_multiply_adds(model: DefGoalNet) -> dict[str, int]:
+    """Multiply-adds of one single-sample DefGoalNet forward, counted from its layer sizes.
+
+    Returns:
+        ``matrix_products`` (each layer's first Linear per point and per centroid, its
+        aggregate Linear, the decoder), ``weighted_sums`` (each centroid's 16 weight columns
+        times its ``K x C1`` neighbour features) and ``weight_density_nets`` (the per-neighbour
+        weight and density MLPs).
+    """
+    first_layer = model.current_encoder.layers[0]
+    weight_net = sum(linear.in_features * linear.out_features for linear in first_layer.weight_net.linears)
+    density = first_layer.density_net
+    density_net = sum(linear.in_features * linear.out_features for linear in density.hidden.linears)
+    density_net += density.out.in_features
+    counts = {"matrix_products": 0, "weighted_sums": 0, "weight_density_nets": 0}
+    for encoder in (model.current_encoder, model.context_encoder):
+        points = model.config.num_points
+        for layer in encoder.layers:
+            config = layer.config
+            centroids, group = (1, points) if config.group_all else (config.npoint, config.k)
+            width = layer.first_linear.out_features
+            counts["matrix_products"] += points * layer.first_linear.in_features * width + centroids * 3 * width
+            aggregate = layer.aggregate.linear
+            counts["matrix_products"] += centroids * aggregate.in_features * aggregate.out_features
+            counts["weighted_sums"] += centroids * group * WEIGHT_NET_OUT * width
+            counts["weight_density_nets"] += centroids * group * (weight_net + density_net)
+            points = centroids
+    decoder = [module for module in model.modules() if isinstance(module, torch.nn.Linear)
+               and module not in set(model.current_encoder.modules()) | set(model.context_encoder.modules())]
+    counts["matrix_products"] += sum(linear.in_features * linear.out_features for linear in decoder)
+    return counts
+
+
+def bench_floor(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
+    """Prints the ``flop_floor`` line: the forward's arithmetic at this core's matrix-product
+    rate, measured in the same run, against the measured forward and the 10 ms target."""
+    pipeline, weights = load_pipeline(untrained)
+    counts = forward_multiply_adds(pipeline.model)
+    flop = 2 * sum(counts.values())
+    current_512, context_512 = raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE)
+    current_n, context_n, _ = pipeline.prepare(current_512, context_512)
+    generator = torch.Generator().manual_seed(3)
+    rates = {}
+    for rows, inner, columns in ((512, 1024, 64), (128, 2048, 128), (1024, 1024, 1024)):
+        left, right = torch.randn(rows, inner, generator=generator), torch.randn(inner, columns, generator=generator)
+        product = torch.empty(rows, columns)
+        timing = measure(lambda left=left, right=right, product=product: torch.mm(left, right, out=product),
+                         max(20, repeats // 4))
+        rates[f"{rows}x{inner}x{columns}"] = round(2 * rows * inner * columns / timing["p50_ms"] / 1e6, 1)
+
+    def net_only() -> None:
+        with torch.inference_mode():
+            pipeline.model(current_n, context_n)
+
+    net = measure(net_only, repeats)
+    best = max(rates.values())
+    floor_ms = flop / best / 1e6
+    print(json.dumps({
+        "bench": "defgoalnet", "what": "flop_floor", "weights": weights, "threads": torch.get_num_threads(),
+        "multiply_adds_m": {name: round(count / 1e6, 2) for name, count in counts.items()},
+        "forward_mflop": round(flop / 1e6, 1), "matrix_product_gflop_per_s": rates,
+        "floor_ms": round(floor_ms, 2), "net_only": net, "net_only_vs_floor": round(net["p50_ms"] / floor_ms, 2),
+        "target_ms": TARGET_MS, "floor_vs_target": round(floor_ms / TARGET_MS, 2),
+    }), flush=True)
 
 
 def demo_arrays(rng: np.random.Generator, count: int) -> dict[str, np.ndarray]:
@@ -482,6 +557,7 @@ def main() -> None:
     bench_native(args.repeats, rng, args.untrained)
     bench_native_parts(args.repeats, rng, args.untrained)
     bench_first_call(args.untrained)
+    bench_floor(args.repeats, rng, args.untrained)
     bench_inference(args.repeats, rng, args.untrained)
     if not args.skip_train:
         bench_training(args.train_repeats, rng)

@@ -55,9 +55,10 @@ it, and :func:`reference_inference` selects it for inference (benchmarks, tests)
 is present), the fast path hands six steps to it: the inverse densities (a vectorised
 ``exp`` fused with the scaling, clamp and mean), the kNN selection (the same sets, ties
 broken by the lower index, members in another order), each group's relative coordinates
-and densities, the weight net times the density net in one call, the first layer's
-GroupNorm sums, and the weighted sum over each group (gathering, shifting and rectifying the neighbours' features on the fly, without the
-``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
+and densities, the weight net times the density net in one call (in the group-all layer
+too), the first layer's GroupNorm sums, and the weighted sum over each group (gathering,
+shifting and rectifying each centroid's neighbours into a small cache-resident block, without
+the ``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
 :func:`native_kernels`, keeps the torch implementation.
 """
@@ -855,16 +856,8 @@ class PointConvSetAbstraction(nn.Module):
         index = geometry.neighbour_index[item].contiguous()  # (S, K)
         num_centroids, group_size = index.shape
         length = num_centroids * group_size
-        relative = _scratch("native_relative", (3, length))
-        relative.copy_(geometry.relative_xyz[item].reshape(length, 3).t())
-        density = geometry.density_input[item].reshape(length).contiguous()
-        density_net = self.density_net
-        weights = native.neighbour_weights(
-            relative, density,
-            native.mlp_parameters(self.weight_net, self.weight_net.linears, self.weight_net.norms),
-            native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
-            (density_net.out.weight.detach(), float(density_net.out.bias.detach())),
-            out=_scratch("native_weights", (length, WEIGHT_NET_OUT)),
+        weights = self._native_neighbour_weights(
+            geometry.relative_xyz[item].reshape(length, 3), geometry.density_input[item].reshape(length)
         )
         scaled_points, centroid_shift = self._first_layer_affine_one(
             point_input, geometry.new_xyz[item], index, native_sums=True
@@ -878,22 +871,47 @@ class PointConvSetAbstraction(nn.Module):
         result = torch.addmm(aggregate.linear.bias, combined.view(num_centroids, -1), aggregate.linear.weight.t())
         return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
 
+    def _native_neighbour_weights(self, relative: torch.Tensor, density: torch.Tensor) -> torch.Tensor:
+        """Weight net times density-net scale per neighbour with the compiled kernel.
+
+        Args:
+            relative: ``(L, 3)`` neighbour-minus-centroid coordinates.
+            density: ``(L,)`` or ``(L, 1)`` normalised inverse densities.
+
+        Returns:
+            ``(L, 16)`` weights in a reused buffer (:func:`_scratch`), neighbour-major.
+        """
+        length = relative.shape[0]
+        density_net = self.density_net
+        return native.neighbour_weights(
+            relative.contiguous(), density.reshape(length).contiguous(),
+            native.mlp_parameters(self.weight_net, self.weight_net.linears, self.weight_net.norms),
+            native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
+            (density_net.out.weight.detach(), float(density_net.out.bias.detach())),
+            out=_scratch("native_weights", (length, WEIGHT_NET_OUT)),
+            work=_scratch("native_weights_work", (native.neighbour_weights_work_size(length),)),
+        )
+
     def _group_all_fast_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
         """:meth:`_forward_fast` of a group-all layer for batch item ``item``: ``(N, C_out)`` -> ``(1, C_out)``.
 
         The group is every point once, so the first layer's GroupNorm statistics are taken
-        directly from the ``(N, C1)`` pre-activations (no closed form needed).
+        directly from the ``(N, C1)`` pre-activations (no closed form needed). The weight and
+        density nets run in the compiled kernel when it applies (as for the other layers).
         """
         relative = geometry.relative_xyz[item, 0]  # (N, 3)
-        weights = relative.t()
-        for linear, norm in zip(self.weight_net.linears, self.weight_net.norms, strict=True):
-            weights = _linear_group_norm_relu(weights, linear, norm)
-        density = geometry.density_input[item, 0].reshape(1, -1)
-        hidden = self.density_net.hidden
-        for linear, norm in zip(hidden.linears, hidden.norms, strict=True):
-            density = _linear_group_norm_relu(density, linear, norm)
-        final = self.density_net.out
-        weights = weights.mul_(torch.addmm(final.bias.unsqueeze(-1), final.weight, density).sigmoid_())  # (W, N)
+        if self._native_applies(relative.shape[0]):
+            weights = self._native_neighbour_weights(relative, geometry.density_input[item, 0]).t()  # (W, N)
+        else:
+            weights = relative.t()
+            for linear, norm in zip(self.weight_net.linears, self.weight_net.norms, strict=True):
+                weights = _linear_group_norm_relu(weights, linear, norm)
+            density = geometry.density_input[item, 0].reshape(1, -1)
+            hidden = self.density_net.hidden
+            for linear, norm in zip(hidden.linears, hidden.norms, strict=True):
+                density = _linear_group_norm_relu(density, linear, norm)
+            final = self.density_net.out
+            weights = weights.mul_(torch.addmm(final.bias.unsqueeze(-1), final.weight, density).sigmoid_())  # (W, N)
         linear, norm = self.first_linear, self.first_norm
         centre_term = linear.bias - geometry.new_xyz[item] @ linear.weight[:, :3].t()  # (1, C1): b - W_xyz c
         grouped = torch.addmm(centre_term, point_input, linear.weight.t())  # (N, C1) = W [x - c, f] + b

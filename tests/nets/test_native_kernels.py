@@ -46,7 +46,7 @@ def _torch_weights(layer: PointConvSetAbstraction, relative: torch.Tensor, densi
 def _native_weights(layer: PointConvSetAbstraction, relative: torch.Tensor, density: torch.Tensor) -> torch.Tensor:
     density_net = layer.density_net
     return native.neighbour_weights(
-        relative.contiguous(), density.contiguous(),
+        relative.t().contiguous(), density.contiguous(),
         native.mlp_parameters(layer.weight_net, layer.weight_net.linears, layer.weight_net.norms),
         native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
         (density_net.out.weight.detach(), float(density_net.out.bias.detach())),
@@ -55,6 +55,7 @@ def _native_weights(layer: PointConvSetAbstraction, relative: torch.Tensor, dens
 
 def test_kernels_build_on_this_machine():
     assert native.available(), "the C kernels did not build (is a C compiler installed? see scripts/setup.sh)"
+    assert native.compiled_lanes() == native.cpu_description()["native_lanes"]
     path = native.build()
     assert path.exists() and path.parent == native.cache_dir()
     assert native.build() == path  # cached: same file, not rebuilt
@@ -72,6 +73,23 @@ def test_neighbour_weights_match_torch(length):
     assert got.shape == (length, 16)
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
     assert float(expected.abs().max()) > 0.1  # not a comparison of zeros
+
+
+@pytest.mark.parametrize("bias", [-120.0, -30.0, 30.0, 120.0])
+def test_neighbour_weights_match_torch_at_saturated_density_scales(bias):
+    # Large density-net logits of both signs: the compiled sigmoid clamps exp's argument.
+    layer = _layer(PointConvLayerConfig(npoint=512, k=32, mlp=(64,), bandwidth=0.1), 3, seed=7)
+    with torch.no_grad():
+        layer.density_net.out.bias.fill_(bias)
+    generator = torch.Generator().manual_seed(7)
+    relative = 0.2 * torch.randn(3, 512, generator=generator)
+    density = torch.rand(512, generator=generator).clamp_min(0.05)
+    with torch.no_grad():
+        expected = _torch_weights(layer, relative, density)
+        got = _native_weights(layer, relative, density)
+    # Tolerance relative to the scale (~1e-13 at -30); below exp(-80) both are ~0.
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=max(1e-5 * float(expected.abs().max()), 1e-30))
+    assert bool(torch.isfinite(got).all())
 
 
 @pytest.mark.parametrize(("rows", "columns", "k"), [(512, 512, 32), (128, 512, 64), (7, 97, 12), (3, 5, 5), (4, 40, 1)])
@@ -104,7 +122,7 @@ def test_group_statistics_match_torch():
     assert total_sq == pytest.approx(float(values.square().sum()), rel=1e-5)
 
 
-@pytest.mark.parametrize(("centroids", "group", "channels"), [(512, 32, 64), (128, 64, 128), (3, 5, 16)])
+@pytest.mark.parametrize(("centroids", "group", "channels"), [(512, 32, 64), (128, 64, 128), (3, 5, 16), (4, 7, 48)])
 def test_combine_matches_torch(centroids, group, channels):
     generator = torch.Generator().manual_seed(channels)
     points = torch.randn(200, channels, generator=generator)
@@ -177,14 +195,21 @@ def test_kernels_reject_bad_buffers():
     layer = _layer(PointConvLayerConfig(npoint=512, k=32, mlp=(64,), bandwidth=0.1), 3, seed=0)
     with pytest.raises(ValueError, match="multiple of 16"):
         _native_weights(layer, torch.zeros(3, 20), torch.ones(20))
-    with pytest.raises(ValueError, match=r"expected \(3, L\)"):
-        _native_weights(layer, torch.zeros(20, 3), torch.ones(20))
+    with pytest.raises(ValueError, match=r"expected \(L, 3\)"):
+        _native_weights(layer, torch.zeros(32, 3), torch.ones(32))
     with pytest.raises(ValueError, match="contiguous CPU"):
         _native_weights(layer, torch.zeros(3, 32, dtype=torch.float64), torch.ones(32))
     density_net = layer.density_net
+    weight_arguments = (
+        native.mlp_parameters(layer.weight_net, layer.weight_net.linears, layer.weight_net.norms),
+        native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
+        (density_net.out.weight.detach(), 0.0),
+    )
+    with pytest.raises(ValueError, match="work of at least"):
+        native.neighbour_weights(torch.zeros(32, 3), torch.ones(32), *weight_arguments, work=torch.empty(32))
     with pytest.raises(ValueError, match="weight net"):  # the nets swapped
         native.neighbour_weights(
-            torch.zeros(3, 32), torch.ones(32),
+            torch.zeros(32, 3), torch.ones(32),
             native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
             native.mlp_parameters(layer.weight_net, layer.weight_net.linears, layer.weight_net.norms),
             (density_net.out.weight.detach(), 0.0),
@@ -237,6 +262,28 @@ def test_failed_build_reports_the_compiler_and_falls_back(tmp_path):
     assert report["available"] is False
     assert "failed" in report["error"] and "false" in report["error"]
     assert "using the torch path" in result.stderr
+
+
+def test_kernels_built_with_16_lanes_pass_the_same_checks(tmp_path):
+    # The AVX-512 variant (16 float lanes, other register tiles) forced on whatever CPU runs
+    # the suite: GCC emulates the wide vectors where the CPU lacks them, so the 16-lane code
+    # is checked on AVX2 machines as the 8-lane code is (the default there).
+    environment = {**os.environ, native.LANES_VARIABLE: "16", "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")}
+    checks = "match_torch or full_sort or bit_identical or ties or same_with_and_without or accurate"
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", checks],
+        capture_output=True, text=True, cwd=REPO, env=environment, timeout=600, check=False,
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
+    assert " passed" in result.stdout and "failed" not in result.stdout
+    assert int(result.stdout.split(" passed")[0].split()[-1]) >= 18  # the selection ran
+    assert list((tmp_path / "cache").glob("pointconv_kernels_*.so"))  # built for this run
+    report = _run(
+        "import json\nfrom defgoal_sys.nets import native\n"
+        "print(json.dumps([native.compiled_lanes(), native.cpu_description()['native_lanes']]))",
+        **{native.LANES_VARIABLE: "16", "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")},
+    )
+    assert json.loads(report.stdout.strip().splitlines()[-1]) == [16, 16], report.stderr
 
 
 def test_disabled_kernels_give_the_same_network_output(tmp_path):

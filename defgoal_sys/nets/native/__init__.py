@@ -6,7 +6,8 @@ The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls six kernels t
 * :func:`knn_select` -- the ``k`` smallest entries of every row (the kNN grouping), ties
   broken by the lower index.
 * :func:`neighbour_weights` -- the weight net times the density net's scale per neighbour,
-  with GroupNorm statistics over the whole cloud, in one call.
+  with GroupNorm statistics over the whole cloud, in one call (also for the group-all
+  layer).
 * :func:`combine` -- ``sum_k weights * relu(points[index] + shift)`` per centroid.
 * :func:`group_statistics` -- sum and sum of squares of ``points[index] - offsets`` (the
   first layer's GroupNorm statistics).
@@ -23,7 +24,9 @@ the compiler version and the CPU's feature flags, so a changed source or machine
 anew; the library is written to a temporary name and renamed, so concurrent processes never
 load a half-written file. Nothing is downloaded. ``scripts/setup.sh`` builds it once
 (``python -m defgoal_sys.nets.native``); a process that finds no compiler logs one warning
-and keeps the torch path. ``DEFGOAL_SYS_NATIVE=0`` turns the kernels off.
+and keeps the torch path. ``DEFGOAL_SYS_NATIVE=0`` turns the kernels off;
+``DEFGOAL_SYS_NATIVE_LANES=8|16`` forces the C code's vector width (the tests build the
+16-lane variant on AVX2 CPUs too).
 
 The kernels take contiguous CPU buffers of one cloud and check sizes; callers (the fast
 path) have validated values (no NaN) already. They compute what the torch path computes,
@@ -52,6 +55,8 @@ LOGGER = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("pointconv_kernels.c")
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared")
 ENABLE_VARIABLE = "DEFGOAL_SYS_NATIVE"
+# Forces the C code's vector width (8 or 16 float lanes) instead of the CPU's (tests).
+LANES_VARIABLE = "DEFGOAL_SYS_NATIVE_LANES"
 CACHE_VARIABLE = "DEFGOAL_SYS_NATIVE_CACHE"
 # Sizes the C code supports (see pointconv_kernels.c). LANES is the multiple the callers
 # guarantee; the C code works in 16 lanes with AVX-512 and in 8 otherwise.
@@ -84,6 +89,22 @@ def _cpu_flags() -> str:
     return _cpuinfo_value("flags") or platform.processor()
 
 
+def _forced_lanes() -> int | None:
+    """The lane count ``$DEFGOAL_SYS_NATIVE_LANES`` forces (8 or 16), or ``None``."""
+    value = os.environ.get(LANES_VARIABLE)
+    if not value:
+        return None
+    if value not in ("8", "16"):
+        raise NativeKernelError(f"${LANES_VARIABLE}: expected 8 or 16, got {value!r}")
+    return int(value)
+
+
+def _flags() -> tuple[str, ...]:
+    """The compiler flags: :data:`FLAGS`, plus the forced lane count if one is set."""
+    lanes = _forced_lanes()
+    return FLAGS if lanes is None else (*FLAGS, f"-DPOINTCONV_LANES={lanes}")
+
+
 def cache_dir() -> Path:
     """Directory that holds the built libraries."""
     if os.environ.get(CACHE_VARIABLE):
@@ -96,7 +117,7 @@ def library_path(compiler: str) -> Path:
     """Where the library for this source, compiler and CPU lives in :func:`cache_dir`."""
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=False).stdout
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(FLAGS).encode(), version.encode(), _cpu_flags().encode()):
+    for part in (SOURCE.read_bytes(), " ".join(_flags()).encode(), version.encode(), _cpu_flags().encode()):
         digest.update(part)
         digest.update(b"\0")
     return cache_dir() / f"pointconv_kernels_{digest.hexdigest()[:16]}.so"
@@ -121,7 +142,7 @@ def build(force: bool = False) -> Path:
     with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
         temporary = Path(scratch) / target.name
         result = subprocess.run(
-            [compiler, *FLAGS, "-o", str(temporary), str(SOURCE), "-lm"],
+            [compiler, *_flags(), "-o", str(temporary), str(SOURCE), "-lm"],
             capture_output=True, text=True, check=False,
         )
         if result.returncode != 0:
@@ -135,8 +156,8 @@ def build(force: bool = False) -> Path:
 
 _FLOAT_P = ctypes.POINTER(ctypes.c_float)
 _FLOAT_PP = ctypes.POINTER(_FLOAT_P)
-_INT64_P = ctypes.POINTER(ctypes.c_int64)
-_UINT32_P = ctypes.POINTER(ctypes.c_uint32)
+# Tensor buffers are passed as addresses (their dtype is checked by _pointer).
+_BUFFER = ctypes.c_void_p
 _INT_P = ctypes.POINTER(ctypes.c_int)
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 
@@ -152,21 +173,23 @@ def _library() -> ctypes.CDLL | None:
     except (NativeKernelError, OSError) as error:
         LOGGER.warning("compiled PointConv kernels unavailable, using the torch path: %s", error)
         return None
-    library.knn_select.argtypes = [_FLOAT_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _UINT32_P, _INT64_P]
+    library.vector_lanes.argtypes = []
+    library.vector_lanes.restype = ctypes.c_int
+    library.knn_select.argtypes = [_BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _BUFFER, _BUFFER]
     library.knn_select.restype = ctypes.c_int
     mlp = [ctypes.c_int, _INT_P, _FLOAT_PP, _FLOAT_PP, _FLOAT_PP, _FLOAT_PP, _DOUBLE_P]
-    library.neighbour_weights.argtypes = [_FLOAT_P, _FLOAT_P, ctypes.c_int64, *mlp, *mlp, _FLOAT_P, ctypes.c_float,
-                                          _FLOAT_P]
+    library.neighbour_weights.argtypes = [_BUFFER, _BUFFER, ctypes.c_int64, *mlp, *mlp, _BUFFER, ctypes.c_float,
+                                          _BUFFER, _BUFFER]
     library.neighbour_weights.restype = ctypes.c_int
-    library.combine.argtypes = [_FLOAT_P, _FLOAT_P, _INT64_P, _FLOAT_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _FLOAT_P]
+    library.combine.argtypes = [_BUFFER, _BUFFER, _BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _BUFFER]
     library.combine.restype = ctypes.c_int
-    library.group_statistics.argtypes = [_FLOAT_P, _FLOAT_P, _INT64_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+    library.group_statistics.argtypes = [_BUFFER, _BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
                                          _DOUBLE_P]
     library.group_statistics.restype = ctypes.c_int
-    library.inverse_density.argtypes = [_FLOAT_P, ctypes.c_int64, ctypes.c_int64, ctypes.c_float, _FLOAT_P]
+    library.inverse_density.argtypes = [_BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_float, _BUFFER]
     library.inverse_density.restype = ctypes.c_int
-    library.group_geometry.argtypes = [_FLOAT_P, _FLOAT_P, _INT64_P, _FLOAT_P, ctypes.c_int64, ctypes.c_int64,
-                                       _FLOAT_P, _FLOAT_P]
+    library.group_geometry.argtypes = [_BUFFER, _BUFFER, _BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64,
+                                       _BUFFER, _BUFFER]
     library.group_geometry.restype = ctypes.c_int
     return library
 
@@ -176,25 +199,40 @@ def available() -> bool:
     return _library() is not None
 
 
+def compiled_lanes() -> int | None:
+    """The float lanes per vector of the loaded kernels (8 or 16), or ``None`` without them."""
+    library = _library()
+    return None if library is None else int(library.vector_lanes())
+
+
 def cpu_description() -> dict[str, object]:
     """The CPU model, its widest vector extension and the kernels' lane count (for benchmarks).
 
     Returns:
         ``{"cpu_model": str, "vector_isa": "avx512" | "avx2" | "other", "native_lanes": 16 | 8}``
-        (``native_lanes`` is what the C code compiles to with ``-march=native`` here).
+        (``native_lanes`` is what the C code compiles to with ``-march=native`` here, or
+        what ``$DEFGOAL_SYS_NATIVE_LANES`` forces).
     """
     model = _cpuinfo_value("model name") or platform.processor() or "unknown"
     flags = set(_cpu_flags().split())
     isa = "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
-    return {"cpu_model": model, "vector_isa": isa, "native_lanes": 16 if isa == "avx512" else 8}
+    try:
+        lanes = _forced_lanes()
+    except NativeKernelError:
+        lanes = None
+    if lanes is None:
+        lanes = 16 if isa == "avx512" else 8
+    return {"cpu_model": model, "vector_isa": isa, "native_lanes": lanes}
 
 
-def _pointer(tensor: torch.Tensor, dtype: torch.dtype, name: str) -> ctypes._Pointer:
+def _pointer(tensor: torch.Tensor, dtype: torch.dtype, name: str) -> int:
+    """The address of a checked tensor buffer, for a ``_BUFFER`` argument (ctypes converts a
+    plain integer faster than it builds a typed pointer; ~100 buffers cross per DefGoalNet
+    forward)."""
     if tensor.dtype != dtype or tensor.device.type != "cpu" or not tensor.is_contiguous():
         raise ValueError(f"native kernel: {name} must be a contiguous CPU {dtype} tensor, got "
                          f"{tensor.dtype} on {tensor.device} (contiguous={tensor.is_contiguous()})")
-    kind = {torch.float32: ctypes.c_float, torch.int64: ctypes.c_int64}[dtype]
-    return ctypes.cast(tensor.data_ptr(), ctypes.POINTER(kind))
+    return tensor.data_ptr()
 
 
 def _check(status: int, kernel: str) -> None:
@@ -224,7 +262,7 @@ def knn_select(rows: torch.Tensor, k: int, out: torch.Tensor | None = None) -> t
         raise ValueError(f"knn_select: expected out {(rows.shape[0], k)}, got {tuple(out.shape)}")
     keys = torch.empty(rows.shape[1] + LANES, dtype=torch.int32)
     status = library.knn_select(_pointer(rows, torch.float32, "rows"), rows.shape[0], rows.shape[1], k,
-                                ctypes.cast(keys.data_ptr(), _UINT32_P), _pointer(out, torch.int64, "out"))
+                                keys.data_ptr(), _pointer(out, torch.int64, "out"))
     _check(status, "knn_select")
     return out
 
@@ -281,20 +319,27 @@ def mlp_parameters(module: torch.nn.Module, linears: Sequence[torch.nn.Linear],
     return cache[1]
 
 
+def neighbour_weights_work_size(length: int) -> int:
+    """Float32 entries of :func:`neighbour_weights`' work space for ``length`` neighbours."""
+    return 2 * MAX_WIDTH * (length + 64)  # rows padded by 64 floats (pre_stride in the C file)
+
+
 def neighbour_weights(relative: torch.Tensor, density: torch.Tensor, weight_net: MlpParameters,
                       density_net: MlpParameters, density_out: tuple[torch.Tensor, float],
-                      out: torch.Tensor | None = None) -> torch.Tensor:
+                      out: torch.Tensor | None = None, work: torch.Tensor | None = None) -> torch.Tensor:
     """Weight-net outputs times density-net scales for every neighbour of one cloud.
 
     Args:
-        relative: ``(3, L)`` contiguous float32 neighbour-minus-centroid coordinates
-            (channels-first), ``L`` a multiple of 16.
+        relative: ``(L, 3)`` contiguous float32 neighbour-minus-centroid coordinates
+            (neighbour-major, as :func:`group_geometry` writes them), ``L`` a multiple of 16.
         density: ``(L,)`` contiguous float32 normalised inverse densities.
         weight_net: The weight net's parameters (last width 16).
         density_net: The density net's hidden blocks.
         density_out: The density net's final ``Linear(width, 1)`` as (contiguous float32
             weight ``(1, width)``, bias).
         out: Optional contiguous ``(L, 16)`` float32 buffer.
+        work: Optional contiguous float32 work space of ``neighbour_weights_work_size(L)``
+            entries (the blocks' stored pre-activations; contents undefined).
 
     Returns:
         ``(L, 16)`` float32 weights, neighbour-major (the layout :func:`combine` reads).
@@ -302,14 +347,19 @@ def neighbour_weights(relative: torch.Tensor, density: torch.Tensor, weight_net:
     library = _library()
     if library is None:
         raise NativeKernelError("compiled kernels unavailable")
-    length = relative.shape[-1]
-    if relative.shape != (3, length) or density.shape != (length,) or length < 1 or length % LANES:
-        raise ValueError(f"neighbour_weights: expected (3, L) and (L,) with L a multiple of {LANES}, "
+    length = relative.shape[0]
+    if relative.shape != (length, 3) or density.shape != (length,) or length < 1 or length % LANES:
+        raise ValueError(f"neighbour_weights: expected (L, 3) and (L,) with L a multiple of {LANES}, "
                          f"got {tuple(relative.shape)} and {tuple(density.shape)}")
     if out is None:
         out = torch.empty(length, WEIGHT_OUT)
     if out.shape != (length, WEIGHT_OUT):
         raise ValueError(f"neighbour_weights: expected out ({length}, {WEIGHT_OUT}), got {tuple(out.shape)}")
+    work_size = neighbour_weights_work_size(length)
+    if work is None:
+        work = torch.empty(work_size)
+    if work.numel() < work_size:
+        raise ValueError(f"neighbour_weights: expected work of at least {work_size} entries, got {work.numel()}")
     out_weight, out_bias = density_out
     if (weight_net.in_width, weight_net.out_width, density_net.in_width) != (3, WEIGHT_OUT, 1) or (
             tuple(out_weight.shape) != (1, density_net.out_width)):
@@ -321,7 +371,7 @@ def neighbour_weights(relative: torch.Tensor, density: torch.Tensor, weight_net:
         _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"), length,
         *weight_net.arguments(), *density_net.arguments(),
         _pointer(out_weight, torch.float32, "density_out weight"), float(out_bias),
-        _pointer(out, torch.float32, "out"),
+        _pointer(work, torch.float32, "work"), _pointer(out, torch.float32, "out"),
     )
     _check(status, "neighbour_weights")
     return out

@@ -2,34 +2,54 @@
  * Compiled inner loops of the PointConv inference fast path (defgoal_sys.nets.pointconv).
  *
  * Plain C with GCC vector extensions (VL float lanes: 16 with AVX-512, else 8); no Python
- * or torch headers. The
- * loader (defgoal_sys/nets/native/__init__.py) builds this file with the system C compiler
+ * or torch headers. The loader (defgoal_sys/nets/native/__init__.py) builds this file with
+ * the system C compiler
  * and calls it through ctypes on contiguous float32 / int64 buffers. Every function
  * computes a value the torch implementation also computes; tests compare the two.
  *
  * Shapes (one cloud, row-major, contiguous):
  *   knn_select:        rows (S, N) -> index (S, k)
- *   neighbour_weights: relative (3, L), density (L) -> weights (L, W), L = S K, L % 16 == 0
+ *   neighbour_weights: relative (L, 3), density (L) -> weights (L, W), L = S K, L % 16 == 0
  *   combine:           points (N, C), shift (S, C), index (S, K), weights (L, W) -> (S, W, C)
  *   group_statistics:  points (N, C), offsets (S, C), index (S, K) -> sum, sum of squares
+ *   inverse_density:   rows (R, M) -> (R)
+ *   group_geometry:    xyz (N, 3), new_xyz (S, 3), index (S, K) -> relative (S, K, 3), (S, K)
+ *
+ * Measured on a 2-core AMD EPYC (Zen 3, AVX2; bench/defgoalnet.py's native_part lines):
+ * cache-set conflicts cost more than arithmetic here. Rows of a power-of-two length stored
+ * channels-first (16 rows 64 KiB apart) evicted each other from the 8-way L1 cache until
+ * their stride was padded (neighbour_weights, 1.5x); blocks gathered per centroid and
+ * multiplied in register tiles beat re-rectifying each neighbour per weight column
+ * (combine, 1.1-1.3x).
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
 
 /*
  * Vector width in float lanes. With AVX-512's 32 registers the 16-lane accumulators of
  * combine and the MLP blocks stay in registers; with AVX2's 16 (256-bit) registers they
  * would spill, so there the kernels work 8 lanes at a time. Callers guarantee sizes that
- * are multiples of 16, which serve both widths.
+ * are multiples of 16, which serve both widths. POINTCONV_LANES (8 or 16) overrides the
+ * choice: the tests build the 16-lane code on an AVX2 CPU too (GCC then splits each vector
+ * operation in two), so that both variants are checked wherever they run.
  */
-#if defined(__AVX512F__)
+#if defined(POINTCONV_LANES)
+#define VL POINTCONV_LANES
+#elif defined(__AVX512F__)
 #define VL 16
 #else
 #define VL 8
 #endif
 #define MAX_WIDTH 16
 #define WEIGHT_OUT 16
+
+/* The vector width this build uses (the loader and tests read it). */
+int vector_lanes(void) { return VL; }
 
 typedef float vf __attribute__((vector_size(VL * 4), aligned(4)));
 typedef int32_t vi __attribute__((vector_size(VL * 4), aligned(4)));
@@ -38,8 +58,25 @@ typedef int32_t vi __attribute__((vector_size(VL * 4), aligned(4)));
 
 typedef uint32_t vu __attribute__((vector_size(VL * 4), aligned(4)));
 
-/* Candidates left when the bisection stops and sorts them. */
+/* Candidates left when the bisection stops and sorts them. It also sets the order of each
+ * row's output (the indices below the bracket ascending, then the sorted candidates), and
+ * that order is the order in which combine sums a group: 4 would be faster (512 x 512 rows,
+ * k = 32: 1.1 against 1.5 us per row) but changes every group's float rounding, which was
+ * enough to make one closed-loop wrapping test episode diverge (tests/tasks). */
 #define SELECT_CANDIDATES 32
+
+/* Bit l set where lane l of the comparison result `mask` (all ones or zero) is set. */
+static inline uint32_t lane_bits(vi mask) {
+#if VL == 8 && defined(__AVX__)
+  return (uint32_t)_mm256_movemask_ps((__m256)mask);
+#elif VL == 16 && defined(__AVX512F__)
+  return (uint32_t)_mm512_cmplt_epi32_mask((__m512i)mask, _mm512_setzero_si512());
+#else
+  uint32_t bits = 0;
+  for (int lane = 0; lane < VL; lane++) bits |= (uint32_t)(mask[lane] & 1) << lane;
+  return bits;
+#endif
+}
 
 /* Number of keys[0..count) <= bound; count a multiple of VL. */
 static inline __attribute__((always_inline)) int64_t count_at_most(const uint32_t *restrict keys, int64_t count,
@@ -66,23 +103,33 @@ int knn_select(const float *restrict rows, int64_t num_rows, int64_t num_columns
   int64_t full = num_columns / VL * VL;
   for (int64_t row = 0; row < num_rows; row++) {
     const float *r = rows + row * num_columns;
+    vu smallest = {0}, largest = {0};
+    smallest += UINT32_MAX;
     for (int64_t j = 0; j < full; j += VL) {
       vu bits = *(const vu *)(r + j);
-      *(vu *)(keys + j) = bits ^ ((vu)((vi)bits >> 31) | 0x80000000u);
+      vu key = bits ^ ((vu)((vi)bits >> 31) | 0x80000000u);
+      *(vu *)(keys + j) = key;
+      vu less = (vu)(key < smallest), more = (vu)(key > largest);
+      smallest = (key & less) | (smallest & ~less);
+      largest = (key & more) | (largest & ~more);
+    }
+    uint32_t low = UINT32_MAX, high = 0;
+    for (int lane = 0; lane < VL && full > 0; lane++) {
+      low = smallest[lane] < low ? smallest[lane] : low;
+      high = largest[lane] > high ? largest[lane] : high;
     }
     for (int64_t j = full; j < num_columns; j++) {
       uint32_t bits;
       memcpy(&bits, r + j, sizeof(bits));
       keys[j] = bits & 0x80000000u ? ~bits : bits | 0x80000000u;
-    }
-    uint32_t low = UINT32_MAX, high = 0;
-    for (int64_t j = 0; j < num_columns; j++) {
       low = keys[j] < low ? keys[j] : low;
       high = keys[j] > high ? keys[j] : high;
     }
     for (int64_t j = num_columns; j < padded; j++) keys[j] = UINT32_MAX;
-    /* Invariant: below = count(keys < low) < k <= count(keys <= high) = at_most_high. */
-    int64_t below = 0, at_most_high = count_at_most(keys, padded, high);
+    /* Invariant: below = count(keys < low) < k <= count(keys <= high) = at_most_high. Every
+     * real key is <= high and every padding key above it (no NaN: no real key is
+     * UINT32_MAX), so at_most_high starts at num_columns. */
+    int64_t below = 0, at_most_high = num_columns;
     while (low < high && at_most_high - below > SELECT_CANDIDATES) {
       uint32_t middle = low + (high - low) / 2;
       int64_t at_most_middle = count_at_most(keys, padded, middle);
@@ -104,15 +151,20 @@ int knn_select(const float *restrict rows, int64_t num_rows, int64_t num_columns
         if (keys[j] == low) indices[count++] = j;
       continue;
     }
-    /* Branch-free partition: `below` indices under `low`, at most SELECT_CANDIDATES in range. */
+    /* Partition, a vector of keys at a time: `below` indices under `low` (ascending), at most
+     * SELECT_CANDIDATES in range. Only the few selected lanes are visited (their mask bits);
+     * the padding keys are never below `low` or in range (no NaN). */
     uint64_t candidates[SELECT_CANDIDATES + 1];
     int64_t num_candidates = 0;
-    for (int64_t j = 0; j < num_columns; j++) {
-      uint32_t key = keys[j];
-      indices[count < k ? count : k - 1] = j;
-      count += key < low;
-      candidates[num_candidates] = (uint64_t)key << 32 | (uint64_t)j;
-      num_candidates += (key >= low) & (key <= high);
+    for (int64_t start = 0; start < padded; start += VL) {
+      vu chunk = *(const vu *)(keys + start);
+      uint32_t below_bits = lane_bits((vi)(chunk < low));
+      uint32_t range_bits = lane_bits((vi)((chunk >= low) & (chunk <= high)));
+      for (; below_bits; below_bits &= below_bits - 1) indices[count++] = start + __builtin_ctz(below_bits);
+      for (; range_bits; range_bits &= range_bits - 1) {
+        int64_t j = start + __builtin_ctz(range_bits);
+        candidates[num_candidates++] = (uint64_t)keys[j] << 32 | (uint64_t)j;
+      }
     }
     for (int64_t i = 1; i < num_candidates; i++) {
       uint64_t value = candidates[i];
@@ -128,15 +180,45 @@ int knn_select(const float *restrict rows, int64_t num_rows, int64_t num_columns
   return 0;
 }
 
+/* ---- Vectorised exp -------------------------------------------------------------------- */
+
+/*
+ * exp(x) for x in [-80, 0], VL lanes: x = n ln2 + r with |r| <= ln2 / 2 (n rounded to
+ * nearest by adding and subtracting 1.5 * 2^23; ln2 split into a high part exact in
+ * float and a low part), a degree-7 Taylor polynomial for exp(r) (truncation under 3e-9
+ * relative), times 2^n built in the exponent bits (n >= -116: a normal float). Within a
+ * few ulp of the correctly rounded value on that range (tests compare with torch.exp).
+ */
+static inline vf exp_lanes(vf x) {
+  const vf zero = {0};
+  const vf shifter = zero + 12582912.0f;
+  vf n = (x * 1.44269504088896341f + shifter) - shifter;
+  vf r = x - n * 0.693359375f;
+  r = r - n * -2.12194440e-4f;
+  vf p = zero + (1.0f / 5040.0f);
+  p = p * r + (1.0f / 720.0f);
+  p = p * r + (1.0f / 120.0f);
+  p = p * r + (1.0f / 24.0f);
+  p = p * r + (1.0f / 6.0f);
+  p = p * r + 0.5f;
+  p = p * r + 1.0f;
+  p = p * r + 1.0f;
+  vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  return p * (vf)bits;
+}
+
 /* ---- Weight net x density net ------------------------------------------------------ */
 
 /*
- * A small MLP of Linear -> GroupNorm(1, C) -> ReLU blocks on channels-first (C_in, L)
+ * A small MLP of Linear -> GroupNorm(1, C) -> ReLU blocks on neighbour-major (L, C_in)
  * inputs, evaluated VL neighbours (vector lanes) at a time. `weights[b]` is
  * (widths[b], in_width_b) row-major, `biases`, `gammas`, `betas` (widths[b]).
  *
- * Once block b's float64 sum and sum of squares over the cloud are known, its GroupNorm(1)
- * folds into its weights: n_b = relu(W'_b n_{b-1} + b'_b).
+ * mlp_normalise evaluates the blocks one pass each: a pass reads the previous block's
+ * stored pre-activations, normalises and rectifies them, and stores this block's
+ * pre-activations in place (the lanes of one chunk are read before they are written) while
+ * summing them and their squares (float32 per chunk, float64 across chunks). Those sums
+ * give the block's GroupNorm(1) as a per-channel affine map, y = relu(scale z + shift).
  */
 typedef struct {
   int depth;
@@ -147,12 +229,12 @@ typedef struct {
   const float *const *gammas;
   const float *const *betas;
   const double *eps;
-  float folded_weights[4][MAX_WIDTH * MAX_WIDTH];
-  float folded_biases[4][MAX_WIDTH];
+  float scale[4][MAX_WIDTH];
+  float shift[4][MAX_WIDTH];
 } Mlp;
 
 /* out[o] = W x + b for one block (pre-activation), o < width. Inlined with constant sizes
- * (see linear_lanes) so that the loops unroll and the accumulators stay in registers. */
+ * (see block_pass) so that the loops unroll and the accumulators stay in registers. */
 static inline __attribute__((always_inline)) void linear_fixed(const float *restrict weight, const float *restrict bias,
                                                               int width, int in_width, const vf *restrict x,
                                                               vf *restrict out) {
@@ -164,89 +246,130 @@ static inline __attribute__((always_inline)) void linear_fixed(const float *rest
   }
 }
 
-static void linear_lanes(const float *restrict weight, const float *restrict bias, int width, int in_width,
-                         const vf *restrict x, vf *restrict out) {
-#define LINEAR_CASE(W, I) \
-  if (width == (W) && in_width == (I)) { linear_fixed(weight, bias, W, I, x, out); return; }
-  LINEAR_CASE(8, 3) LINEAR_CASE(8, 8) LINEAR_CASE(16, 8) LINEAR_CASE(16, 1) LINEAR_CASE(8, 16)
-  LINEAR_CASE(16, 16) LINEAR_CASE(16, 3) LINEAR_CASE(8, 1)
-  linear_fixed(weight, bias, width, in_width, x, out);
-}
-
 static inline vf relu_lanes(vf value) {
   const vf zero = {0};
   return (vf)((vi)value & (value > zero));
 }
 
-/* Loads lanes [start, start + VL) of a channels-first (channels, L) array. */
-static inline void load_lanes(const float *restrict source, int64_t length, int channels, int64_t start,
-                              vf *restrict x) {
-  for (int c = 0; c < channels; c++) x[c] = *(const vf *)(source + c * length + start);
-}
-
-/*
- * Evaluates blocks 0 .. `blocks` - 1 (normalised with their folded weights, rectified) on
- * the input lanes `x`, then block `blocks`'s raw pre-activations if `blocks` < depth.
- * Returns the last computed vectors (`pre` or one of the buffers).
- */
-static inline const vf *evaluate(const Mlp *mlp, int blocks, const vf *x, vf *restrict buffer_a,
-                                  vf *restrict buffer_b, vf *restrict pre) {
-  const vf *current = x;
-  int in_width = mlp->in_width;
-  for (int block = 0; block < blocks; block++) {
-    vf *target = block % 2 ? buffer_b : buffer_a;
-    int width = mlp->widths[block];
-    linear_lanes(mlp->folded_weights[block], mlp->folded_biases[block], width, in_width, current, target);
-    for (int o = 0; o < width; o++) target[o] = relu_lanes(target[o]);
-    current = target;
-    in_width = width;
+/* Lanes [start, start + VL) of a neighbour-major (L, channels) array, one vector per
+ * channel (a plain load for one channel; element by element otherwise). */
+static inline __attribute__((always_inline)) void load_interleaved(const float *restrict source, int channels,
+                                                                  int64_t start, vf *restrict x) {
+  if (channels == 1) {
+    x[0] = *(const vf *)(source + start);
+    return;
   }
-  if (blocks == mlp->depth) return current;
-  linear_lanes(mlp->weights[blocks], mlp->biases[blocks], mlp->widths[blocks], in_width, current, pre);
-  return pre;
+  for (int c = 0; c < channels; c++) {
+    vf value = {0};
+    for (int lane = 0; lane < VL; lane++) value[lane] = source[(start + lane) * channels + c];
+    x[c] = value;
+  }
 }
 
-/* Folds block `block`'s GroupNorm(1), from its statistics, into folded weights and bias. */
-static void fold_block(Mlp *mlp, int block, double sum, double sum_sq, double count) {
+/* Row stride (floats) of stored pre-activations of `length` neighbours: padded by 64 so that
+ * rows of a power-of-two length do not all map to the same cache sets (with 16 rows 64 KiB
+ * apart, every chunk's loads and stores evicted each other from the 8-way L1 cache). */
+static inline int64_t pre_stride(int64_t length) { return length + 64; }
+
+/* Lanes [start, start + VL) of block `block`'s output, normalised and rectified, from its
+ * stored pre-activations `pre` (channels-first, MAX_WIDTH rows pre_stride(L) apart). */
+static inline void normalised_lanes(const Mlp *mlp, int block, const float *pre, int64_t length, int64_t start,
+                                    vf *restrict x) {
   int width = mlp->widths[block];
-  int in_width = block == 0 ? mlp->in_width : mlp->widths[block - 1];
+  int64_t stride = pre_stride(length);
+  for (int c = 0; c < width; c++)
+    x[c] = relu_lanes(*(const vf *)(pre + c * stride + start) * mlp->scale[block][c] + mlp->shift[block][c]);
+}
+
+/* Float64 vectors of half the float lanes; widen_lanes adds a float vector's two halves in
+ * float64 (block_pass_fixed: per-chunk sums in float32, running totals in float64). */
+typedef double vd __attribute__((vector_size(VL * 4), aligned(8)));
+typedef float vh __attribute__((vector_size(VL * 2), aligned(4)));
+
+static inline vd widen_lanes(vf value) {
+  vh low, high;
+  memcpy(&low, &value, sizeof(low));
+  memcpy(&high, (const char *)&value + sizeof(low), sizeof(high));
+  return __builtin_convertvector(low, vd) + __builtin_convertvector(high, vd);
+}
+
+/* Block `block`'s GroupNorm(1) as scale and shift per channel, from the float64 sum and sum
+ * of squares of its pre-activations over `count` entries. */
+static void set_normalisation(Mlp *mlp, int block, double sum, double sum_sq, double count) {
   double mean = sum / count;
   double variance = sum_sq / count - mean * mean;
   if (variance < 0.0) variance = 0.0;
   double inv_std = 1.0 / sqrt(variance + mlp->eps[block]);
-  for (int o = 0; o < width; o++) {
+  for (int o = 0; o < mlp->widths[block]; o++) {
     double scale = (double)mlp->gammas[block][o] * inv_std;
-    for (int i = 0; i < in_width; i++)
-      mlp->folded_weights[block][o * in_width + i] = (float)(scale * mlp->weights[block][o * in_width + i]);
-    mlp->folded_biases[block][o] =
-        (float)(scale * ((double)mlp->biases[block][o] - mean) + (double)mlp->betas[block][o]);
+    mlp->scale[block][o] = (float)scale;
+    mlp->shift[block][o] = (float)((double)mlp->betas[block][o] - scale * mean);
   }
 }
 
 /*
- * Normalisation of every block: block b's statistics come from a pass that recomputes
- * blocks 0 .. b - 1 (cheaper here than storing their outputs, which for L = 16384
- * neighbours would not fit the CPU cache).
+ * One block's pass over the cloud: its pre-activations from the input (block 0) or from
+ * the previous block's stored ones, written to `pre` in place, and their float64 sum and
+ * sum of squares. Inlined with constant widths (see block_pass) so that the loops unroll and
+ * the accumulators stay in registers.
  */
-static void mlp_fold(Mlp *mlp, const float *restrict input, int64_t length) {
-  vf x[MAX_WIDTH], buffer_a[MAX_WIDTH], buffer_b[MAX_WIDTH], pre[MAX_WIDTH];
-  for (int block = 0; block < mlp->depth; block++) {
-    int width = mlp->widths[block];
-    double sum = 0.0, sum_sq = 0.0;
-    for (int64_t start = 0; start < length; start += VL) {
-      load_lanes(input, length, mlp->in_width, start, x);
-      const vf *values = evaluate(mlp, block, x, buffer_a, buffer_b, pre);
-      vf lane_sum = {0}, lane_sq = {0};
-      for (int o = 0; o < width; o++) {
-        lane_sum += values[o];
-        lane_sq += values[o] * values[o];
-      }
-      for (int lane = 0; lane < VL; lane++) {
-        sum += lane_sum[lane];
-        sum_sq += lane_sq[lane];
-      }
+static inline __attribute__((always_inline)) void block_pass_fixed(const Mlp *mlp, int block, int width, int in_width,
+                                                                  const float *restrict input, float *pre,
+                                                                  int64_t length, double *sum, double *sum_sq) {
+  vf x[MAX_WIDTH], values[MAX_WIDTH];
+  vd total = {0}, total_sq = {0};
+  int64_t stride = pre_stride(length);
+  const float *weight = mlp->weights[block], *bias = mlp->biases[block];
+  for (int64_t start = 0; start < length; start += VL) {
+    if (block == 0)
+      load_interleaved(input, in_width, start, x);
+    else
+      for (int c = 0; c < in_width; c++)
+        x[c] = relu_lanes(*(const vf *)(pre + c * stride + start) * mlp->scale[block - 1][c] +
+                          mlp->shift[block - 1][c]);
+    linear_fixed(weight, bias, width, in_width, x, values);
+    vf lane_sum = {0}, lane_sq = {0};
+    for (int o = 0; o < width; o++) {
+      *(vf *)(pre + o * stride + start) = values[o];
+      lane_sum += values[o];
+      lane_sq += values[o] * values[o];
     }
-    fold_block(mlp, block, sum, sum_sq, (double)length * width);
+    total += widen_lanes(lane_sum);
+    total_sq += widen_lanes(lane_sq);
+  }
+  *sum = 0.0;
+  *sum_sq = 0.0;
+  for (int lane = 0; lane < VL / 2; lane++) {
+    *sum += total[lane];
+    *sum_sq += total_sq[lane];
+  }
+}
+
+static void block_pass(const Mlp *mlp, int block, const float *restrict input, float *pre, int64_t length,
+                       double *sum, double *sum_sq) {
+  int width = mlp->widths[block];
+  int in_width = block == 0 ? mlp->in_width : mlp->widths[block - 1];
+#define BLOCK_CASE(W, I)                                                          \
+  if (width == (W) && in_width == (I)) {                                         \
+    block_pass_fixed(mlp, block, W, I, input, pre, length, sum, sum_sq);         \
+    return;                                                                      \
+  }
+  BLOCK_CASE(8, 3) BLOCK_CASE(8, 8) BLOCK_CASE(16, 8) BLOCK_CASE(16, 1) BLOCK_CASE(8, 16)
+  BLOCK_CASE(16, 16) BLOCK_CASE(16, 3) BLOCK_CASE(8, 1)
+#undef BLOCK_CASE
+  block_pass_fixed(mlp, block, width, in_width, input, pre, length, sum, sum_sq);
+}
+
+/*
+ * Runs every block over the cloud (see Mlp): afterwards `pre` (MAX_WIDTH rows pre_stride(L)
+ * apart, channels-first) holds the last block's pre-activations and mlp->scale/shift every
+ * block's normalisation.
+ */
+static void mlp_normalise(Mlp *mlp, const float *restrict input, int64_t length, float *pre) {
+  for (int block = 0; block < mlp->depth; block++) {
+    double sum, sum_sq;
+    block_pass(mlp, block, input, pre, length, &sum, &sum_sq);
+    set_normalisation(mlp, block, sum, sum_sq, (double)length * mlp->widths[block]);
   }
 }
 
@@ -267,15 +390,32 @@ static int mlp_init(Mlp *mlp, int depth, int in_width, const int *widths, const 
   return 0;
 }
 
+/* sigmoid(x) = 1 / (1 + exp(-x)), from e = exp(-|x|) (clamped at exp(-80)) so that the
+ * exponential stays in exp_lanes' range: 1 / (1 + e) for x >= 0, e / (1 + e) below. */
+static inline vf sigmoid_lanes(vf x) {
+  const vf zero = {0};
+  const vf one = zero + 1.0f;
+  const vf floor_value = zero + -80.0f;
+  const vi sign_bit = (vi){0} + INT32_MIN;
+  vf negative_abs = (vf)((vi)x | sign_bit);
+  vi keep = negative_abs > floor_value;
+  negative_abs = (vf)(((vi)negative_abs & keep) | ((vi)floor_value & ~keep));
+  vf e = exp_lanes(negative_abs);
+  vf positive = one / (one + e);
+  vi non_negative = x >= zero;
+  return (vf)(((vi)positive & non_negative) | ((vi)(e * positive) & ~non_negative));
+}
+
 /*
  * PointConv per-neighbour weights: weight_net(relative) * sigmoid(density_net(density)).
  *
- * The weight net is `wn_depth` Linear -> GroupNorm(1) -> ReLU blocks on channels-first
- * (3, L) relative coordinates, its last width WEIGHT_OUT; the density net is `dn_depth` such
- * blocks on the (L) scalar densities followed by Linear(width, 1) and a sigmoid. GroupNorm
- * statistics are over all L x C pre-activations of the cloud (float64 sums). Output (L, WEIGHT_OUT), neighbour-major (the layout
- * combine reads). Returns 0, or -1 on unsupported
- * sizes.
+ * The weight net is `wn_depth` Linear -> GroupNorm(1) -> ReLU blocks on the (L, 3) relative
+ * coordinates (neighbour-major, as group_geometry writes them), its last width WEIGHT_OUT;
+ * the density net is `dn_depth` such blocks on the (L) scalar densities followed by
+ * Linear(width, 1) and a sigmoid. GroupNorm statistics are over all L x C pre-activations
+ * of the cloud (float64 sums). `work` holds 2 MAX_WIDTH (L + 64) floats. Output
+ * (L, WEIGHT_OUT), neighbour-major (the layout combine reads). Returns 0, or -1 on
+ * unsupported sizes.
  */
 int neighbour_weights(const float *restrict relative, const float *restrict density, int64_t length,
                       int wn_depth, const int *wn_widths, const float *const *wn_weights,
@@ -283,80 +423,118 @@ int neighbour_weights(const float *restrict relative, const float *restrict dens
                       const double *wn_eps, int dn_depth, const int *dn_widths, const float *const *dn_weights,
                       const float *const *dn_biases, const float *const *dn_gammas, const float *const *dn_betas,
                       const double *dn_eps, const float *restrict dn_out_weight, float dn_out_bias,
-                      float *restrict out) {
+                      float *restrict work, float *restrict out) {
   Mlp wn, dn;
   if (mlp_init(&wn, wn_depth, 3, wn_widths, wn_weights, wn_biases, wn_gammas, wn_betas, wn_eps) ||
       mlp_init(&dn, dn_depth, 1, dn_widths, dn_weights, dn_biases, dn_gammas, dn_betas, dn_eps) ||
       wn_widths[wn_depth - 1] != WEIGHT_OUT || length < 1 || length % VL)
     return -1;
-  mlp_fold(&wn, relative, length);
-  mlp_fold(&dn, density, length);
+  float *wn_pre = work, *dn_pre = work + MAX_WIDTH * pre_stride(length);
+  mlp_normalise(&wn, relative, length, wn_pre);
+  mlp_normalise(&dn, density, length, dn_pre);
   int dn_width = dn_widths[dn_depth - 1];
-  vf x[MAX_WIDTH], buffer_a[MAX_WIDTH], buffer_b[MAX_WIDTH];
+  vf hidden[MAX_WIDTH], weights[WEIGHT_OUT];
   for (int64_t start = 0; start < length; start += VL) {
-    load_lanes(density, length, 1, start, x);
-    const vf *hidden = evaluate(&dn, dn_depth, x, buffer_a, buffer_b, NULL);
+    normalised_lanes(&dn, dn_depth - 1, dn_pre, length, start, hidden);
     vf logit = dn_out_bias + (vf){0};
     for (int i = 0; i < dn_width; i++) logit += dn_out_weight[i] * hidden[i];
-    vf scale;
-    for (int lane = 0; lane < VL; lane++) scale[lane] = 1.0f / (1.0f + expf(-logit[lane]));
-    load_lanes(relative, length, 3, start, x);
-    const vf *weights = evaluate(&wn, wn_depth, x, buffer_a, buffer_b, NULL);
-    vf block[WEIGHT_OUT];
-    for (int o = 0; o < WEIGHT_OUT; o++) block[o] = weights[o] * scale;
+    vf scale = sigmoid_lanes(logit);
+    normalised_lanes(&wn, wn_depth - 1, wn_pre, length, start, weights);
+    for (int o = 0; o < WEIGHT_OUT; o++) weights[o] *= scale;
     float *target = out + start * WEIGHT_OUT; /* neighbour-major: (L, WEIGHT_OUT) */
     for (int lane = 0; lane < VL; lane++)
-      for (int o = 0; o < WEIGHT_OUT; o++) target[lane * WEIGHT_OUT + o] = block[o][lane];
+      for (int o = 0; o < WEIGHT_OUT; o++) target[lane * WEIGHT_OUT + o] = weights[o][lane];
   }
   return 0;
 }
 
 /* ---- Weighted neighbour sum ---------------------------------------------------------- */
 
-#define REP8(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7)
-#define REP16(X) REP8(X) X(8) X(9) X(10) X(11) X(12) X(13) X(14) X(15)
-/* Weight columns accumulated per pass over a centroid's neighbours: all 16 with AVX-512;
- * two passes of 8 with AVX2, so that the accumulators, the row and the broadcast weight
- * fit its 16 vector registers. */
+/*
+ * Register tile of the per-centroid product out (W x C) = weights^T (W x K) . grouped (K x C):
+ * `tile` weight columns from `first` times the `vectors` (1 or 2) vectors of channels from
+ * `column` that `grouped` holds (K x vectors VL, gathered for this block of channels), summed
+ * over the K neighbours. Inlined with constant `tile` and `vectors` so that the accumulators
+ * stay in registers (at most 12 of AVX2's 16, 16 of AVX-512's 32).
+ */
+static inline __attribute__((always_inline)) void combine_tile(const float *restrict grouped,
+                                                              const float *restrict weight_rows, int64_t group_size,
+                                                              int64_t channels, int first, int tile, int vectors,
+                                                              int64_t column, float *restrict out) {
+  vf acc[16][2];
+  for (int i = 0; i < tile; i++)
+    for (int v = 0; v < vectors; v++) acc[i][v] = (vf){0};
+  for (int64_t k = 0; k < group_size; k++) {
+    vf row[2];
+    for (int v = 0; v < vectors; v++) row[v] = *(const vf *)(grouped + (k * vectors + v) * VL);
+    const float *w = weight_rows + k * WEIGHT_OUT + first;
+    for (int i = 0; i < tile; i++)
+      for (int v = 0; v < vectors; v++) acc[i][v] += w[i] * row[v];
+  }
+  for (int i = 0; i < tile; i++)
+    for (int v = 0; v < vectors; v++) *(vf *)(out + (first + i) * channels + column + v * VL) = acc[i][v];
+}
+
+/* One centroid's block of `vectors` (1 or 2, a constant after inlining) vectors of channels
+ * from `column`: gathers the shifted, rectified neighbours into `grouped`, then the tiles. */
+static inline __attribute__((always_inline)) void combine_block(const float *restrict points,
+                                                               const float *restrict centroid_shift,
+                                                               const int64_t *restrict neighbours,
+                                                               const float *restrict weight_rows, int64_t group_size,
+                                                               int64_t channels, int64_t column, int vectors,
+                                                               float *restrict grouped, float *restrict target) {
+  vf shift_lanes[2];
+  for (int v = 0; v < vectors; v++) shift_lanes[v] = *(const vf *)(centroid_shift + column + v * VL);
+  for (int64_t k = 0; k < group_size; k++) {
+    const float *row = points + neighbours[k] * channels + column;
+    for (int v = 0; v < vectors; v++)
+      *(vf *)(grouped + (k * vectors + v) * VL) = relu_lanes(*(const vf *)(row + v * VL) + shift_lanes[v]);
+  }
 #if VL == 16
-#define WEIGHT_PASS 16
-#define REP_PASS REP16
+  if (vectors == 2) {
+    combine_tile(grouped, weight_rows, group_size, channels, 0, 8, 2, column, target);
+    combine_tile(grouped, weight_rows, group_size, channels, 8, 8, 2, column, target);
+  } else {
+    combine_tile(grouped, weight_rows, group_size, channels, 0, 16, 1, column, target);
+  }
 #else
-#define WEIGHT_PASS 8
-#define REP_PASS REP8
+  if (vectors == 2) {
+    combine_tile(grouped, weight_rows, group_size, channels, 0, 6, 2, column, target);
+    combine_tile(grouped, weight_rows, group_size, channels, 6, 6, 2, column, target);
+    combine_tile(grouped, weight_rows, group_size, channels, 12, 4, 2, column, target);
+  } else {
+    combine_tile(grouped, weight_rows, group_size, channels, 0, 8, 1, column, target);
+    combine_tile(grouped, weight_rows, group_size, channels, 8, 8, 1, column, target);
+  }
 #endif
+}
 
 /*
  * combined[s, w, c] = sum_k weights[s K + k, w] * relu(points[index[s, k], c] + shift[s, c]).
- * Requires channels % VL == 0 and W == 16. Returns 0, or -1 on unsupported sizes.
+ * Per centroid and block of 2 VL channels (VL for a last odd block), the shifted and
+ * rectified neighbours are gathered into a K x 2 VL block (4 KiB for K = 64 with AVX2: it
+ * stays in the L1 cache), then multiplied by the centroid's weights in register tiles
+ * (combine_tile). Requires channels % VL == 0 and W == 16. Returns 0, or -1 on unsupported
+ * sizes or when the block cannot be allocated.
  */
 int combine(const float *restrict points, const float *restrict shift, const int64_t *restrict index,
             const float *restrict weights, int64_t num_centroids, int64_t group_size, int64_t channels,
             float *restrict out) {
-  if (channels % VL) return -1;
-  const vf zero = {0};
+  if (channels % VL || group_size < 1) return -1;
+  float *grouped = malloc((size_t)(group_size * 2 * VL) * sizeof(float));
+  if (grouped == NULL) return -1;
   for (int64_t s = 0; s < num_centroids; s++) {
     const int64_t *neighbours = index + s * group_size;
-    const float *weight_row = weights + s * group_size * WEIGHT_OUT;
-    for (int64_t block = 0; block < channels; block += VL) {
-      /* Typed vector loads and stores (the vector types are declared 4-byte aligned): taking
-       * the accumulators' addresses (memcpy) would keep them in memory instead of registers. */
-      const vf centroid_shift = *(const vf *)(shift + s * channels + block);
-      for (int pass = 0; pass < WEIGHT_OUT; pass += WEIGHT_PASS) {
-#define DECLARE(w) vf acc##w = zero;
-        REP_PASS(DECLARE)
-        for (int64_t k = 0; k < group_size; k++) {
-          vf row = relu_lanes(*(const vf *)(points + neighbours[k] * channels + block) + centroid_shift);
-          const float *w = weight_row + k * WEIGHT_OUT + pass;
-#define ACCUMULATE(i) acc##i += w[i] * row;
-          REP_PASS(ACCUMULATE)
-        }
-        float *target = out + s * WEIGHT_OUT * channels + pass * channels + block;
-#define STORE(i) *(vf *)(target + (i) * channels) = acc##i;
-        REP_PASS(STORE)
-      }
-    }
+    const float *weight_rows = weights + s * group_size * WEIGHT_OUT;
+    float *target = out + s * WEIGHT_OUT * channels;
+    const float *centroid_shift = shift + s * channels;
+    int64_t column = 0;
+    for (; column + 2 * VL <= channels; column += 2 * VL)
+      combine_block(points, centroid_shift, neighbours, weight_rows, group_size, channels, column, 2, grouped, target);
+    if (column < channels)
+      combine_block(points, centroid_shift, neighbours, weight_rows, group_size, channels, column, 1, grouped, target);
   }
+  free(grouped);
   return 0;
 }
 
@@ -392,31 +570,6 @@ int group_statistics(const float *restrict points, const float *restrict offsets
 }
 
 /* ---- Inverse kernel density ------------------------------------------------------------ */
-
-/*
- * exp(x) for x in [-80, 0], VL lanes: x = n ln2 + r with |r| <= ln2 / 2 (n rounded to
- * nearest by adding and subtracting 1.5 * 2^23; ln2 split into a high part exact in
- * float and a low part), a degree-7 Taylor polynomial for exp(r) (truncation under 3e-9
- * relative), times 2^n built in the exponent bits (n >= -116: a normal float). Within a
- * few ulp of the correctly rounded value on that range (tests compare with torch.exp).
- */
-static inline vf exp_lanes(vf x) {
-  const vf zero = {0};
-  const vf shifter = zero + 12582912.0f;
-  vf n = (x * 1.44269504088896341f + shifter) - shifter;
-  vf r = x - n * 0.693359375f;
-  r = r - n * -2.12194440e-4f;
-  vf p = zero + (1.0f / 5040.0f);
-  p = p * r + (1.0f / 720.0f);
-  p = p * r + (1.0f / 120.0f);
-  p = p * r + (1.0f / 24.0f);
-  p = p * r + (1.0f / 6.0f);
-  p = p * r + 0.5f;
-  p = p * r + 1.0f;
-  p = p * r + 1.0f;
-  vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
-  return p * (vf)bits;
-}
 
 /*
  * out[r] = M / sum_j exp(max(factor * rows[r, j], -80)) for every row of `rows` (R, M):
