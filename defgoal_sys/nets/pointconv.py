@@ -52,13 +52,14 @@ batched implementation above stays the reference path: training (autograd) alway
 it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
 
 **Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
-is present), the fast path hands six steps to it: the inverse densities (a vectorised
-``exp`` fused with the scaling, clamp and mean), the kNN selection (the same sets, ties
-broken by the lower index, members in another order), each group's relative coordinates
-and densities, the weight net times the density net in one call (in the group-all layer
-too), the first layer's GroupNorm sums, and the weighted sum over each group (gathering,
-shifting and rectifying each centroid's neighbours into a small cache-resident block, without
-the ``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
+is present), the fast path hands seven steps to it: the centroids' FPS (the same indices
+as the NumPy FPS loop), the inverse densities (a vectorised ``exp`` fused with the
+scaling, clamp and mean), the kNN selection (the same sets, ties broken by the lower
+index, members in another order), each group's relative coordinates and densities, the
+weight net times the density net in one call (in the group-all layer too), the first
+layer's GroupNorm sums, and the weighted sum over each group (gathering, shifting and
+rectifying each centroid's neighbours into a small cache-resident block, without the
+``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
 :func:`native_kernels`, keeps the torch implementation.
 """
@@ -560,10 +561,12 @@ class PointConvSetAbstraction(nn.Module):
         Distances and densities come from the chunked helpers (distances bit-identical,
         so the kNN sets are the same; with the compiled kernels the densities come from
         :func:`~defgoal_sys.nets.native.inverse_density`, equal to a few float32 ulp),
-        FPS calls the same compiled kernel per cloud without re-validating, and the centroid rows and sub-matrix are gathered into reused
-        buffers (:func:`_scratch`). The returned distance matrix is such a buffer, valid
-        until the next fast-path layer of that size runs; the encoder only hands it to the
-        next layer.
+        FPS runs per cloud without re-validating (the compiled
+        :func:`~defgoal_sys.nets.native.farthest_point_sample`, the same indices as the NumPy
+        loop, or else the reference path's kernel), and the centroid rows and sub-matrix are
+        gathered into reused buffers (:func:`_scratch`). The returned distance matrix is such
+        a buffer, valid until the next fast-path layer of that size runs; the encoder only
+        hands it to the next layer.
 
         Args:
             xyz: ``(B, N, 3)`` layer input coordinates.
@@ -590,10 +593,15 @@ class PointConvSetAbstraction(nn.Module):
             new_xyz, centroid_rows, next_sq = xyz, sq_distances, sq_distances
             npoint = self.config.npoint
             if npoint < num_points:
-                coords = xyz.numpy()
-                centroid_index = torch.from_numpy(
-                    np.stack([_fps_cpu(cloud[None], npoint, 0)[0] for cloud in coords])
-                )
+                if native_kernels_on:
+                    centroid_index = torch.empty(batch_size, npoint, dtype=torch.int64)
+                    for item in range(batch_size):
+                        native.farthest_point_sample(xyz[item].contiguous(), npoint, out=centroid_index[item])
+                else:
+                    coords = xyz.numpy()
+                    centroid_index = torch.from_numpy(
+                        np.stack([_fps_cpu(cloud[None], npoint, 0)[0] for cloud in coords])
+                    )
                 new_xyz = index_rows(xyz, centroid_index)
                 centroid_rows = _scratch("centroid_rows", (batch_size, npoint, num_points))
                 # Named by size: never the buffer of this layer's input (npoint < N).

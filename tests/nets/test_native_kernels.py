@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -19,6 +20,7 @@ from defgoal_sys.nets import native
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import materialise_and_initialise, meta_construction
 from defgoal_sys.nets.pointconv import PointConvSetAbstraction, inverse_kernel_density, pairwise_sq_distances
+from defgoal_sys.ops.farthest_point_sample import _fps_batched_numpy
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -191,6 +193,20 @@ def test_fast_path_layer_same_with_and_without_kernels(config, in_channels):
     torch.testing.assert_close(with_kernels, without, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize(("points", "k", "start", "duplicates"),
+                         [(512, 128, 0, False), (1024, 512, 0, False), (37, 37, 5, False), (300, 120, 7, True),
+                          (20, 1, 3, False)])
+def test_farthest_point_sample_matches_the_numpy_loop(points, k, start, duplicates):
+    generator = np.random.default_rng(points + k)
+    cloud = (generator.normal(size=(points, 3)) * [0.1, 0.05, 0.01]).astype(np.float32)
+    if duplicates:  # half the points repeat others: ties at zero, never an index twice
+        cloud[generator.integers(0, points, points // 2)] = cloud[generator.integers(0, points, points // 2)]
+    expected = _fps_batched_numpy(cloud[None], k, start)[0]
+    got = native.farthest_point_sample(torch.from_numpy(cloud), k, start).numpy()
+    np.testing.assert_array_equal(got, expected)
+    assert len(set(got.tolist())) == k
+
+
 def test_kernels_reject_bad_buffers():
     layer = _layer(PointConvLayerConfig(npoint=512, k=32, mlp=(64,), bandwidth=0.1), 3, seed=0)
     with pytest.raises(ValueError, match="multiple of 16"):
@@ -222,6 +238,10 @@ def test_kernels_reject_bad_buffers():
     with pytest.raises(ValueError, match="contiguous CPU"):
         native.combine(torch.zeros(10, 16), torch.zeros(2, 16), torch.zeros(2, 4, dtype=torch.int32),
                        torch.zeros(8, 16), torch.empty(2, 16, 16))
+    with pytest.raises(ValueError, match="0 <= start < N"):
+        native.farthest_point_sample(torch.zeros(10, 3), 4, start=10)
+    with pytest.raises(ValueError, match="contiguous CPU"):
+        native.farthest_point_sample(torch.zeros(10, 3, dtype=torch.float64), 4)
     with pytest.raises(ValueError, match="1 <= k <= N"):
         native.knn_select(torch.zeros(3, 5), 6)
     with pytest.raises(ValueError, match="contiguous CPU"):
@@ -269,14 +289,14 @@ def test_kernels_built_with_16_lanes_pass_the_same_checks(tmp_path):
     # the suite: GCC emulates the wide vectors where the CPU lacks them, so the 16-lane code
     # is checked on AVX2 machines as the 8-lane code is (the default there).
     environment = {**os.environ, native.LANES_VARIABLE: "16", "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")}
-    checks = "match_torch or full_sort or bit_identical or ties or same_with_and_without or accurate"
+    checks = "match_torch or full_sort or numpy_loop or bit_identical or ties or same_with_and_without or accurate"
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", checks],
         capture_output=True, text=True, cwd=REPO, env=environment, timeout=600, check=False,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert " passed" in result.stdout and "failed" not in result.stdout
-    assert int(result.stdout.split(" passed")[0].split()[-1]) >= 18  # the selection ran
+    assert int(result.stdout.split(" passed")[0].split()[-1]) >= 23  # the selection ran
     assert list((tmp_path / "cache").glob("pointconv_kernels_*.so"))  # built for this run
     report = _run(
         "import json\nfrom defgoal_sys.nets import native\n"

@@ -1,7 +1,10 @@
 """Compiled PointConv inner loops (``pointconv_kernels.c``), built on first use and cached.
 
-The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls six kernels through
+The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls seven kernels through
 ``ctypes`` when they are available, and its torch/NumPy implementation otherwise:
+
+* :func:`farthest_point_sample` -- each layer's centroids, the same indices as the NumPy
+  FPS loop of :mod:`defgoal_sys.ops.farthest_point_sample`.
 
 * :func:`knn_select` -- the ``k`` smallest entries of every row (the kNN grouping), ties
   broken by the lower index.
@@ -191,6 +194,9 @@ def _library() -> ctypes.CDLL | None:
     library.group_geometry.argtypes = [_BUFFER, _BUFFER, _BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64,
                                        _BUFFER, _BUFFER]
     library.group_geometry.restype = ctypes.c_int
+    library.farthest_point_sample.argtypes = [_BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _BUFFER,
+                                              _BUFFER]
+    library.farthest_point_sample.restype = ctypes.c_int
     return library
 
 
@@ -504,3 +510,38 @@ def group_geometry(xyz: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor
         _pointer(density_input, torch.float32, "density_input"),
     )
     _check(status, "group_geometry")
+
+
+def farthest_point_sample(points: torch.Tensor, k: int, start: int = 0,
+                          out: torch.Tensor | None = None) -> torch.Tensor:
+    """Farthest point sampling of one cloud, the same indices as the NumPy FPS loop.
+
+    Same arithmetic and tie rule as ``_fps_batched_numpy`` in
+    :mod:`defgoal_sys.ops.farthest_point_sample` (float32 squared distances without fused
+    multiply-adds, the lowest index on ties, no index twice).
+
+    Args:
+        points: ``(N, 3)`` contiguous float32 coordinates, no NaN.
+        k: Samples, ``1 <= k <= N``.
+        start: Index of the first sample, ``0 <= start < N``.
+        out: Optional contiguous ``(k,)`` int64 result buffer.
+
+    Returns:
+        ``(k,)`` int64 indices in sampling order.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    if points.ndim != 2 or points.shape[1] != 3 or not 1 <= k <= points.shape[0] or not 0 <= start < points.shape[0]:
+        raise ValueError(f"farthest_point_sample: expected (N, 3) points, 1 <= k <= N and 0 <= start < N, got "
+                         f"{tuple(points.shape)}, k={k}, start={start}")
+    if out is None:
+        out = torch.empty(k, dtype=torch.int64)
+    if out.shape != (k,):
+        raise ValueError(f"farthest_point_sample: expected out ({k},), got {tuple(out.shape)}")
+    padded = -(-points.shape[0] // MAX_WIDTH) * MAX_WIDTH
+    work = torch.empty(4 * padded)
+    status = library.farthest_point_sample(_pointer(points, torch.float32, "points"), points.shape[0], k, start,
+                                           work.data_ptr(), _pointer(out, torch.int64, "out"))
+    _check(status, "farthest_point_sample")
+    return out

@@ -14,6 +14,7 @@
  *   group_statistics:  points (N, C), offsets (S, C), index (S, K) -> sum, sum of squares
  *   inverse_density:   rows (R, M) -> (R)
  *   group_geometry:    xyz (N, 3), new_xyz (S, 3), index (S, K) -> relative (S, K, 3), (S, K)
+ *   farthest_point_sample: points (N, 3) -> index (k)
  *
  * Measured on a 2-core AMD EPYC (Zen 3, AVX2; bench/defgoalnet.py's native_part lines):
  * cache-set conflicts cost more than arithmetic here. Rows of a power-of-two length stored
@@ -631,6 +632,75 @@ int group_geometry(const float *restrict xyz, const float *restrict new_xyz, con
       largest = value > largest ? value : largest;
     }
     for (int64_t k = 0; k < group_size; k++) dens[k] = dens[k] / largest;
+  }
+  return 0;
+}
+
+/* ---- Farthest point sampling ------------------------------------------------------------ */
+
+static inline vf select_lanes(vi mask, vf when_set, vf otherwise) {
+  return (vf)(((vi)when_set & mask) | ((vi)otherwise & ~mask));
+}
+
+/*
+ * Farthest point sampling of one (N, 3) cloud from index `start`: out[0] = start, then each
+ * next index is the point whose squared distance to the nearest chosen point is largest,
+ * the lowest such index on ties; a chosen point is never chosen again (its distance is set
+ * to -inf). Distances are ((dx dx + dy dy) + dz dz) in float32 without fused multiply-adds:
+ * the arithmetic and tie rule of the NumPy loop in defgoal_sys/ops/farthest_point_sample.py,
+ * so the indices are the same. `work` holds 4 (N rounded up to VL) floats. Requires
+ * 1 <= k <= N, 0 <= start < N and no NaN. Returns 0, or -1 on bad sizes.
+ */
+__attribute__((optimize("fp-contract=off"))) int farthest_point_sample(const float *restrict points,
+                                                                       int64_t num_points, int64_t k,
+                                                                       int64_t start, float *restrict work,
+                                                                       int64_t *restrict out) {
+  if (k < 1 || k > num_points || start < 0 || start >= num_points || num_points > INT32_MAX) return -1;
+  int64_t padded = (num_points + VL - 1) / VL * VL;
+  float *xs = work, *ys = work + padded, *zs = work + 2 * padded, *nearest = work + 3 * padded;
+  for (int64_t i = 0; i < num_points; i++) {
+    xs[i] = points[3 * i];
+    ys[i] = points[3 * i + 1];
+    zs[i] = points[3 * i + 2];
+    nearest[i] = INFINITY;
+  }
+  for (int64_t i = num_points; i < padded; i++) {
+    xs[i] = ys[i] = zs[i] = 0.0f;
+    nearest[i] = -INFINITY; /* padding: never the farthest */
+  }
+  vi lane_ids;
+  for (int lane = 0; lane < VL; lane++) lane_ids[lane] = lane;
+  const vf lowest = (vf){0} - INFINITY;
+  int64_t current = start;
+  out[0] = start;
+  for (int64_t step = 1; step < k; step++) {
+    nearest[current] = -INFINITY;
+    const float cx = xs[current], cy = ys[current], cz = zs[current];
+    vf top = lowest;
+    vi top_index = {0};
+    for (int64_t j = 0; j < padded; j += VL) {
+      vf dx = *(const vf *)(xs + j) - cx;
+      vf dy = *(const vf *)(ys + j) - cy;
+      vf dz = *(const vf *)(zs + j) - cz;
+      vf distance = dx * dx;
+      distance = distance + dy * dy;
+      distance = distance + dz * dz;
+      vf value = *(const vf *)(nearest + j);
+      value = select_lanes(distance < value, distance, value);
+      *(vf *)(nearest + j) = value;
+      vi farther = value > top;
+      top = select_lanes(farther, value, top);
+      top_index = (top_index & ~farther) | ((lane_ids + (int32_t)j) & farther);
+    }
+    float best = -INFINITY;
+    int32_t best_index = INT32_MAX;
+    for (int lane = 0; lane < VL; lane++)
+      if (top[lane] > best || (top[lane] == best && top_index[lane] < best_index)) {
+        best = top[lane];
+        best_index = top_index[lane];
+      }
+    current = best_index;
+    out[step] = current;
   }
   return 0;
 }
