@@ -24,6 +24,13 @@ a freshly initialised one; timings hardly depend on the weights).
   ``torch``/``native`` timings, ``ratio_p50`` (torch / native), ``max_abs_diff`` of the
   outputs, ``available`` (false when the kernels could not be built: both then run torch).
   Cases ``net_only`` and ``pipeline_presampled`` as above.
+* ``matrix_products``: the fast path with its large matrix products on oneDNN and on
+  MKL's ``addmm`` (:func:`defgoal_sys.nets.matrix_products.forced_backend`), alternating
+  blocks in the same run: ``addmm``/``onednn`` timings, ``ratio_p50`` (addmm / onednn),
+  ``max_abs_diff`` of the goal clouds, ``default`` (the backend this process picks
+  unforced), ``available`` (false where torch has no oneDNN linear: no line is measured);
+  cases ``net_only`` and ``pipeline_presampled``. Also one line per product shape
+  (``what`` = ``matrix_product``) with both backends' medians in microseconds.
 * ``native_part``: each compiled kernel (``knn_select`` on 512 x 512 distances with
   k = 32, ``neighbour_weights`` on 16,384 neighbours, ``combine`` with 64 channels,
   ``inverse_density`` on 512 x 512 distances; the shipped network's first layer) beside
@@ -32,7 +39,7 @@ a freshly initialised one; timings hardly depend on the weights).
   (``multiply_adds_m``: matrix products, weighted neighbour sums, weight and density nets;
   ``forward_mflop`` = 2 x their sum) at the best rate this core reaches on float32 matrix
   products in the same run (``matrix_product_gflop_per_s``, three shapes, two of them the
-  aggregate products'): ``floor_ms`` is the forward's time if every operation ran at that
+  aggregate products', on MKL's ``addmm`` and on oneDNN): ``floor_ms`` is the forward's time if every operation ran at that
   rate and nothing else took any; ``net_only`` is measured beside it, ``net_only_vs_floor``
   their ratio and ``floor_vs_target`` the floor over the 10 ms target.
 * ``first_call``: wall time of the first ``predict`` after loading, in a fresh process per
@@ -61,6 +68,7 @@ ratios measured in the same run. ``--skip-train`` omits the training lines.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import subprocess
@@ -75,7 +83,7 @@ import torch
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, CLOUD_SIZE
 from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
 from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
-from defgoal_sys.nets import native
+from defgoal_sys.nets import matrix_products, native
 from defgoal_sys.nets.pointconv import (
     WEIGHT_NET_OUT,
     _inverse_kernel_density_chunked,
@@ -264,8 +272,17 @@ def measure_blocks(
     return {name: _stats(*values) for name, values in samples.items()}
 
 
-def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
-    """Prints the ``native_kernels`` lines: the fast path with and without the C kernels.
+def bench_switch(
+    what: str,
+    labels: tuple[str, str],
+    switch: Callable[[GoalPredictorPipeline, bool], contextlib.AbstractContextManager[None]],
+    repeats: int,
+    rng: np.random.Generator,
+    untrained: bool,
+    extra: dict[str, object],
+) -> None:
+    """Prints one ``what`` line per case: the fast path with ``switch(pipeline, False)``
+    (``labels[0]``) and with ``switch(pipeline, True)`` (``labels[1]``).
 
     The two variants run in alternating blocks (:func:`measure_blocks`): within a block one
     variant runs back to back, so neither evicts the other's caches between calls.
@@ -278,33 +295,87 @@ def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> Non
         with torch.inference_mode():
             return pipeline.model(current_n, context_n).numpy().copy()
 
-    def with_kernels(function: Callable[[], object], enabled: bool) -> Callable[[], object]:
+    def switched(function: Callable[[], object], enabled: bool) -> Callable[[], object]:
         def run() -> object:
-            with native_kernels(pipeline.model, enabled):
+            with switch(pipeline, enabled):
                 return function()
         return run
 
+    off, on = labels
     cases = {"net_only": net, "pipeline_presampled": lambda: pipeline.predict(current_512, context_512)}
     for name, function in cases.items():
-        timings = measure_blocks(
-            {"torch": with_kernels(function, False), "native": with_kernels(function, True)}, repeats
-        )
-        torch_out = np.asarray(with_kernels(function, False)())
-        native_out = np.asarray(with_kernels(function, True)())
+        timings = measure_blocks({off: switched(function, False), on: switched(function, True)}, repeats)
+        difference = np.abs(np.asarray(switched(function, False)()) - np.asarray(switched(function, True)()))
         print(
             json.dumps(
                 {
                     "bench": "defgoalnet",
-                    "what": "native_kernels",
+                    "what": what,
                     "case": name,
                     "weights": weights,
-                    "available": native.available(),
+                    **extra,
                     "threads": torch.get_num_threads(),
-                    "torch": timings["torch"],
-                    "native": timings["native"],
-                    "ratio_p50": round(timings["torch"]["p50_ms"] / timings["native"]["p50_ms"], 3),
+                    off: timings[off],
+                    on: timings[on],
+                    "ratio_p50": round(timings[off]["p50_ms"] / timings[on]["p50_ms"], 3),
                     "target_ms": TARGET_MS,
-                    "max_abs_diff": float(np.abs(torch_out - native_out).max()),
+                    "max_abs_diff": float(difference.max()),
+                }
+            ),
+            flush=True,
+        )
+
+
+def bench_native(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
+    """Prints the ``native_kernels`` lines: the fast path with and without the C kernels."""
+    bench_switch(
+        "native_kernels", ("torch", "native"), lambda pipeline, enabled: native_kernels(pipeline.model, enabled),
+        repeats, rng, untrained, {"available": native.available()},
+    )
+
+
+def with_backend(function: Callable[[], object], onednn: bool) -> Callable[[], object]:
+    """``function`` run with its large products forced onto oneDNN or ``addmm``."""
+    def run() -> object:
+        with matrix_products.forced_backend(onednn):
+            return function()
+    return run
+
+
+def bench_matrix_products(repeats: int, rng: np.random.Generator, untrained: bool) -> None:
+    """Prints the ``matrix_products`` and ``matrix_product`` lines: oneDNN against ``addmm``."""
+    if not matrix_products._onednn_linear_available():
+        print(json.dumps({"bench": "defgoalnet", "what": "matrix_products", "available": False}), flush=True)
+        return
+    default = "onednn" if matrix_products.onednn_enabled() else "addmm"
+    bench_switch(
+        "matrix_products", ("addmm", "onednn"), lambda _pipeline, onednn: matrix_products.forced_backend(onednn),
+        repeats, rng, untrained, {"available": True, "default": default},
+    )
+    shapes = {"aggregate_sa1": (512, 1024, 64), "aggregate_sa2": (128, 2048, 128),
+              "first_layer_sa1": (512, 67, 128), "first_layer_group_all": (128, 131, 256)}
+    for label, (rows, inner, columns) in shapes.items():
+        features = torch.from_numpy(rng.standard_normal((rows, inner), dtype=np.float32))
+        weight = torch.from_numpy(rng.standard_normal((columns, inner), dtype=np.float32))
+        bias = torch.from_numpy(rng.standard_normal(columns, dtype=np.float32))
+        timings = measure_blocks(
+            {
+                "addmm": lambda: torch.addmm(bias, features, weight.t()),
+                "onednn": with_backend(lambda: matrix_products.linear_product(features, weight, bias), True),
+            },
+            repeats,
+        )
+        print(
+            json.dumps(
+                {
+                    "bench": "defgoalnet",
+                    "what": "matrix_product",
+                    "product": label,
+                    "shape": [rows, inner, columns],
+                    "addmm_p50_us": round(timings["addmm"]["p50_ms"] * 1e3, 1),
+                    "onednn_p50_us": round(timings["onednn"]["p50_ms"] * 1e3, 1),
+                    "ratio_p50": round(timings["addmm"]["p50_ms"] / timings["onednn"]["p50_ms"], 3),
+                    "gflop_per_s_onednn": round(2 * rows * inner * columns / (timings["onednn"]["p50_ms"] * 1e6), 1),
                 }
             ),
             flush=True,
@@ -406,20 +477,26 @@ def bench_floor(repeats: int, rng: np.random.Generator, untrained: bool) -> None
     current_512, context_512 = raw_scene(rng, CLOUD_SIZE, CLOUD_SIZE)
     current_n, context_n, _ = pipeline.prepare(current_512, context_512)
     generator = torch.Generator().manual_seed(3)
-    rates = {}
+    rates: dict[str, dict[str, float]] = {"addmm": {}, "onednn": {}}
     for rows, inner, columns in ((512, 1024, 64), (128, 2048, 128), (1024, 1024, 1024)):
         left, right = torch.randn(rows, inner, generator=generator), torch.randn(inner, columns, generator=generator)
         product = torch.empty(rows, columns)
-        timing = measure(lambda left=left, right=right, product=product: torch.mm(left, right, out=product),
-                         max(20, repeats // 4))
-        rates[f"{rows}x{inner}x{columns}"] = round(2 * rows * inner * columns / timing["p50_ms"] / 1e6, 1)
+        variants = {"addmm": lambda left=left, right=right, product=product: torch.mm(left, right, out=product)}
+        if matrix_products._onednn_linear_available():
+            weight, bias = right.t().contiguous(), torch.zeros(columns)
+            variants["onednn"] = with_backend(
+                lambda left=left, weight=weight, bias=bias: matrix_products.linear_product(left, weight, bias), True
+            )
+        for backend, function in variants.items():
+            timing = measure(function, max(20, repeats // 4))
+            rates[backend][f"{rows}x{inner}x{columns}"] = round(2 * rows * inner * columns / timing["p50_ms"] / 1e6, 1)
 
     def net_only() -> None:
         with torch.inference_mode():
             pipeline.model(current_n, context_n)
 
     net = measure(net_only, repeats)
-    best = max(rates.values())
+    best = max(rate for backend in rates.values() for rate in backend.values())
     floor_ms = flop / best / 1e6
     print(json.dumps({
         "bench": "defgoalnet", "what": "flop_floor", "weights": weights, "threads": torch.get_num_threads(),
@@ -555,6 +632,7 @@ def main() -> None:
                       "torch": torch.__version__, "threads": torch.get_num_threads()}), flush=True)
     bench_before_after(args.repeats, rng, args.untrained)
     bench_native(args.repeats, rng, args.untrained)
+    bench_matrix_products(args.repeats, rng, args.untrained)
     bench_native_parts(args.repeats, rng, args.untrained)
     bench_first_call(args.untrained)
     bench_floor(args.repeats, rng, args.untrained)

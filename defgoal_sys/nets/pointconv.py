@@ -62,6 +62,12 @@ rectifying each centroid's neighbours into a small cache-resident block, without
 ``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
 :func:`native_kernels`, keeps the torch implementation.
+
+**Matrix products.** The fast path's large products (the aggregate layers and the first
+layers' per-point products) go through :func:`defgoal_sys.nets.matrix_products.linear_product`:
+oneDNN's float32 linear on CPUs with AVX-512, where MKL ran its AVX2 code at less than half
+the rate, ``addmm`` elsewhere (``$DEFGOAL_SYS_ONEDNN`` forces either). The reference path
+always uses ``addmm``.
 """
 
 from __future__ import annotations
@@ -80,6 +86,7 @@ from torch import nn
 from defgoal_sys.nets import native
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import GroupNorm1, LinearNormReLU, PointwiseMLP, mlp_stack
+from defgoal_sys.nets.matrix_products import linear_product
 from defgoal_sys.ops.farthest_point_sample import (
     _fps_cpu,
     farthest_point_sample,
@@ -840,7 +847,7 @@ class PointConvSetAbstraction(nn.Module):
             grouped.add_(centroid_shift[start:stop].unsqueeze(1)).relu_()
             torch.bmm(weights[start:stop], grouped, out=combined[start:stop])  # (s, W, C)
         aggregate = self.aggregate
-        result = torch.addmm(aggregate.linear.bias, combined.view(num_centroids, -1), aggregate.linear.weight.t())
+        result = linear_product(combined.view(num_centroids, -1), aggregate.linear.weight, aggregate.linear.bias)
         return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
 
     def _native_applies(self, length: int) -> bool:
@@ -876,7 +883,7 @@ class PointConvSetAbstraction(nn.Module):
             out=_scratch("combined", (num_centroids, WEIGHT_NET_OUT, channels)),
         )
         aggregate = self.aggregate
-        result = torch.addmm(aggregate.linear.bias, combined.view(num_centroids, -1), aggregate.linear.weight.t())
+        result = linear_product(combined.view(num_centroids, -1), aggregate.linear.weight, aggregate.linear.bias)
         return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
 
     def _native_neighbour_weights(self, relative: torch.Tensor, density: torch.Tensor) -> torch.Tensor:
@@ -922,7 +929,7 @@ class PointConvSetAbstraction(nn.Module):
             weights = weights.mul_(torch.addmm(final.bias.unsqueeze(-1), final.weight, density).sigmoid_())  # (W, N)
         linear, norm = self.first_linear, self.first_norm
         centre_term = linear.bias - geometry.new_xyz[item] @ linear.weight[:, :3].t()  # (1, C1): b - W_xyz c
-        grouped = torch.addmm(centre_term, point_input, linear.weight.t())  # (N, C1) = W [x - c, f] + b
+        grouped = linear_product(point_input, linear.weight, centre_term.view(-1))  # (N, C1) = W [x - c, f] + b
         grouped = F.layer_norm(grouped, grouped.shape, eps=norm.eps)
         grouped = torch.addcmul(norm.bias, grouped, norm.weight).relu_()
         combined = weights @ grouped  # (W, C1)
@@ -958,8 +965,8 @@ class PointConvSetAbstraction(nn.Module):
         num_points = point_input.shape[0]
         num_centroids, group_size = index.shape
         channels = linear.out_features
-        per_point = torch.addmm(
-            linear.bias, point_input, linear.weight.t(), out=_scratch("per_point", (num_points, channels))
+        per_point = linear_product(
+            point_input, linear.weight, linear.bias, out=_scratch("per_point", (num_points, channels))
         )  # (N, C) = P
         per_centroid = torch.mm(
             new_xyz, linear.weight[:, :3].t(), out=_scratch("per_centroid", (num_centroids, channels))
