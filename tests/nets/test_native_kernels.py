@@ -7,6 +7,7 @@ rounding, and the fast path must give the same layer outputs with and without th
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -103,6 +104,47 @@ def test_knn_select_matches_a_full_sort(rows, columns, k):
     # Reference: a stable sort by value keeps the lower index first among equal values.
     expected = torch.sort(values, dim=1, stable=True).indices[:, :k]
     assert torch.equal(got.sort(dim=1).values, expected.sort(dim=1).values)
+
+
+def _selection_candidates() -> int:
+    """``SELECT_CANDIDATES`` as the C source defines it."""
+    source = (REPO / "defgoal_sys" / "nets" / "native" / "pointconv_kernels.c").read_text()
+    (value,) = re.findall(r"^#define SELECT_CANDIDATES (\d+)$", source, flags=re.MULTILINE)
+    return int(value)
+
+
+def _knn_order_reference(row: np.ndarray, k: int, candidates: int) -> list[int]:
+    """The order the kernel lists a row's kNN in, naively: every index whose key is below
+    the bisection's final bracket (ascending), then the bracket's keys sorted by (key, index).
+    The weighted neighbour sums add a group's members in this order."""
+    bits = row.astype(np.float32).view(np.uint32).astype(np.int64)
+    keys = np.where(bits & 0x80000000, ~bits & 0xFFFFFFFF, bits | 0x80000000)
+    low, high, below, at_most_high = int(keys.min()), int(keys.max()), 0, len(keys)
+    while low < high and at_most_high - below > candidates:
+        middle = low + (high - low) // 2
+        at_most_middle = int((keys <= middle).sum())
+        if at_most_middle >= k:
+            high, at_most_high = middle, at_most_middle
+        else:
+            low, below = middle + 1, at_most_middle
+    under = [int(j) for j in np.flatnonzero(keys < low)]
+    if at_most_high - below > candidates:
+        return under + [int(j) for j in np.flatnonzero(keys == low)][: k - len(under)]
+    bracket = sorted((int(keys[j]), int(j)) for j in np.flatnonzero((keys >= low) & (keys <= high)))
+    return under + [j for _, j in bracket[: k - len(under)]]
+
+
+@pytest.mark.parametrize(("rows", "columns", "k"), [(512, 512, 32), (128, 512, 32), (64, 1024, 32), (9, 97, 12)])
+def test_knn_select_keeps_its_member_order(rows, columns, k):
+    # Distances of real clouds, and a quantised copy with many equal values.
+    generator = torch.Generator().manual_seed(rows + columns)
+    points = torch.rand(columns, 3, generator=generator)
+    values = pairwise_sq_distances(points[:rows].unsqueeze(0), points.unsqueeze(0))[0].contiguous()
+    candidates = _selection_candidates()
+    for case in (values, torch.round(values * 40) / 40):
+        got = native.knn_select(case, k)
+        for row in range(rows):
+            assert got[row].tolist() == _knn_order_reference(case[row].numpy(), k, candidates), f"row {row}"
 
 
 def test_knn_select_breaks_ties_by_the_lower_index():
@@ -284,26 +326,28 @@ def test_failed_build_reports_the_compiler_and_falls_back(tmp_path):
     assert "using the torch path" in result.stderr
 
 
-def test_kernels_built_with_16_lanes_pass_the_same_checks(tmp_path):
-    # The AVX-512 variant (16 float lanes, other register tiles) forced on whatever CPU runs
-    # the suite: GCC emulates the wide vectors where the CPU lacks them, so the 16-lane code
-    # is checked on AVX2 machines as the 8-lane code is (the default there).
-    environment = {**os.environ, native.LANES_VARIABLE: "16", "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")}
-    checks = "match_torch or full_sort or numpy_loop or bit_identical or ties or same_with_and_without or accurate"
+def test_kernels_built_with_the_other_lane_count_pass_the_same_checks(tmp_path):
+    # The variant this CPU does not pick, forced: 16 float lanes on AVX2 machines (GCC
+    # emulates the wide vectors there), 8 on AVX-512 ones (the generic partition and sort
+    # instead of the AVX-512 compress and rank code), so both are checked wherever the suite runs.
+    other = "8" if native.compiled_lanes() == 16 else "16"
+    environment = {**os.environ, native.LANES_VARIABLE: other, "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")}
+    checks = ("match_torch or full_sort or numpy_loop or bit_identical or ties or same_with_and_without or accurate"
+              " or member_order")
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", checks],
         capture_output=True, text=True, cwd=REPO, env=environment, timeout=600, check=False,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert " passed" in result.stdout and "failed" not in result.stdout
-    assert int(result.stdout.split(" passed")[0].split()[-1]) >= 23  # the selection ran
+    assert int(result.stdout.split(" passed")[0].split()[-1]) >= 27  # the selection ran
     assert list((tmp_path / "cache").glob("pointconv_kernels_*.so"))  # built for this run
     report = _run(
         "import json\nfrom defgoal_sys.nets import native\n"
         "print(json.dumps([native.compiled_lanes(), native.cpu_description()['native_lanes']]))",
-        **{native.LANES_VARIABLE: "16", "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")},
+        **{native.LANES_VARIABLE: other, "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")},
     )
-    assert json.loads(report.stdout.strip().splitlines()[-1]) == [16, 16], report.stderr
+    assert json.loads(report.stdout.strip().splitlines()[-1]) == [int(other), int(other)], report.stderr
 
 
 def test_disabled_kernels_give_the_same_network_output(tmp_path):

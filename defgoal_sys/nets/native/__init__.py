@@ -266,9 +266,9 @@ def knn_select(rows: torch.Tensor, k: int, out: torch.Tensor | None = None) -> t
         out = torch.empty(rows.shape[0], k, dtype=torch.int64)
     if out.shape != (rows.shape[0], k):
         raise ValueError(f"knn_select: expected out {(rows.shape[0], k)}, got {tuple(out.shape)}")
-    keys = torch.empty(rows.shape[1] + LANES, dtype=torch.int32)
+    work = torch.empty(2 * (rows.shape[1] + LANES), dtype=torch.int32)  # keys, then the partition's indices
     status = library.knn_select(_pointer(rows, torch.float32, "rows"), rows.shape[0], rows.shape[1], k,
-                                keys.data_ptr(), _pointer(out, torch.int64, "out"))
+                                work.data_ptr(), _pointer(out, torch.int64, "out"))
     _check(status, "knn_select")
     return out
 
