@@ -271,6 +271,16 @@ def smallest_indices(values: torch.Tensor, k: int) -> torch.Tensor:
 
 
 _WORKSPACE = threading.local()
+# One :func:`_scratch` buffer shared by three temporaries whose lifetimes never overlap:
+# the first layer's distance matrix (live only while an encoder computes its groupings,
+# :meth:`PointConvEncoder.compute_geometries`), the weight x density nets' work space
+# (live within one kernel call) and the combined ``(S, W, C)`` features (live from the
+# weighted sums to the aggregate product). The encoder computes every grouping before
+# any layer's features whenever it uses this buffer for the distances, so a features
+# step never overwrites distances still to be read. On a 2-core Zen 5 VM the shared
+# buffer (6.7 -> 3.7 MiB of scratch per forward) gave 4.7-10 % less DefGoalNet forward
+# time, more when the host was loaded (its 32 MiB L3 is shared); outputs identical.
+_SHARED_BUFFER = "shared_temporaries"
 
 
 def _scratch(name: str, shape: tuple[int, ...], dtype: torch.dtype = torch.float32) -> torch.Tensor:
@@ -561,7 +571,7 @@ class PointConvSetAbstraction(nn.Module):
         )
 
     def _geometry_fast(
-        self, xyz: torch.Tensor, sq_distances: torch.Tensor | None = None
+        self, xyz: torch.Tensor, sq_distances: torch.Tensor | None = None, distance_buffer: str | None = None
     ) -> tuple[LayerGeometry, torch.Tensor | None]:
         """:meth:`geometry` for no-grad CPU float32 inference, with the same grouping.
 
@@ -578,6 +588,9 @@ class PointConvSetAbstraction(nn.Module):
         Args:
             xyz: ``(B, N, 3)`` layer input coordinates.
             sq_distances: ``(B, N, N)`` squared distances of ``xyz`` if known, else ``None``.
+            distance_buffer: The :func:`_scratch` name for a distance matrix computed here;
+                ``None``: a buffer of its own (``sq_N``). :data:`_SHARED_BUFFER` only where no
+                features step runs before the next layers' groupings have read it.
 
         Returns:
             As :meth:`geometry`.
@@ -588,7 +601,7 @@ class PointConvSetAbstraction(nn.Module):
             xyz = xyz.detach()
             batch_size, num_points, _ = xyz.shape
             if sq_distances is None:
-                sq_distances = _pairwise_sq_distances_chunked(xyz, xyz, name=f"sq_{num_points}")
+                sq_distances = _pairwise_sq_distances_chunked(xyz, xyz, name=distance_buffer or f"sq_{num_points}")
             native_kernels_on = self.use_native and native.available()
             if native_kernels_on:
                 inverse_density = torch.empty(batch_size, num_points)
@@ -836,7 +849,7 @@ class PointConvSetAbstraction(nn.Module):
         weights = weights.mul_(scale).view(WEIGHT_NET_OUT, num_centroids, group_size).transpose(0, 1)
         scaled_points, centroid_shift = self._first_layer_affine_one(point_input, geometry.new_xyz[item], index)
         channels = scaled_points.shape[-1]
-        combined = _scratch("combined", (num_centroids, WEIGHT_NET_OUT, channels))
+        combined = _scratch(_SHARED_BUFFER, (num_centroids, WEIGHT_NET_OUT, channels))
         chunk = max(1, _FAST_CHUNK_ENTRIES // (group_size * channels))
         buffer = _scratch("grouped", (min(chunk, num_centroids) * group_size, channels))
         for start in range(0, num_centroids, chunk):
@@ -880,7 +893,7 @@ class PointConvSetAbstraction(nn.Module):
         channels = scaled_points.shape[-1]
         combined = native.combine(
             scaled_points, centroid_shift.contiguous(), index, weights,
-            out=_scratch("combined", (num_centroids, WEIGHT_NET_OUT, channels)),
+            out=_scratch(_SHARED_BUFFER, (num_centroids, WEIGHT_NET_OUT, channels)),
         )
         aggregate = self.aggregate
         result = linear_product(combined.view(num_centroids, -1), aggregate.linear.weight, aggregate.linear.bias)
@@ -904,7 +917,7 @@ class PointConvSetAbstraction(nn.Module):
             native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
             (density_net.out.weight.detach(), float(density_net.out.bias.detach())),
             out=_scratch("native_weights", (length, WEIGHT_NET_OUT)),
-            work=_scratch("native_weights_work", (native.neighbour_weights_work_size(length),)),
+            work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(length),)),
         )
 
     def _group_all_fast_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
@@ -1057,11 +1070,17 @@ class PointConvEncoder(nn.Module):
         Returns:
             One :class:`LayerGeometry` per layer.
         """
+        return self._groupings(xyz)
+
+    def _groupings(self, xyz: torch.Tensor) -> list[LayerGeometry]:
+        """:meth:`compute_geometries` (which callers may wrap; the encoder calls this)."""
         geometries = []
         sq_distances = None
         for layer in self.layers:
             if layer._fast_geometry_applies(xyz):
-                geometry, sq_distances = layer._geometry_fast(xyz, sq_distances)
+                # Only groupings run in this loop, so the distances may share a buffer with
+                # the features steps' temporaries (see _SHARED_BUFFER).
+                geometry, sq_distances = layer._geometry_fast(xyz, sq_distances, distance_buffer=_SHARED_BUFFER)
             else:
                 geometry, sq_distances = layer.geometry(xyz, sq_distances)
             geometries.append(geometry)
@@ -1101,6 +1120,8 @@ class PointConvEncoder(nn.Module):
                                  f"(B, N) = {tuple(xyz.shape[:2])} cloud, got {len(geometries)} others")
         levels: list[tuple[torch.Tensor, torch.Tensor | None]] = [(xyz, features)]
         sq_distances = None
+        if geometries is None and all(layer._fast_geometry_applies(xyz) for layer in self.layers):
+            geometries = self._groupings(xyz)  # every grouping first: a smaller working set
         features = xyz if features is None else torch.cat([xyz, features], dim=-1)
         for number, layer in enumerate(self.layers):
             if geometries is not None:
