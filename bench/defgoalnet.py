@@ -39,8 +39,8 @@ a freshly initialised one; timings hardly depend on the weights).
   (``multiply_adds_m``: matrix products, weighted neighbour sums, weight and density nets;
   ``forward_mflop`` = 2 x their sum) at the best rate this core reaches on float32 matrix
   products in the same run (``matrix_product_gflop_per_s``, three shapes, two of them the
-  aggregate products', on MKL's ``addmm`` and on oneDNN): ``floor_ms`` is the forward's time if every operation ran at that
-  rate and nothing else took any; ``net_only`` is measured beside it, ``net_only_vs_floor``
+  aggregate products', on MKL's ``addmm`` and on oneDNN): ``floor_ms`` is the forward's
+  time if every operation ran at that rate and nothing else took any; ``net_only`` is measured beside it, ``net_only_vs_floor``
   their ratio and ``floor_vs_target`` the floor over the 10 ms target.
 * ``first_call``: wall time of the first ``predict`` after loading, in a fresh process per
   path (no compilation or caches are involved; the first call pays one-off allocations).

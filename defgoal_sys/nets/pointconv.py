@@ -278,8 +278,8 @@ _WORKSPACE = threading.local()
 # weighted sums to the aggregate product). The encoder computes every grouping before
 # any layer's features whenever it uses this buffer for the distances, so a features
 # step never overwrites distances still to be read. On a 2-core Zen 5 VM the shared
-# buffer (6.7 -> 3.7 MiB of scratch per forward) gave 4.7-10 % less DefGoalNet forward
-# time, more when the host was loaded (its 32 MiB L3 is shared); outputs identical.
+# buffer (6.7 -> 3.7 MiB of scratch per forward) made the DefGoalNet forward 3-7 % faster
+# in 9 of 10 alternating A/B pairs (its 32 MiB L3 is shared with the host); outputs identical.
 _SHARED_BUFFER = "shared_temporaries"
 
 
