@@ -33,8 +33,10 @@ a freshly initialised one; timings hardly depend on the weights).
   (``what`` = ``matrix_product``) with both backends' medians in microseconds.
 * ``native_part``: each compiled kernel (``knn_select`` on 512 x 512 distances with
   k = 32, ``neighbour_weights`` on 16,384 neighbours, ``combine`` with 64 channels,
-  ``inverse_density`` on 512 x 512 distances; the shipped network's first layer) beside
-  the torch/NumPy code it replaces, same run.
+  ``inverse_density`` on 512 x 512 distances, ``sq_distances`` of the 512-point cloud; the
+  shipped network's first layer) beside the torch/NumPy code it replaces, same run. The
+  fast path calls them inside its fused per-layer entry points (see
+  :mod:`defgoal_sys.nets.native`).
 * ``flop_floor``: the forward's arithmetic counted from the layer sizes
   (``multiply_adds_m``: matrix products, weighted neighbour sums, weight and density nets;
   ``forward_mflop`` = 2 x their sum) at the best rate this core reaches on float32 matrix
@@ -87,6 +89,7 @@ from defgoal_sys.nets import matrix_products, native
 from defgoal_sys.nets.pointconv import (
     WEIGHT_NET_OUT,
     _inverse_kernel_density_chunked,
+    _pairwise_sq_distances_chunked,
     native_kernels,
     pairwise_sq_distances,
     reference_inference,
@@ -425,6 +428,10 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
             "inverse_density": (
                 lambda: native.inverse_density(rows, layer.config.bandwidth),
                 lambda: _inverse_kernel_density_chunked(rows[None], layer.config.bandwidth),
+            ),
+            "sq_distances": (
+                lambda: native.sq_distances((current_n[0] - current_n[0].mean(dim=0)).contiguous()),
+                lambda: _pairwise_sq_distances_chunked(current_n, current_n),
             ),
         }
         for name, (compiled, replaced) in parts.items():

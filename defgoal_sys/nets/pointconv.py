@@ -52,14 +52,16 @@ batched implementation above stays the reference path: training (autograd) alway
 it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
 
 **Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
-is present), the fast path hands seven steps to it: the centroids' FPS (the same indices
-as the NumPy FPS loop), the inverse densities (a vectorised ``exp`` fused with the
-scaling, clamp and mean), the kNN selection (the same sets, ties broken by the lower
-index, members in another order), each group's relative coordinates and densities, the
-weight net times the density net in one call (in the group-all layer too), the first
-layer's GroupNorm sums, and the weighted sum over each group (gathering, shifting and
-rectifying each centroid's neighbours into a small cache-resident block, without the
-``(S K, C)`` gather). The outputs equal the torch fast path's to float rounding
+is present), the fast path hands every step but the matrix products to it, in one call
+per layer step and cloud: the distances (the same float operations, bit-identical where
+measured), each layer's grouping (the centroids' FPS with the same indices as the NumPy FPS
+loop, the inverse densities, the kNN selection with the same sets, ties broken by the lower
+index, members in another order, and each group's relative coordinates and densities), each
+layer's features before its aggregate product (the weight net times the density net, the
+first layer's GroupNorm statistics in closed form, and the weighted sum over each group,
+gathering, shifting and rectifying each centroid's neighbours into a small cache-resident
+block without the ``(S K, C)`` gather), and the aggregate GroupNorm. The outputs equal the
+torch fast path's to float rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
 :func:`native_kernels`, keeps the torch implementation.
 
@@ -75,6 +77,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import operator
 import threading
 from collections.abc import Iterator, Sequence
 
@@ -330,6 +333,12 @@ def _float64_parameters(module: nn.Module, *names: str) -> tuple[np.ndarray, ...
     return cache[1]
 
 
+def _owned_parameters(owners: Sequence[nn.Module]) -> list[torch.Tensor]:
+    """The weight and bias tensors of ``owners`` (Linear and norm modules), read from their
+    parameter dictionaries (cheaper than module attribute access on a per-call path)."""
+    return [tensor for owner in owners for tensor in (owner._parameters["weight"], owner._parameters["bias"])]
+
+
 def _linear_group_norm_relu(
     features: torch.Tensor, linear: nn.Linear, norm: nn.GroupNorm, out: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -532,8 +541,7 @@ class PointConvSetAbstraction(nn.Module):
             return self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density), next_sq
 
     def _grouping(self, xyz: torch.Tensor, new_xyz: torch.Tensor, centroid_index: torch.Tensor | None,
-                  centroid_rows: torch.Tensor, inverse_density: torch.Tensor,
-                  use_kernels: bool = False) -> LayerGeometry:
+                  centroid_rows: torch.Tensor, inverse_density: torch.Tensor) -> LayerGeometry:
         """kNN groups of the centroids and their relative coordinates and densities.
 
         Args:
@@ -542,24 +550,7 @@ class PointConvSetAbstraction(nn.Module):
             centroid_index: ``(B, S)`` centroid indices, or ``None`` when every point is one.
             centroid_rows: ``(B, S, N)`` squared distances of the centroids to every point.
             inverse_density: ``(B, N)`` inverse kernel density of every point.
-            use_kernels: Select the kNN with :func:`defgoal_sys.nets.native.knn_select`
-                (the same sets, ties broken by the lower index) instead of
-                :func:`smallest_indices`, and gather the groups with
-                :func:`defgoal_sys.nets.native.group_geometry` (bit-identical).
         """
-        if use_kernels:
-            k = self.config.k
-            batch_size, num_centroids = centroid_rows.shape[:2]
-            neighbour_index = torch.empty(batch_size, num_centroids, k, dtype=torch.int64)
-            relative = torch.empty(batch_size, num_centroids, k, 3)
-            density_input = torch.empty(batch_size, num_centroids, k, 1)
-            for item in range(batch_size):
-                native.knn_select(centroid_rows[item], k, out=neighbour_index[item])
-                native.group_geometry(xyz[item].contiguous(), new_xyz[item].contiguous(), neighbour_index[item],
-                                      inverse_density[item].contiguous(), relative[item],
-                                      density_input[item].view(num_centroids, k))
-            return LayerGeometry(new_xyz=new_xyz, centroid_index=centroid_index, neighbour_index=neighbour_index,
-                                 relative_xyz=relative, density_input=density_input)
         neighbour_index = smallest_indices(centroid_rows, self.config.k)
         grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
         return LayerGeometry(
@@ -596,32 +587,27 @@ class PointConvSetAbstraction(nn.Module):
             As :meth:`geometry`.
         """
         with torch.no_grad():
-            if self.config.group_all:
+            native_kernels_on = self.use_native and native.available()
+            if self.config.group_all and not native_kernels_on:
                 return self.geometry(xyz, sq_distances)
             xyz = xyz.detach()
             batch_size, num_points, _ = xyz.shape
+            if native_kernels_on:
+                if sq_distances is None:
+                    sq_distances = _scratch(distance_buffer or f"sq_{num_points}", (batch_size, num_points, num_points))
+                    centred = xyz - xyz.mean(dim=1, keepdim=True)
+                    for item in range(batch_size):
+                        native.sq_distances(centred[item], out=sq_distances[item])
+                return self._geometry_native(xyz.contiguous(), sq_distances)
             if sq_distances is None:
                 sq_distances = _pairwise_sq_distances_chunked(xyz, xyz, name=distance_buffer or f"sq_{num_points}")
-            native_kernels_on = self.use_native and native.available()
-            if native_kernels_on:
-                inverse_density = torch.empty(batch_size, num_points)
-                for item in range(batch_size):
-                    native.inverse_density(sq_distances[item], self.config.bandwidth, out=inverse_density[item])
-            else:
-                inverse_density = _inverse_kernel_density_chunked(sq_distances, self.config.bandwidth)
+            inverse_density = _inverse_kernel_density_chunked(sq_distances, self.config.bandwidth)
             centroid_index = None
             new_xyz, centroid_rows, next_sq = xyz, sq_distances, sq_distances
             npoint = self.config.npoint
             if npoint < num_points:
-                if native_kernels_on:
-                    centroid_index = torch.empty(batch_size, npoint, dtype=torch.int64)
-                    for item in range(batch_size):
-                        native.farthest_point_sample(xyz[item].contiguous(), npoint, out=centroid_index[item])
-                else:
-                    coords = xyz.numpy()
-                    centroid_index = torch.from_numpy(
-                        np.stack([_fps_cpu(cloud[None], npoint, 0)[0] for cloud in coords])
-                    )
+                coords = xyz.numpy()
+                centroid_index = torch.from_numpy(np.stack([_fps_cpu(cloud[None], npoint, 0)[0] for cloud in coords]))
                 new_xyz = index_rows(xyz, centroid_index)
                 centroid_rows = _scratch("centroid_rows", (batch_size, npoint, num_points))
                 # Named by size: never the buffer of this layer's input (npoint < N).
@@ -629,8 +615,55 @@ class PointConvSetAbstraction(nn.Module):
                 for item in range(batch_size):
                     torch.index_select(sq_distances[item], 0, centroid_index[item], out=centroid_rows[item])
                     torch.index_select(centroid_rows[item], 1, centroid_index[item], out=next_sq[item])
-            geometry = self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density, native_kernels_on)
+            geometry = self._grouping(xyz, new_xyz, centroid_index, centroid_rows, inverse_density)
             return geometry, next_sq
+
+    def _geometry_native(
+        self, xyz: torch.Tensor, sq_distances: torch.Tensor
+    ) -> tuple[LayerGeometry, torch.Tensor | None]:
+        """:meth:`_geometry_fast` with the compiled kernels: one call per cloud.
+
+        :func:`~defgoal_sys.nets.native.layer_grouping` (densities, FPS, the centroid
+        sub-matrices, kNN and group geometry; the same values as the separate kernels, bit
+        for bit) or, for the group-all layer, :func:`~defgoal_sys.nets.native.group_all_grouping`.
+
+        Args:
+            xyz: ``(B, N, 3)`` contiguous layer input coordinates.
+            sq_distances: ``(B, N, N)`` their squared distances.
+
+        Returns:
+            As :meth:`_geometry_fast`.
+        """
+        batch_size, num_points, _ = xyz.shape
+        bandwidth = self.config.bandwidth
+        if self.config.group_all:
+            parts = [native.group_all_grouping(sq_distances[item], xyz[item], bandwidth) for item in range(batch_size)]
+            new_xyz, relative, density = (torch.stack(column) for column in zip(*parts, strict=True))
+            geometry = LayerGeometry(new_xyz=new_xyz, centroid_index=None, neighbour_index=None,
+                                     relative_xyz=relative.unsqueeze(1), density_input=density.view(batch_size, 1, -1, 1))
+            return geometry, None
+        npoint, k = self.config.npoint, self.config.k
+        sampled = npoint < num_points
+        centroid_rows = next_sq = None
+        if sampled:
+            centroid_rows = _scratch("centroid_rows", (batch_size, npoint, num_points))
+            # Named by size: never the buffer of this layer's input (npoint < N).
+            next_sq = _scratch(f"next_sq_{npoint}", (batch_size, npoint, npoint))
+        parts = [
+            native.layer_grouping(sq_distances[item], xyz[item], npoint, k, bandwidth,
+                                  centroid_rows=None if centroid_rows is None else centroid_rows[item],
+                                  next_sq=None if next_sq is None else next_sq[item])
+            for item in range(batch_size)
+        ]
+        if batch_size == 1:
+            centroid_index, new_xyz, neighbour_index, relative, density = (
+                None if part is None else part.unsqueeze(0) for part in parts[0])
+        else:
+            centroid_index, new_xyz, neighbour_index, relative, density = (
+                None if column[0] is None else torch.stack(column) for column in zip(*parts, strict=True))
+        geometry = LayerGeometry(new_xyz=new_xyz, centroid_index=centroid_index, neighbour_index=neighbour_index,
+                                 relative_xyz=relative, density_input=density.unsqueeze(-1))
+        return geometry, next_sq if sampled else sq_distances
 
     def _fast_geometry_applies(self, xyz: torch.Tensor) -> bool:
         """Whether :meth:`_geometry_fast` may replace :meth:`geometry` for this call."""
@@ -877,69 +910,94 @@ class PointConvSetAbstraction(nn.Module):
     def _features_native_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
         """:meth:`_features_fast_one` with the compiled kernels (same function, float rounding).
 
-        :func:`~defgoal_sys.nets.native.neighbour_weights` evaluates the weight and density
-        nets in one call and :func:`~defgoal_sys.nets.native.combine` the gathered,
-        shifted, rectified features times those weights, without the ``(S K, C)`` gather.
+        Three steps: the first Linear per input point (:func:`linear_product`), then
+        :func:`~defgoal_sys.nets.native.layer_features` in one call (the weight and density
+        nets, the first GroupNorm's statistics and the weighted sum over each group, without
+        the ``(S K, C)`` gather), then the aggregate product and
+        :func:`~defgoal_sys.nets.native.aggregate_norm_relu`.
         """
         index = geometry.neighbour_index[item].contiguous()  # (S, K)
         num_centroids, group_size = index.shape
         length = num_centroids * group_size
-        weights = self._native_neighbour_weights(
-            geometry.relative_xyz[item].reshape(length, 3), geometry.density_input[item].reshape(length)
-        )
-        scaled_points, centroid_shift = self._first_layer_affine_one(
-            point_input, geometry.new_xyz[item], index, native_sums=True
-        )
-        channels = scaled_points.shape[-1]
-        combined = native.combine(
-            scaled_points, centroid_shift.contiguous(), index, weights,
+        parameters = self._native_parameters()
+        channels = parameters.channels
+        linear = self.first_linear
+        per_point = linear_product(
+            point_input, linear.weight, linear.bias, out=_scratch("per_point", (point_input.shape[0], channels))
+        )  # (N, C1) = P
+        combined = native.layer_features(
+            parameters, per_point, geometry.new_xyz[item].contiguous(), index,
+            geometry.relative_xyz[item].reshape(length, 3).contiguous(),
+            geometry.density_input[item].reshape(length).contiguous(),
+            work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(length),)),
+            centre_work=_scratch("centre_terms", (2 * num_centroids * channels,)),
+            weights=_scratch("native_weights", (length, WEIGHT_NET_OUT)),
             out=_scratch(_SHARED_BUFFER, (num_centroids, WEIGHT_NET_OUT, channels)),
         )
-        aggregate = self.aggregate
-        result = linear_product(combined.view(num_centroids, -1), aggregate.linear.weight, aggregate.linear.bias)
-        return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
+        aggregate = self.aggregate.linear
+        result = linear_product(combined.view(num_centroids, -1), aggregate.weight, aggregate.bias)
+        return native.aggregate_norm_relu(parameters, result)
 
-    def _native_neighbour_weights(self, relative: torch.Tensor, density: torch.Tensor) -> torch.Tensor:
-        """Weight net times density-net scale per neighbour with the compiled kernel.
+    def _native_parameters(self) -> native.LayerParameters:
+        """The layer's :class:`~defgoal_sys.nets.native.LayerParameters`, cached until a parameter changes.
 
-        Args:
-            relative: ``(L, 3)`` neighbour-minus-centroid coordinates.
-            density: ``(L,)`` or ``(L, 1)`` normalised inverse densities.
-
-        Returns:
-            ``(L, 16)`` weights in a reused buffer (:func:`_scratch`), neighbour-major.
+        The cache is keyed on every parameter's identity and version counter (optimiser steps
+        and ``load_state_dict`` bump it), as for :func:`_float64_parameters`; the parameters
+        are read from their modules' parameter dictionaries, which costs less per call than
+        module attribute access.
         """
-        length = relative.shape[0]
+        cache = self.__dict__.get("_native_parameters_cache")
+        if cache is not None:
+            owners, tensors, versions, parameters = cache
+            current = _owned_parameters(owners)
+            if all(map(operator.is_, current, tensors)) and [tensor._version for tensor in tensors] == versions:
+                return parameters
         density_net = self.density_net
-        return native.neighbour_weights(
-            relative.contiguous(), density.reshape(length).contiguous(),
-            native.mlp_parameters(self.weight_net, self.weight_net.linears, self.weight_net.norms),
-            native.mlp_parameters(density_net, density_net.hidden.linears, density_net.hidden.norms),
-            (density_net.out.weight.detach(), float(density_net.out.bias.detach())),
-            out=_scratch("native_weights", (length, WEIGHT_NET_OUT)),
-            work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(length),)),
+        owners = (*self.weight_net.linears, *self.weight_net.norms, *density_net.hidden.linears,
+                  *density_net.hidden.norms, density_net.out, self.first_linear, self.first_norm, self.aggregate.norm)
+        parameters = native.LayerParameters(
+            (self.weight_net.linears, self.weight_net.norms), (density_net.hidden.linears, density_net.hidden.norms),
+            density_net.out, self.first_linear, self.first_norm, self.aggregate.norm,
         )
+        tensors = _owned_parameters(owners)
+        self.__dict__["_native_parameters_cache"] = (owners, tensors, [t._version for t in tensors], parameters)
+        return parameters
 
     def _group_all_fast_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
         """:meth:`_forward_fast` of a group-all layer for batch item ``item``: ``(N, C_out)`` -> ``(1, C_out)``.
 
         The group is every point once, so the first layer's GroupNorm statistics are taken
-        directly from the ``(N, C1)`` pre-activations (no closed form needed). The weight and
-        density nets run in the compiled kernel when it applies (as for the other layers).
+        directly from the ``(N, C1)`` pre-activations (no closed form needed). With the
+        compiled kernels, everything between the first Linear and the aggregate product is
+        one :func:`~defgoal_sys.nets.native.group_all_features` call (as
+        :meth:`_features_native_one` for the other layers).
         """
         relative = geometry.relative_xyz[item, 0]  # (N, 3)
-        if self._native_applies(relative.shape[0]):
-            weights = self._native_neighbour_weights(relative, geometry.density_input[item, 0]).t()  # (W, N)
-        else:
-            weights = relative.t()
-            for linear, norm in zip(self.weight_net.linears, self.weight_net.norms, strict=True):
-                weights = _linear_group_norm_relu(weights, linear, norm)
-            density = geometry.density_input[item, 0].reshape(1, -1)
-            hidden = self.density_net.hidden
-            for linear, norm in zip(hidden.linears, hidden.norms, strict=True):
-                density = _linear_group_norm_relu(density, linear, norm)
-            final = self.density_net.out
-            weights = weights.mul_(torch.addmm(final.bias.unsqueeze(-1), final.weight, density).sigmoid_())  # (W, N)
+        num_points = relative.shape[0]
+        if self._native_applies(num_points):
+            parameters = self._native_parameters()
+            linear = self.first_linear
+            per_point = linear_product(point_input, linear.weight, linear.bias,
+                                       out=_scratch("per_point", (num_points, parameters.channels)))
+            combined = native.group_all_features(
+                parameters, per_point, geometry.new_xyz[item].contiguous(), relative.contiguous(),
+                geometry.density_input[item, 0].reshape(num_points).contiguous(),
+                work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(num_points),)),
+                weights=_scratch("native_weights", (num_points, WEIGHT_NET_OUT)),
+                out=_scratch("group_all_combined", (WEIGHT_NET_OUT, parameters.channels)),
+            )
+            aggregate = self.aggregate.linear
+            result = torch.addmm(aggregate.bias, combined.view(1, -1), aggregate.weight.t())
+            return native.aggregate_norm_relu(parameters, result)
+        weights = relative.t()
+        for linear, norm in zip(self.weight_net.linears, self.weight_net.norms, strict=True):
+            weights = _linear_group_norm_relu(weights, linear, norm)
+        density = geometry.density_input[item, 0].reshape(1, -1)
+        hidden = self.density_net.hidden
+        for linear, norm in zip(hidden.linears, hidden.norms, strict=True):
+            density = _linear_group_norm_relu(density, linear, norm)
+        final = self.density_net.out
+        weights = weights.mul_(torch.addmm(final.bias.unsqueeze(-1), final.weight, density).sigmoid_())  # (W, N)
         linear, norm = self.first_linear, self.first_norm
         centre_term = linear.bias - geometry.new_xyz[item] @ linear.weight[:, :3].t()  # (1, C1): b - W_xyz c
         grouped = linear_product(point_input, linear.weight, centre_term.view(-1))  # (N, C1) = W [x - c, f] + b
@@ -951,7 +1009,7 @@ class PointConvSetAbstraction(nn.Module):
         return F.relu_(aggregate.norm(result.unsqueeze(0))[0])
 
     def _first_layer_affine_one(
-        self, point_input: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor, native_sums: bool = False
+        self, point_input: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`_first_layer_affine` for one cloud, without the incidence matrix.
 
@@ -960,16 +1018,14 @@ class PointConvSetAbstraction(nn.Module):
         ``sum X = n . rowsum(P) - K (sum_s c_s) . (sum_c W_xyz[c])`` and
         ``sum X^2 = n . |P|^2 - 2 sum_{s,k} c_s . Y_idx(s,k) + K sum_s c_s^T G c_s`` with
         ``Y = P W_xyz`` (``(N, 3)``) and ``n`` the neighbour counts (``bincount``): only
-        three channels per neighbour are gathered. Float64 like the reference. With
-        ``native_sums`` the compiled :func:`~defgoal_sys.nets.native.group_statistics`
-        sums ``X`` and ``X^2`` directly instead (``S K C`` terms, vectorised), which costs
-        less than the closed form's dozen small torch/NumPy operations.
+        three channels per neighbour are gathered. Float64 like the reference. (The compiled
+        path, :func:`~defgoal_sys.nets.native.layer_features`, sums ``X`` and ``X^2``
+        directly instead: ``S K C`` vectorised terms cost less there than the closed form.)
 
         Args:
             point_input: ``(N, 3 + C_in)`` coordinates and features.
             new_xyz: ``(S, 3)`` centroids.
-            index: ``(S, K)`` neighbour indices (contiguous when ``native_sums``).
-            native_sums: Use the compiled kernel for the sums (it must be available).
+            index: ``(S, K)`` neighbour indices.
 
         Returns:
             ``scaled_points (N, C1)`` and ``centroid_shift (S, C1)``.
@@ -984,10 +1040,7 @@ class PointConvSetAbstraction(nn.Module):
         per_centroid = torch.mm(
             new_xyz, linear.weight[:, :3].t(), out=_scratch("per_centroid", (num_centroids, channels))
         )  # (S, C) = Q
-        if native_sums:
-            sum_x, sum_x2 = native.group_statistics(per_point, per_centroid, index)
-        else:
-            sum_x, sum_x2 = self._first_layer_sums(per_point, new_xyz, index)
+        sum_x, sum_x2 = self._first_layer_sums(per_point, new_xyz, index)
         gamma, beta = _float64_parameters(norm, "weight", "bias")
         total = num_centroids * group_size * channels
         mean = sum_x / total

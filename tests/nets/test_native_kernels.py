@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from defgoal_sys.nets import native
+from defgoal_sys.nets.native import NativeKernelError
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import materialise_and_initialise, meta_construction
 from defgoal_sys.nets.pointconv import PointConvSetAbstraction, inverse_kernel_density, pairwise_sq_distances
@@ -235,6 +236,103 @@ def test_fast_path_layer_same_with_and_without_kernels(config, in_channels):
     torch.testing.assert_close(with_kernels, without, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize(("points", "npoint", "k"), [(512, 512, 32), (512, 128, 64), (300, 120, 16), (37, 37, 5)])
+def test_layer_grouping_is_bit_identical_to_the_separate_kernels(points, npoint, k):
+    generator = torch.Generator().manual_seed(points + npoint)
+    xyz = torch.randn(points, 3, generator=generator) * 0.3
+    rows = pairwise_sq_distances(xyz[None], xyz[None])[0].contiguous()
+    centroid_rows, next_sq = torch.empty(npoint, points), torch.empty(npoint, npoint)
+    centroid_index, new_xyz, index, relative, density = native.layer_grouping(
+        rows, xyz, npoint, k, 0.1, centroid_rows=centroid_rows, next_sq=next_sq)
+    inverse = native.inverse_density(rows, 0.1)
+    if npoint < points:
+        expected_centroids = native.farthest_point_sample(xyz, npoint)
+        assert torch.equal(centroid_index, expected_centroids)
+        assert torch.equal(new_xyz, xyz[expected_centroids])
+        assert torch.equal(centroid_rows, rows[expected_centroids])
+        assert torch.equal(next_sq, rows[expected_centroids][:, expected_centroids])
+        selected_rows = rows[expected_centroids].contiguous()
+    else:
+        assert centroid_index is None and new_xyz is xyz
+        selected_rows = rows
+    expected_index = native.knn_select(selected_rows, k)
+    assert torch.equal(index, expected_index)
+    expected_relative, expected_density = torch.empty(npoint, k, 3), torch.empty(npoint, k)
+    native.group_geometry(xyz, new_xyz.contiguous(), expected_index, inverse, expected_relative, expected_density)
+    assert torch.equal(relative, expected_relative) and torch.equal(density, expected_density)
+
+
+def test_group_all_grouping_matches_the_torch_geometry():
+    layer = _layer(PointConvLayerConfig(npoint=None, k=None, mlp=(256,), bandwidth=0.4, group_all=True), 128, seed=2)
+    xyz = torch.randn(1, 128, 3, generator=torch.Generator().manual_seed(5)) * 0.3
+    rows = pairwise_sq_distances(xyz, xyz)
+    expected, _ = layer.geometry(xyz, rows)
+    new_xyz, relative, density = native.group_all_grouping(rows[0].contiguous(), xyz[0], 0.4)
+    torch.testing.assert_close(new_xyz, expected.new_xyz[0], rtol=0, atol=1e-7)
+    torch.testing.assert_close(relative, expected.relative_xyz[0, 0], rtol=0, atol=1e-7)
+    torch.testing.assert_close(density, expected.density_input[0, 0, :, 0], rtol=1e-6, atol=0)
+
+
+@pytest.mark.parametrize(("points", "scale"), [(512, 0.3), (128, 3.0), (37, 0.01), (1000, 1.0)])
+def test_sq_distances_match_the_torch_fast_path(points, scale):
+    from defgoal_sys.nets.pointconv import _pairwise_sq_distances_chunked
+
+    xyz = torch.randn(1, points, 3, generator=torch.Generator().manual_seed(points)) * scale
+    expected = _pairwise_sq_distances_chunked(xyz, xyz)[0]
+    centred = (xyz - xyz.mean(dim=1, keepdim=True))[0].contiguous()
+    computed = native.sq_distances(centred)
+    # Bit-identical where the BLAS rounds the K = 3 product as MKL's AVX-512 kernel does (the
+    # machines measured); an ulp of the entry's norms elsewhere.
+    ulp = torch.finfo(torch.float32).eps * float(expected.max())
+    torch.testing.assert_close(computed, expected, rtol=0, atol=2 * ulp)
+    assert (computed >= 0).all() and torch.equal(torch.diagonal(computed), torch.diagonal(expected))
+
+
+def test_group_all_layer_same_with_and_without_kernels():
+    layer = _layer(PointConvLayerConfig(npoint=None, k=None, mlp=(256,), bandwidth=0.4, group_all=True), 128, seed=4)
+    generator = torch.Generator().manual_seed(6)
+    xyz = torch.randn(2, 128, 3, generator=generator) * 0.3
+    features = torch.randn(2, 128, 128, generator=generator)
+    with torch.inference_mode():
+        layer.use_native = True
+        geometry = layer._geometry_fast(xyz)[0]
+        with_kernels = layer(xyz, features, geometry)[1].clone()
+        layer.use_native = False
+        reference_geometry = layer._geometry_fast(xyz)[0]
+        without = layer(xyz, features, reference_geometry)[1].clone()
+    torch.testing.assert_close(geometry.new_xyz, reference_geometry.new_xyz, rtol=0, atol=1e-7)
+    torch.testing.assert_close(with_kernels, without, rtol=1e-4, atol=1e-5)
+
+
+def test_fused_layer_sees_parameter_updates():
+    layer = _layer(PointConvLayerConfig(npoint=128, k=64, mlp=(128,), bandwidth=0.2), 64, seed=8)
+    generator = torch.Generator().manual_seed(9)
+    xyz = torch.randn(1, 512, 3, generator=generator) * 0.3
+    features = torch.randn(1, 512, 64, generator=generator)
+
+    def both() -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.inference_mode():
+            geometry = layer._geometry_fast(xyz)[0]
+            layer.use_native = True
+            fused = layer(xyz, features, geometry)[1].clone()
+            layer.use_native = False
+            unfused = layer(xyz, features, geometry)[1].clone()
+        return fused, unfused
+
+    before, _ = both()
+    with torch.no_grad():  # in place, as an optimiser step or load_state_dict
+        layer.density_net.out.weight.mul_(-2.0)
+        layer.density_net.out.bias.add_(1.0)  # a value the parameter block holds by value
+        layer.first_norm.weight.add_(0.5)
+    updated, unfused = both()
+    assert not torch.allclose(updated, before, atol=1e-3)
+    torch.testing.assert_close(updated, unfused, rtol=1e-4, atol=1e-5)
+    layer.weight_net.linears[0].weight = nn.Parameter(layer.weight_net.linears[0].weight.detach() * 1.5)  # replaced
+    replaced, unfused = both()
+    assert not torch.allclose(replaced, updated, atol=1e-3)
+    torch.testing.assert_close(replaced, unfused, rtol=1e-4, atol=1e-5)
+
+
 @pytest.mark.parametrize(("points", "k", "start", "duplicates"),
                          [(512, 128, 0, False), (1024, 512, 0, False), (37, 37, 5, False), (300, 120, 7, True),
                           (20, 1, 3, False)])
@@ -296,6 +394,33 @@ def test_kernels_reject_bad_buffers():
         native.inverse_density(torch.zeros(4, 4), 0.0)
     with pytest.raises(ValueError, match="contiguous CPU"):
         native.inverse_density(torch.zeros(4, 4, dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match=r"sq_distances: expected \(N, 3\)"):
+        native.sq_distances(torch.zeros(10, 2))
+    with pytest.raises(ValueError, match="layer_grouping: expected"):
+        native.layer_grouping(torch.zeros(10, 10), torch.zeros(10, 3), 4, 3, 0.1)  # S < N without buffers
+    with pytest.raises(ValueError, match="layer_grouping: expected"):
+        native.layer_grouping(torch.zeros(10, 10), torch.zeros(10, 3), 10, 11, 0.1)
+    with pytest.raises(ValueError, match="group_all_grouping: expected"):
+        native.group_all_grouping(torch.zeros(10, 9), torch.zeros(10, 3), 0.1)
+    parameters = layer._native_parameters()
+    index = torch.zeros(4, 4, dtype=torch.int64)
+    with pytest.raises(ValueError, match="layer_features: inconsistent shapes"):
+        native.layer_features(parameters, torch.zeros(10, 64), torch.zeros(4, 3), index, torch.zeros(16, 3),
+                              torch.zeros(16), torch.empty(10**5), torch.empty(512), torch.empty(16, 16),
+                              torch.empty(4, 16, 32))
+    with pytest.raises(ValueError, match="group_all_features: inconsistent shapes"):
+        native.group_all_features(parameters, torch.zeros(16, 64), torch.zeros(3), torch.zeros(16, 3),
+                                  torch.zeros(16), torch.empty(10**5), torch.empty(16, 16), torch.empty(16, 64))
+    with pytest.raises(ValueError, match=r"aggregate_norm_relu: expected \(R, 64\)"):
+        native.aggregate_norm_relu(parameters, torch.zeros(4, 32))
+    with pytest.raises(ValueError, match="multiple of 16"):
+        native.LayerParameters((layer.weight_net.linears, layer.weight_net.norms),
+                               (layer.density_net.hidden.linears, layer.density_net.hidden.norms),
+                               layer.density_net.out, nn.Linear(6, 24), nn.GroupNorm(1, 24), nn.GroupNorm(1, 64))
+    with pytest.raises(NativeKernelError, match="layer_features"):  # an index outside the cloud
+        native.layer_features(parameters, torch.zeros(10, 64), torch.zeros(4, 3), index + 10, torch.zeros(16, 3),
+                              torch.ones(16), torch.empty(10**5), torch.empty(512), torch.empty(16, 16),
+                              torch.empty(4, 16, 64))
     with pytest.raises(ValueError, match="group_geometry: inconsistent shapes"):
         native.group_geometry(torch.zeros(10, 3), torch.zeros(2, 3), torch.zeros(2, 4, dtype=torch.int64),
                               torch.ones(9), torch.empty(2, 4, 3), torch.empty(2, 4))
@@ -333,14 +458,14 @@ def test_kernels_built_with_the_other_lane_count_pass_the_same_checks(tmp_path):
     other = "8" if native.compiled_lanes() == 16 else "16"
     environment = {**os.environ, native.LANES_VARIABLE: other, "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")}
     checks = ("match_torch or full_sort or numpy_loop or bit_identical or ties or same_with_and_without or accurate"
-              " or member_order")
+              " or member_order or match_the or parameter_updates")
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", checks],
         capture_output=True, text=True, cwd=REPO, env=environment, timeout=600, check=False,
     )
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert " passed" in result.stdout and "failed" not in result.stdout
-    assert int(result.stdout.split(" passed")[0].split()[-1]) >= 27  # the selection ran
+    assert int(result.stdout.split(" passed")[0].split()[-1]) >= 36  # the selection ran
     assert list((tmp_path / "cache").glob("pointconv_kernels_*.so"))  # built for this run
     report = _run(
         "import json\nfrom defgoal_sys.nets import native\n"

@@ -1,7 +1,22 @@
 """Compiled PointConv inner loops (``pointconv_kernels.c``), built on first use and cached.
 
-The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls seven kernels through
-``ctypes`` when they are available, and its torch/NumPy implementation otherwise:
+The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls six fused entry points
+through ``ctypes`` when they are available, and its torch/NumPy implementation otherwise.
+Per cloud, each runs one layer step in one call, so that a layer costs a few foreign calls
+instead of some thirty torch, NumPy and ctypes operations (2-core Zen 5: 21 % off the
+DefGoalNet forward, in alternating blocks of two processes; see ``bench/defgoalnet.py``):
+
+* :func:`sq_distances` -- the cloud's squared distances, in the torch fast path's float
+  operations (bit-identical where measured).
+* :func:`layer_grouping` -- a kNN layer's densities, FPS centroids, centroid sub-matrices,
+  kNN groups and group geometry; :func:`group_all_grouping` the group-all layer's.
+* :func:`layer_features` -- the weight and density nets, the first GroupNorm's statistics
+  (closed form) and the weighted neighbour sum; :func:`group_all_features` the same for the
+  group-all layer. Their parameters come in one :class:`LayerParameters` block.
+* :func:`aggregate_norm_relu` -- the aggregate block's GroupNorm and ReLU after its product.
+
+They are built from seven kernels, which stay callable on their own (tests and the
+benchmark's ``native_part`` lines compare each with the torch code it replaces):
 
 * :func:`farthest_point_sample` -- each layer's centroids, the same indices as the NumPy
   FPS loop of :mod:`defgoal_sys.ops.farthest_point_sample`.
@@ -197,6 +212,20 @@ def _library() -> ctypes.CDLL | None:
     library.farthest_point_sample.argtypes = [_BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _BUFFER,
                                               _BUFFER]
     library.farthest_point_sample.restype = ctypes.c_int
+    library.sq_distances.argtypes = [_BUFFER, ctypes.c_int64, _BUFFER, _BUFFER]
+    library.sq_distances.restype = ctypes.c_int
+    library.layer_grouping.argtypes = [_BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+                                       ctypes.c_float, *[_BUFFER] * 9]
+    library.layer_grouping.restype = ctypes.c_int
+    library.group_all_grouping.argtypes = [_BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_float, *[_BUFFER] * 4]
+    library.group_all_grouping.restype = ctypes.c_int
+    library.layer_features.argtypes = [ctypes.c_void_p, _BUFFER, ctypes.c_int64, _BUFFER, _BUFFER, ctypes.c_int64,
+                                       ctypes.c_int64, *[_BUFFER] * 6]
+    library.layer_features.restype = ctypes.c_int
+    library.group_all_features.argtypes = [ctypes.c_void_p, _BUFFER, ctypes.c_int64, *[_BUFFER] * 6]
+    library.group_all_features.restype = ctypes.c_int
+    library.aggregate_norm_relu.argtypes = [ctypes.c_void_p, _BUFFER, ctypes.c_int64]
+    library.aggregate_norm_relu.restype = ctypes.c_int
     return library
 
 
@@ -545,3 +574,323 @@ def farthest_point_sample(points: torch.Tensor, k: int, start: int = 0,
                                            work.data_ptr(), _pointer(out, torch.int64, "out"))
     _check(status, "farthest_point_sample")
     return out
+
+
+def sq_distances(centred: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Squared pairwise distances of one cloud, the float operations of the torch fast path.
+
+    ``max(|a_i|^2 + |a_j|^2 - 2 a_i . a_j, 0)`` as
+    :func:`defgoal_sys.nets.pointconv._pairwise_sq_distances_chunked` computes it on
+    coordinates centred on their mean (the dot product as MKL's AVX-512 kernel rounds it:
+    bit-identical there, within an ulp where the BLAS rounds differently).
+
+    Args:
+        centred: ``(N, 3)`` contiguous float32 coordinates minus their mean, no NaN.
+        out: Optional contiguous ``(N, N)`` float32 result buffer.
+
+    Returns:
+        ``(N, N)`` squared distances (units of the coordinates, squared).
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_points = centred.shape[0]
+    if centred.shape != (num_points, 3) or num_points < 1:
+        raise ValueError(f"sq_distances: expected (N, 3) points with N >= 1, got {tuple(centred.shape)}")
+    if out is None:
+        out = torch.empty(num_points, num_points)
+    if out.shape != (num_points, num_points):
+        raise ValueError(f"sq_distances: expected out ({num_points}, {num_points}), got {tuple(out.shape)}")
+    work = torch.empty(4 * (-(-num_points // MAX_WIDTH) * MAX_WIDTH))
+    _check(library.sq_distances(_pointer(centred, torch.float32, "centred"), num_points, work.data_ptr(),
+                                _pointer(out, torch.float32, "out")), "sq_distances")
+    return out
+
+
+# ---- Fused layer steps ----------------------------------------------------------------------
+
+
+class _MlpArguments(ctypes.Structure):
+    """``MlpArguments`` of the C file (one Linear -> GroupNorm(1) -> ReLU stack)."""
+
+    _fields_ = [("depth", ctypes.c_int), ("widths", _INT_P), ("weights", _FLOAT_PP), ("biases", _FLOAT_PP),
+                ("gammas", _FLOAT_PP), ("betas", _FLOAT_PP), ("eps", _DOUBLE_P)]
+
+
+class _LayerParameters(ctypes.Structure):
+    """``LayerParameters`` of the C file (every parameter a fused step reads)."""
+
+    _fields_ = [("weight_net", _MlpArguments), ("density_net", _MlpArguments),
+                ("density_out_weight", _FLOAT_P), ("density_out_bias", ctypes.c_float),
+                ("channels", ctypes.c_int64), ("xyz_weight", _FLOAT_P), ("first_gamma", _FLOAT_P),
+                ("first_beta", _FLOAT_P), ("first_eps", ctypes.c_double), ("out_channels", ctypes.c_int64),
+                ("aggregate_gamma", _FLOAT_P), ("aggregate_beta", _FLOAT_P), ("aggregate_eps", ctypes.c_double)]
+
+
+class LayerParameters:
+    """One PointConv layer's parameters in the block the fused kernels read.
+
+    The weight and density nets, the density net's output Linear, the first Linear's
+    relative-coordinate columns ``W_xyz (C1, 3)``, the first GroupNorm and the aggregate
+    block's GroupNorm, as float32 arrays (views of contiguous float32 parameters, copies of
+    the rest; the density net's output bias and the eps values by value). Built from the
+    modules by the caller, which rebuilds it when a parameter changes (see
+    ``PointConvSetAbstraction._native_parameters``).
+
+    Args:
+        weight_net: The weight net's ``(linears, norms)`` (3 -> ... -> 16).
+        density_net: The density net's hidden ``(linears, norms)`` (1 -> ... -> w).
+        density_out: The density net's ``Linear(w, 1)``.
+        first_linear: The layer's first Linear (its first three input columns multiply
+            ``x_j - c``).
+        first_norm: The first Linear's ``GroupNorm(1, C1)``.
+        aggregate_norm: The aggregate block's ``GroupNorm(1, C_out)``.
+
+    Raises:
+        ValueError: On sizes the kernels do not support.
+    """
+
+    def __init__(self, weight_net: tuple[Sequence[torch.nn.Linear], Sequence[torch.nn.GroupNorm]],
+                 density_net: tuple[Sequence[torch.nn.Linear], Sequence[torch.nn.GroupNorm]],
+                 density_out: torch.nn.Linear, first_linear: torch.nn.Linear, first_norm: torch.nn.GroupNorm,
+                 aggregate_norm: torch.nn.GroupNorm) -> None:
+        self.weight_net = MlpParameters(*weight_net)
+        self.density_net = MlpParameters(*density_net)
+        if (self.weight_net.in_width, self.weight_net.out_width, self.density_net.in_width) != (3, WEIGHT_OUT, 1) or (
+                density_out.in_features, density_out.out_features) != (self.density_net.out_width, 1):
+            raise ValueError(f"LayerParameters: expected a 3 -> ... -> {WEIGHT_OUT} weight net and a 1 -> ... -> w "
+                             f"density net with a Linear(w, 1) output, got {self.weight_net.in_width} -> "
+                             f"{self.weight_net.out_width}, {self.density_net.in_width} -> "
+                             f"{self.density_net.out_width} and Linear({density_out.in_features}, "
+                             f"{density_out.out_features})")
+        channels = first_linear.out_features
+        if first_linear.in_features < 3 or first_norm.num_channels != channels or channels % LANES:
+            raise ValueError(f"LayerParameters: expected a first Linear(>= 3, C1) with C1 a multiple of {LANES} and "
+                             f"GroupNorm(1, C1), got Linear({first_linear.in_features}, {channels}) and GroupNorm "
+                             f"of {first_norm.num_channels} channels")
+        arrays = {name: np.ascontiguousarray(tensor.detach().numpy(), dtype=np.float32) for name, tensor in (
+            ("density_out", density_out.weight.reshape(-1)), ("xyz_weight", first_linear.weight[:, :3]),
+            ("first_gamma", first_norm.weight), ("first_beta", first_norm.bias),
+            ("aggregate_gamma", aggregate_norm.weight), ("aggregate_beta", aggregate_norm.bias))}
+        self._arrays = arrays  # keeps the buffers alive
+        self.channels = channels
+        self.out_channels = aggregate_norm.num_channels
+
+        def pointer(name: str) -> ctypes._Pointer:
+            return arrays[name].ctypes.data_as(_FLOAT_P)
+
+        self._struct = _LayerParameters(
+            _MlpArguments(*self.weight_net.arguments()), _MlpArguments(*self.density_net.arguments()),
+            pointer("density_out"), float(density_out.bias.detach()), channels, pointer("xyz_weight"),
+            pointer("first_gamma"), pointer("first_beta"), float(first_norm.eps), self.out_channels,
+            pointer("aggregate_gamma"), pointer("aggregate_beta"), float(aggregate_norm.eps))
+        self.address = ctypes.addressof(self._struct)
+
+
+def grouping_work_size(num_points: int) -> int:
+    """32-bit words of :func:`layer_grouping`'s work space for ``num_points`` input points."""
+    padded = -(-num_points // MAX_WIDTH) * MAX_WIDTH
+    return max(4 * padded, 2 * (num_points + LANES))
+
+
+def layer_grouping(sq_distances: torch.Tensor, xyz: torch.Tensor, npoint: int, k: int, bandwidth: float,
+                   centroid_rows: torch.Tensor | None = None, next_sq: torch.Tensor | None = None,
+                   ) -> tuple[torch.Tensor | None, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A kNN layer's whole grouping of one cloud in one call.
+
+    The same results as :func:`inverse_density`, :func:`farthest_point_sample` (when
+    ``npoint < N``), the centroid rows' gathers, :func:`knn_select` and :func:`group_geometry`
+    called in turn (bit for bit).
+
+    Args:
+        sq_distances: ``(N, N)`` contiguous float32 squared distances of ``xyz``, no NaN.
+        xyz: ``(N, 3)`` contiguous float32 coordinates.
+        npoint: Centroids ``S``, ``1 <= S <= N`` (``S = N``: every point in order).
+        k: Neighbours per centroid, ``1 <= k <= N``.
+        bandwidth: The density kernel's bandwidth ``h`` (units of ``xyz``), > 0.
+        centroid_rows: ``(S, N)`` contiguous float32 buffer for the centroids' distance rows
+            (needed when ``S < N``).
+        next_sq: ``(S, S)`` contiguous float32 buffer for the centroids' own squared
+            distances (needed when ``S < N``; with ``S = N`` they are ``sq_distances``).
+
+    Returns:
+        ``centroid_index (S,)`` int64 or ``None`` when ``S = N``, ``new_xyz (S, 3)``
+        (``xyz`` itself when ``S = N``), ``neighbour_index (S, k)`` int64, ``relative
+        (S, k, 3)`` and ``density_input (S, k)``, in new tensors.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_points = xyz.shape[0]
+    sampled = npoint < num_points
+    if (xyz.shape != (num_points, 3) or sq_distances.shape != (num_points, num_points) or not 1 <= npoint <= num_points
+            or not 1 <= k <= num_points or not bandwidth > 0 or sampled and (
+                centroid_rows is None or next_sq is None or centroid_rows.shape != (npoint, num_points)
+                or next_sq.shape != (npoint, npoint))):
+        raise ValueError(f"layer_grouping: expected (N, N) distances, (N, 3) points, 1 <= npoint, k <= N, a bandwidth "
+                         f"> 0 and (S, N), (S, S) buffers when S < N, got {tuple(sq_distances.shape)}, "
+                         f"{tuple(xyz.shape)}, npoint={npoint}, k={k}, bandwidth={bandwidth}")
+    inverse = torch.empty(num_points)
+    work = torch.empty(grouping_work_size(num_points), dtype=torch.int32)
+    neighbour_index = torch.empty(npoint, k, dtype=torch.int64)
+    relative = torch.empty(npoint, k, 3)
+    density_input = torch.empty(npoint, k)
+    if sampled:
+        centroid_index = torch.empty(npoint, dtype=torch.int64)
+        new_xyz = torch.empty(npoint, 3)
+        sampled_pointers = (centroid_index.data_ptr(), new_xyz.data_ptr(),
+                            _pointer(centroid_rows, torch.float32, "centroid_rows"),
+                            _pointer(next_sq, torch.float32, "next_sq"))
+    else:
+        centroid_index, new_xyz = None, xyz
+        sampled_pointers = (None, None, None, None)
+    status = library.layer_grouping(
+        _pointer(sq_distances, torch.float32, "sq_distances"), _pointer(xyz, torch.float32, "xyz"), num_points,
+        npoint, k, -0.5 / (bandwidth * bandwidth), work.data_ptr(), inverse.data_ptr(), *sampled_pointers,
+        neighbour_index.data_ptr(), relative.data_ptr(), density_input.data_ptr())
+    _check(status, "layer_grouping")
+    return centroid_index, new_xyz, neighbour_index, relative, density_input
+
+
+def group_all_grouping(sq_distances: torch.Tensor, xyz: torch.Tensor, bandwidth: float,
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The group-all layer's grouping of one cloud: its mean, relative coordinates and densities.
+
+    Args:
+        sq_distances: ``(N, N)`` contiguous float32 squared distances of ``xyz``, no NaN.
+        xyz: ``(N, 3)`` contiguous float32 coordinates.
+        bandwidth: The density kernel's bandwidth ``h``, > 0.
+
+    Returns:
+        ``new_xyz (1, 3)`` (the mean, float64 sums), ``relative (N, 3)`` and
+        ``density_input (N,)`` (inverse densities over their largest), in new tensors.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_points = xyz.shape[0]
+    if xyz.shape != (num_points, 3) or sq_distances.shape != (num_points, num_points) or num_points < 1 or not (
+            bandwidth > 0):
+        raise ValueError(f"group_all_grouping: expected (N, N) distances, (N, 3) points and a bandwidth > 0, got "
+                         f"{tuple(sq_distances.shape)}, {tuple(xyz.shape)} and {bandwidth}")
+    inverse = torch.empty(num_points)
+    new_xyz = torch.empty(1, 3)
+    relative = torch.empty(num_points, 3)
+    density_input = torch.empty(num_points)
+    status = library.group_all_grouping(
+        _pointer(sq_distances, torch.float32, "sq_distances"), _pointer(xyz, torch.float32, "xyz"), num_points,
+        -0.5 / (bandwidth * bandwidth), inverse.data_ptr(), new_xyz.data_ptr(), relative.data_ptr(),
+        density_input.data_ptr())
+    _check(status, "group_all_grouping")
+    return new_xyz, relative, density_input
+
+
+def layer_features(parameters: LayerParameters, points: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor,
+                   relative: torch.Tensor, density: torch.Tensor, work: torch.Tensor, centre_work: torch.Tensor,
+                   weights: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """A kNN layer's combined features of one cloud in one call (before the aggregate Linear).
+
+    :func:`neighbour_weights`, the first layer's centroid terms ``Q = c W_xyz^T``, its
+    GroupNorm statistics of ``P[index] - Q`` (:func:`group_statistics`) folded into a scale
+    of ``points`` and a shift per centroid, then :func:`combine`.
+
+    Args:
+        parameters: The layer's :class:`LayerParameters`.
+        points: ``(N, C1)`` contiguous float32 ``P = W [x_j, f_j] + b``; scaled in place.
+        new_xyz: ``(S, 3)`` contiguous float32 centroids.
+        index: ``(S, K)`` contiguous int64 neighbour indices into ``N`` (not checked, as in
+            :func:`combine`).
+        relative: ``(S K, 3)`` contiguous float32 neighbour-minus-centroid coordinates.
+        density: ``(S K,)`` contiguous float32 normalised inverse densities.
+        work: Float32 work space of at least ``neighbour_weights_work_size(S K)`` entries
+            (contents undefined; it may share memory with ``out``).
+        centre_work: Float32 work space of at least ``2 S C1`` entries.
+        weights: ``(S K, 16)`` contiguous float32 buffer for the neighbour weights.
+        out: ``(S, 16, C1)`` contiguous float32 result buffer.
+
+    Returns:
+        ``out``: ``sum_k weights * relu(GroupNorm(P[index] - Q))`` per centroid.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_centroids, group_size = index.shape
+    length = num_centroids * group_size
+    channels = parameters.channels
+    if (points.ndim != 2 or points.shape[1] != channels or new_xyz.shape != (num_centroids, 3)
+            or relative.shape != (length, 3) or density.shape != (length,) or length % LANES
+            or weights.shape != (length, WEIGHT_OUT) or out.shape != (num_centroids, WEIGHT_OUT, channels)
+            or work.numel() < neighbour_weights_work_size(length) or centre_work.numel() < 2 * num_centroids * channels):
+        raise ValueError(f"layer_features: inconsistent shapes points {tuple(points.shape)} (C1 = {channels}), "
+                         f"new_xyz {tuple(new_xyz.shape)}, index {tuple(index.shape)}, relative "
+                         f"{tuple(relative.shape)}, density {tuple(density.shape)}, weights {tuple(weights.shape)}, "
+                         f"out {tuple(out.shape)}, work {work.numel()}, centre_work {centre_work.numel()}")
+    status = library.layer_features(
+        parameters.address, _pointer(points, torch.float32, "points"), points.shape[0],
+        _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(index, torch.int64, "index"), num_centroids,
+        group_size, _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"),
+        _pointer(work, torch.float32, "work"), _pointer(centre_work, torch.float32, "centre_work"),
+        _pointer(weights, torch.float32, "weights"), _pointer(out, torch.float32, "out"))
+    _check(status, "layer_features")
+    return out
+
+
+def group_all_features(parameters: LayerParameters, points: torch.Tensor, new_xyz: torch.Tensor,
+                       relative: torch.Tensor, density: torch.Tensor, work: torch.Tensor, weights: torch.Tensor,
+                       out: torch.Tensor) -> torch.Tensor:
+    """The group-all layer's combined features of one cloud in one call.
+
+    Args:
+        parameters: The layer's :class:`LayerParameters`.
+        points: ``(N, C1)`` contiguous float32 ``P = W [x_j, f_j] + b``; overwritten with
+            ``relu(GroupNorm(P - W_xyz c))``.
+        new_xyz: ``(1, 3)`` contiguous float32 centroid (the points' mean).
+        relative: ``(N, 3)`` contiguous float32 coordinates relative to it.
+        density: ``(N,)`` contiguous float32 normalised inverse densities.
+        work: Float32 work space of at least ``neighbour_weights_work_size(N)`` entries.
+        weights: ``(N, 16)`` contiguous float32 buffer for the neighbour weights.
+        out: ``(16, C1)`` contiguous float32 result buffer.
+
+    Returns:
+        ``out = weights^T relu(GroupNorm(P - W_xyz c))``.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    num_points = relative.shape[0]
+    channels = parameters.channels
+    if (points.shape != (num_points, channels) or new_xyz.shape != (1, 3) or relative.shape != (num_points, 3)
+            or density.shape != (num_points,) or num_points % LANES or weights.shape != (num_points, WEIGHT_OUT)
+            or out.shape != (WEIGHT_OUT, channels) or work.numel() < neighbour_weights_work_size(num_points)):
+        raise ValueError(f"group_all_features: inconsistent shapes points {tuple(points.shape)} (C1 = {channels}), "
+                         f"new_xyz {tuple(new_xyz.shape)}, relative {tuple(relative.shape)}, density "
+                         f"{tuple(density.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}, work "
+                         f"{work.numel()}")
+    status = library.group_all_features(
+        parameters.address, _pointer(points, torch.float32, "points"), num_points,
+        _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(relative, torch.float32, "relative"),
+        _pointer(density, torch.float32, "density"), _pointer(work, torch.float32, "work"),
+        _pointer(weights, torch.float32, "weights"), _pointer(out, torch.float32, "out"))
+    _check(status, "group_all_features")
+    return out
+
+
+def aggregate_norm_relu(parameters: LayerParameters, values: torch.Tensor) -> torch.Tensor:
+    """The aggregate block's ``GroupNorm(1, C_out)`` and ReLU, in place.
+
+    Args:
+        parameters: The layer's :class:`LayerParameters`.
+        values: ``(R, C_out)`` contiguous float32 aggregate Linear outputs of one cloud.
+
+    Returns:
+        ``values``, normalised over all ``R C_out`` entries and rectified.
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError("compiled kernels unavailable")
+    if values.ndim != 2 or values.shape[1] != parameters.out_channels or values.shape[0] < 1:
+        raise ValueError(f"aggregate_norm_relu: expected (R, {parameters.out_channels}) values, got "
+                         f"{tuple(values.shape)}")
+    _check(library.aggregate_norm_relu(parameters.address, _pointer(values, torch.float32, "values"),
+                                       values.shape[0]), "aggregate_norm_relu")
+    return values

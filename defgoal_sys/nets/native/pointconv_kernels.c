@@ -15,6 +15,10 @@
  *   inverse_density:   rows (R, M) -> (R)
  *   group_geometry:    xyz (N, 3), new_xyz (S, 3), index (S, K) -> relative (S, K, 3), (S, K)
  *   farthest_point_sample: points (N, 3) -> index (k)
+ *   sq_distances:      centred (N, 3) -> (N, N)
+ * and the fused steps the fast path calls (one per layer step and cloud; see the section
+ * at the end): layer_grouping, group_all_grouping, layer_features, group_all_features,
+ * aggregate_norm_relu.
  *
  * Measured on a 2-core AMD EPYC (Zen 3, AVX2; bench/defgoalnet.py's native_part lines):
  * cache-set conflicts cost more than arithmetic here. Rows of a power-of-two length stored
@@ -261,13 +265,17 @@ static inline vf exp_lanes(vf x) {
  */
 typedef struct {
   int depth;
-  int in_width;
   const int *widths;
   const float *const *weights;
   const float *const *biases;
   const float *const *gammas;
   const float *const *betas;
   const double *eps;
+} MlpArguments; /* the parameters (also LayerParameters' layout, below) */
+
+typedef struct {
+  MlpArguments net;
+  int in_width;
   float scale[4][MAX_WIDTH];
   float shift[4][MAX_WIDTH];
 } Mlp;
@@ -298,6 +306,23 @@ static inline __attribute__((always_inline)) void load_interleaved(const float *
     x[0] = *(const vf *)(source + start);
     return;
   }
+  if (channels == 3) {
+    /* Three vectors hold the lanes' 3 VL interleaved floats; each channel is picked out by
+     * two two-input shuffles (lane l takes float 3 l + c): 4x fewer instructions than one
+     * load and insert per float. */
+    vf part[3];
+    memcpy(part, source + 3 * start, sizeof(part));
+    for (int c = 0; c < 3; c++) {
+      vi from_first, from_last;
+      for (int lane = 0; lane < VL; lane++) {
+        int position = 3 * lane + c;
+        from_first[lane] = position < 2 * VL ? position : 0;
+        from_last[lane] = position < 2 * VL ? lane : VL + position - 2 * VL;
+      }
+      x[c] = __builtin_shuffle(__builtin_shuffle(part[0], part[1], from_first), part[2], from_last);
+    }
+    return;
+  }
   for (int c = 0; c < channels; c++) {
     vf value = {0};
     for (int lane = 0; lane < VL; lane++) value[lane] = source[(start + lane) * channels + c];
@@ -314,7 +339,7 @@ static inline int64_t pre_stride(int64_t length) { return length + 64; }
  * stored pre-activations `pre` (channels-first, MAX_WIDTH rows pre_stride(L) apart). */
 static inline void normalised_lanes(const Mlp *mlp, int block, const float *pre, int64_t length, int64_t start,
                                     vf *restrict x) {
-  int width = mlp->widths[block];
+  int width = mlp->net.widths[block];
   int64_t stride = pre_stride(length);
   for (int c = 0; c < width; c++)
     x[c] = relu_lanes(*(const vf *)(pre + c * stride + start) * mlp->scale[block][c] + mlp->shift[block][c]);
@@ -338,11 +363,11 @@ static void set_normalisation(Mlp *mlp, int block, double sum, double sum_sq, do
   double mean = sum / count;
   double variance = sum_sq / count - mean * mean;
   if (variance < 0.0) variance = 0.0;
-  double inv_std = 1.0 / sqrt(variance + mlp->eps[block]);
-  for (int o = 0; o < mlp->widths[block]; o++) {
-    double scale = (double)mlp->gammas[block][o] * inv_std;
+  double inv_std = 1.0 / sqrt(variance + mlp->net.eps[block]);
+  for (int o = 0; o < mlp->net.widths[block]; o++) {
+    double scale = (double)mlp->net.gammas[block][o] * inv_std;
     mlp->scale[block][o] = (float)scale;
-    mlp->shift[block][o] = (float)((double)mlp->betas[block][o] - scale * mean);
+    mlp->shift[block][o] = (float)((double)mlp->net.betas[block][o] - scale * mean);
   }
 }
 
@@ -358,7 +383,7 @@ static inline __attribute__((always_inline)) void block_pass_fixed(const Mlp *ml
   vf x[MAX_WIDTH], values[MAX_WIDTH];
   vd total = {0}, total_sq = {0};
   int64_t stride = pre_stride(length);
-  const float *weight = mlp->weights[block], *bias = mlp->biases[block];
+  const float *weight = mlp->net.weights[block], *bias = mlp->net.biases[block];
   for (int64_t start = 0; start < length; start += VL) {
     if (block == 0)
       load_interleaved(input, in_width, start, x);
@@ -386,8 +411,8 @@ static inline __attribute__((always_inline)) void block_pass_fixed(const Mlp *ml
 
 static void block_pass(const Mlp *mlp, int block, const float *restrict input, float *pre, int64_t length,
                        double *sum, double *sum_sq) {
-  int width = mlp->widths[block];
-  int in_width = block == 0 ? mlp->in_width : mlp->widths[block - 1];
+  int width = mlp->net.widths[block];
+  int in_width = block == 0 ? mlp->in_width : mlp->net.widths[block - 1];
 #define BLOCK_CASE(W, I)                                                          \
   if (width == (W) && in_width == (I)) {                                         \
     block_pass_fixed(mlp, block, W, I, input, pre, length, sum, sum_sq);         \
@@ -405,10 +430,10 @@ static void block_pass(const Mlp *mlp, int block, const float *restrict input, f
  * block's normalisation.
  */
 static void mlp_normalise(Mlp *mlp, const float *restrict input, int64_t length, float *pre) {
-  for (int block = 0; block < mlp->depth; block++) {
+  for (int block = 0; block < mlp->net.depth; block++) {
     double sum, sum_sq;
     block_pass(mlp, block, input, pre, length, &sum, &sum_sq);
-    set_normalisation(mlp, block, sum, sum_sq, (double)length * mlp->widths[block]);
+    set_normalisation(mlp, block, sum, sum_sq, (double)length * mlp->net.widths[block]);
   }
 }
 
@@ -418,14 +443,8 @@ static int mlp_init(Mlp *mlp, int depth, int in_width, const int *widths, const 
   if (depth < 1 || depth > 4 || in_width < 1 || in_width > MAX_WIDTH) return -1;
   for (int block = 0; block < depth; block++)
     if (widths[block] < 1 || widths[block] > MAX_WIDTH) return -1;
-  mlp->depth = depth;
+  mlp->net = (MlpArguments){depth, widths, weights, biases, gammas, betas, eps};
   mlp->in_width = in_width;
-  mlp->widths = widths;
-  mlp->weights = weights;
-  mlp->biases = biases;
-  mlp->gammas = gammas;
-  mlp->betas = betas;
-  mlp->eps = eps;
   return 0;
 }
 
@@ -740,5 +759,363 @@ __attribute__((optimize("fp-contract=off"))) int farthest_point_sample(const flo
     current = best_index;
     out[step] = current;
   }
+  return 0;
+}
+
+/* ---- Squared distances ------------------------------------------------------------------ */
+
+/*
+ * out (N, N) = max(|a_i|^2 + |a_j|^2 - 2 a_i . a_j, 0) for the N points `centred` (N, 3)
+ * (already centred on their mean), in the float operations of the torch path there
+ * (defgoal_sys.nets.pointconv._pairwise_sq_distances_chunked): |a|^2 = (x x + y y) + z z
+ * rounded after every operation, the norms' sum rounded, the dot product as MKL's sgemm
+ * computes a K = 3 product on AVX-512 (z z' + (y y' + x x'), fused multiply-adds) and one
+ * rounding for the sum with -2 times it. On the AVX-512 machine measured every entry equals
+ * the torch matrix bit for bit; where the BLAS rounds the product differently they differ
+ * by an ulp. `work` holds 4 (N rounded up to VL) floats. Returns 0, or -1 on bad sizes.
+ */
+__attribute__((optimize("fp-contract=off"))) int sq_distances(const float *restrict centred, int64_t num_points,
+                                                              float *restrict work, float *restrict out) {
+  if (num_points < 1) return -1;
+  int64_t padded = (num_points + VL - 1) / VL * VL;
+  float *xs = work, *ys = work + padded, *zs = work + 2 * padded, *norms = work + 3 * padded;
+  for (int64_t i = 0; i < padded; i++) {
+    float x = i < num_points ? centred[3 * i] : 0.0f, y = i < num_points ? centred[3 * i + 1] : 0.0f;
+    float z = i < num_points ? centred[3 * i + 2] : 0.0f;
+    xs[i] = x;
+    ys[i] = y;
+    zs[i] = z;
+    float xx = x * x, yy = y * y, zz = z * z;
+    float partial = xx + yy;
+    norms[i] = partial + zz;
+  }
+  const int64_t full = num_points / VL * VL;
+  const vf zero = {0};
+  for (int64_t i = 0; i < num_points; i++) {
+    const float xi = xs[i], yi = ys[i], zi = zs[i], ni = norms[i];
+    float *row = out + i * num_points;
+    int64_t j = 0;
+    for (; j < full; j += VL) {
+      vf product = *(const vf *)(xs + j) * xi;
+      vf dot, base, value;
+#if defined(__FMA__) || defined(__AVX512F__)
+      for (int lane = 0; lane < VL; lane++) {
+        dot[lane] = __builtin_fmaf(ys[j + lane], yi, product[lane]);
+        dot[lane] = __builtin_fmaf(zs[j + lane], zi, dot[lane]);
+      }
+#else
+      for (int lane = 0; lane < VL; lane++) dot[lane] = fmaf(zs[j + lane], zi, fmaf(ys[j + lane], yi, product[lane]));
+#endif
+      base = *(const vf *)(norms + j) + ni;
+      dot = dot * -2.0f;
+      value = base + dot;
+      value = (vf)((vi)value & (value > zero));
+      memcpy(row + j, &value, sizeof(value));
+    }
+    for (; j < num_points; j++) {
+      float dot = fmaf(zs[j], zi, fmaf(ys[j], yi, xs[j] * xi));
+      float value = (norms[j] + ni) + -2.0f * dot;
+      row[j] = value > 0.0f ? value : 0.0f;
+    }
+  }
+  return 0;
+}
+
+/* ---- Fused layer steps ------------------------------------------------------------------ */
+
+/*
+ * The fused entry points below run one PointConv layer's steps for one cloud in a single
+ * call each (the steps above, in the order the torch fast path runs them), so that a layer
+ * costs the inference path a few foreign calls instead of some thirty torch, NumPy and
+ * ctypes operations. Their parameters arrive in one LayerParameters block that the loader
+ * builds once per layer (and rebuilds when the parameters change).
+ */
+
+/* A PointConv layer's parameters (float32 copies; channels = C1, the first layer's width). */
+typedef struct {
+  MlpArguments weight_net;
+  MlpArguments density_net;
+  const float *density_out_weight; /* (width,) of the density net's Linear(width, 1) */
+  float density_out_bias;
+  int64_t channels;
+  const float *xyz_weight; /* (C1, 3): the first Linear's columns that multiply x_j - c */
+  const float *first_gamma;
+  const float *first_beta;
+  double first_eps;
+  int64_t out_channels;
+  const float *aggregate_gamma;
+  const float *aggregate_beta;
+  double aggregate_eps;
+} LayerParameters;
+
+static int layer_neighbour_weights(const LayerParameters *p, const float *relative, const float *density,
+                                   int64_t length, float *work, float *weights) {
+  const MlpArguments *wn = &p->weight_net, *dn = &p->density_net;
+  return neighbour_weights(relative, density, length, wn->depth, wn->widths, wn->weights, wn->biases, wn->gammas,
+                           wn->betas, wn->eps, dn->depth, dn->widths, dn->weights, dn->biases, dn->gammas, dn->betas,
+                           dn->eps, p->density_out_weight, p->density_out_bias, work, weights);
+}
+
+/* Per-channel GroupNorm(1) affine map y = scale x + shift from the mean and variance. */
+static void norm_affine(const float *gamma, const float *beta, double eps, int64_t channels, double mean,
+                        double variance, float *scale, float *shift) {
+  double inv_std = 1.0 / sqrt((variance > 0.0 ? variance : 0.0) + eps);
+  for (int64_t c = 0; c < channels; c++) {
+    double factor = (double)gamma[c] * inv_std;
+    scale[c] = (float)factor;
+    shift[c] = (float)((double)beta[c] - factor * mean);
+  }
+}
+
+/*
+ * One layer's grouping (kNN layers): inverse densities of the N input points from their
+ * squared distances `sq` (N, N) (inverse_density, factor = -1 / (2 h^2)); when npoint < N
+ * the FPS centroids (centroid_index, new_xyz (S, 3)), their distance rows (centroid_rows
+ * (S, N)) and the centroids' own distances (next_sq (S, S), for the next layer), else every
+ * point in order (those four untouched); then the kNN groups (S, k) of the rows and each
+ * group's relative coordinates (S, k, 3) and normalised densities (S, k) (group_geometry).
+ * Copies are exact, so everything equals the separate kernels' results bit for bit.
+ * `work` holds max(4 (N rounded up to VL), 2 (N + VL)) 32-bit words. Returns 0, or -1 on
+ * bad sizes.
+ */
+int layer_grouping(const float *restrict sq, const float *restrict xyz, int64_t num_points, int64_t npoint, int64_t k,
+                   float factor, void *restrict work, float *restrict inverse, int64_t *restrict centroid_index,
+                   float *restrict new_xyz, float *restrict centroid_rows, float *restrict next_sq,
+                   int64_t *restrict neighbour_index, float *restrict relative, float *restrict density_input) {
+  if (num_points < 1 || npoint < 1 || npoint > num_points || k < 1 || k > num_points) return -1;
+  if (inverse_density(sq, num_points, num_points, factor, inverse)) return -1;
+  const float *rows = sq, *centres = xyz;
+  if (npoint < num_points) {
+    if (farthest_point_sample(xyz, num_points, npoint, 0, (float *)work, centroid_index)) return -1;
+    for (int64_t s = 0; s < npoint; s++) {
+      const int64_t chosen = centroid_index[s];
+      memcpy(new_xyz + 3 * s, xyz + 3 * chosen, 3 * sizeof(float));
+      memcpy(centroid_rows + s * num_points, sq + chosen * num_points, (size_t)num_points * sizeof(float));
+    }
+    for (int64_t s = 0; s < npoint; s++) {
+      const float *row = centroid_rows + s * num_points;
+      float *target = next_sq + s * npoint;
+      for (int64_t t = 0; t < npoint; t++) target[t] = row[centroid_index[t]];
+    }
+    rows = centroid_rows;
+    centres = new_xyz;
+  }
+  if (knn_select(rows, npoint, num_points, k, (uint32_t *)work, neighbour_index)) return -1;
+  return group_geometry(xyz, centres, neighbour_index, inverse, npoint, k, relative, density_input);
+}
+
+/*
+ * The group-all layer's grouping: inverse densities of the N points (as layer_grouping),
+ * their mean (new_xyz (3), float64 sums), coordinates relative to it (N, 3) and densities
+ * over their largest (N). Returns 0, or -1 on bad sizes.
+ */
+int group_all_grouping(const float *restrict sq, const float *restrict xyz, int64_t num_points, float factor,
+                       float *restrict inverse, float *restrict new_xyz, float *restrict relative,
+                       float *restrict density_input) {
+  if (num_points < 1 || inverse_density(sq, num_points, num_points, factor, inverse)) return -1;
+  double total[3] = {0.0, 0.0, 0.0};
+  float largest = -INFINITY;
+  for (int64_t i = 0; i < num_points; i++) {
+    for (int d = 0; d < 3; d++) total[d] += xyz[3 * i + d];
+    largest = inverse[i] > largest ? inverse[i] : largest;
+  }
+  for (int d = 0; d < 3; d++) new_xyz[d] = (float)(total[d] / (double)num_points);
+  for (int64_t i = 0; i < num_points; i++) {
+    for (int d = 0; d < 3; d++) relative[3 * i + d] = xyz[3 * i + d] - new_xyz[d];
+    density_input[i] = inverse[i] / largest;
+  }
+  return 0;
+}
+
+/* Mean and variance of all R C entries of `values` (R, C), in two passes (float32 within a
+ * row, float64 across rows): deviations from the float32 mean m, corrected by (mean - m)^2,
+ * so that no large sum of squares cancels (as torch's layer_norm statistics). */
+static void two_pass_moments(const float *restrict values, int64_t rows, int64_t channels, double *mean,
+                             double *variance) {
+  const double count = (double)rows * (double)channels;
+  double total = 0.0;
+  for (int64_t r = 0; r < rows; r++) {
+    float row_sum = 0.0f;
+    for (int64_t c = 0; c < channels; c++) row_sum += values[r * channels + c];
+    total += row_sum;
+  }
+  const float centre = (float)(total / count);
+  double deviations = 0.0;
+  for (int64_t r = 0; r < rows; r++) {
+    float row_sq = 0.0f;
+    for (int64_t c = 0; c < channels; c++) {
+      float deviation = values[r * channels + c] - centre;
+      row_sq += deviation * deviation;
+    }
+    deviations += row_sq;
+  }
+  *mean = total / count;
+  *variance = deviations / count - (*mean - centre) * (*mean - centre);
+}
+
+/* q[c] = W_xyz[c] . centre for the C1 channels (the centroid term of the first Linear). */
+static inline void centroid_term(const LayerParameters *p, const float *centre, float *q) {
+  for (int64_t c = 0; c < p->channels; c++)
+    q[c] = p->xyz_weight[3 * c] * centre[0] + p->xyz_weight[3 * c + 1] * centre[1] +
+           p->xyz_weight[3 * c + 2] * centre[2];
+}
+
+/*
+ * Sum and sum of squares of X = P[index[s, k]] - Q_s over all s, k, c (the first GroupNorm's
+ * statistics) in closed form, without gathering C channels per neighbour: with n_j the
+ * neighbour count of point j, Q_s = W_xyz c_s and Y_j = W_xyz^T P_j (3 values),
+ *   sum X   = sum_j n_j sum_c P_jc - K sum_s sum_c Q_sc
+ *   sum X^2 = sum_j n_j |P_j|^2 - 2 sum_s c_s . (sum_k Y_index[s, k]) + K sum_s |Q_s|^2
+ * (float32 within a row, float64 across rows and centroids; the torch path's closed form).
+ * Returns 0, or -1 when the index buffer cannot be counted (an index outside [0, N)).
+ */
+static int first_layer_sums(const LayerParameters *restrict p, const float *restrict points, int64_t num_points,
+                            const float *restrict new_xyz, const float *restrict q, const int64_t *restrict index,
+                            int64_t num_centroids, int64_t group_size, double *restrict sums) {
+  const int64_t channels = p->channels;
+  double *per_point = malloc((size_t)num_points * 6 * sizeof(double)); /* n_j, then Y_j (3), row sum, |P_j|^2 */
+  if (per_point == NULL) return -1;
+  for (int64_t j = 0; j < num_points; j++) per_point[6 * j] = 0.0;
+  for (int64_t e = 0; e < num_centroids * group_size; e++) {
+    if (index[e] < 0 || index[e] >= num_points) {
+      free(per_point);
+      return -1;
+    }
+    per_point[6 * index[e]] += 1.0;
+  }
+  double sum = 0.0, sum_sq = 0.0;
+  for (int64_t j = 0; j < num_points; j++) {
+    const float *row = points + j * channels;
+    float y0 = 0.0f, y1 = 0.0f, y2 = 0.0f, row_sum = 0.0f, row_sq = 0.0f;
+    for (int64_t c = 0; c < channels; c++) {
+      const float value = row[c];
+      y0 += p->xyz_weight[3 * c] * value;
+      y1 += p->xyz_weight[3 * c + 1] * value;
+      y2 += p->xyz_weight[3 * c + 2] * value;
+      row_sum += value;
+      row_sq += value * value;
+    }
+    double *entry = per_point + 6 * j;
+    entry[1] = y0;
+    entry[2] = y1;
+    entry[3] = y2;
+    sum += entry[0] * row_sum;
+    sum_sq += entry[0] * row_sq;
+  }
+  double cross = 0.0, centre_sum = 0.0, centre_sq = 0.0;
+  for (int64_t s = 0; s < num_centroids; s++) {
+    const int64_t *neighbours = index + s * group_size;
+    double y0 = 0.0, y1 = 0.0, y2 = 0.0;
+    for (int64_t k = 0; k < group_size; k++) {
+      const double *entry = per_point + 6 * neighbours[k];
+      y0 += entry[1];
+      y1 += entry[2];
+      y2 += entry[3];
+    }
+    const float *centre = new_xyz + 3 * s;
+    cross += centre[0] * y0 + centre[1] * y1 + centre[2] * y2;
+    float q_sum = 0.0f, q_sq = 0.0f;
+    for (int64_t c = 0; c < channels; c++) {
+      q_sum += q[s * channels + c];
+      q_sq += q[s * channels + c] * q[s * channels + c];
+    }
+    centre_sum += q_sum;
+    centre_sq += q_sq;
+  }
+  free(per_point);
+  sums[0] = sum - (double)group_size * centre_sum;
+  sums[1] = sum_sq - 2.0 * cross + (double)group_size * centre_sq;
+  return 0;
+}
+
+/*
+ * A kNN layer's combined features for one cloud, from `points` (N, C1) = W [x_j, f_j] + b
+ * (the first Linear per input point; scaled in place): the weight and density nets
+ * (neighbour_weights, into `weights` (L, 16), L = S K), the centroid terms Q (S, C1), the
+ * first GroupNorm's statistics of X = P[index] - Q (first_layer_sums) and its affine map,
+ * folded as P <- scale P and shift_s = shift - scale Q_s, then out (S, 16, C1) = combine.
+ * `work` holds neighbour_weights_work floats (it may be `out`'s memory: it is dead before
+ * combine writes), `centre_work` 2 S C1 floats. Requires C1 % VL == 0. Returns 0, or -1
+ * on unsupported sizes.
+ */
+int layer_features(const LayerParameters *restrict p, float *restrict points, int64_t num_points,
+                   const float *restrict new_xyz, const int64_t *restrict index, int64_t num_centroids,
+                   int64_t group_size, const float *restrict relative, const float *restrict density, float *work,
+                   float *restrict centre_work, float *restrict weights, float *out) {
+  const int64_t channels = p->channels;
+  if (channels < 1 || channels % VL || num_points < 1 || num_centroids < 1 || group_size < 1) return -1;
+  if (layer_neighbour_weights(p, relative, density, num_centroids * group_size, work, weights)) return -1;
+  float *q = centre_work, *shift = centre_work + num_centroids * channels;
+  for (int64_t s = 0; s < num_centroids; s++) centroid_term(p, new_xyz + 3 * s, q + s * channels);
+  double sums[2];
+  if (first_layer_sums(p, points, num_points, new_xyz, q, index, num_centroids, group_size, sums)) return -1;
+  float scale[channels], offset[channels];
+  const double count = (double)num_centroids * (double)group_size * (double)channels;
+  const double mean = sums[0] / count;
+  norm_affine(p->first_gamma, p->first_beta, p->first_eps, channels, mean, sums[1] / count - mean * mean, scale,
+              offset);
+  for (int64_t i = 0; i < num_points; i++)
+    for (int64_t c = 0; c < channels; c++) points[i * channels + c] *= scale[c];
+  for (int64_t s = 0; s < num_centroids; s++)
+    for (int64_t c = 0; c < channels; c++) shift[s * channels + c] = offset[c] - q[s * channels + c] * scale[c];
+  return combine(points, shift, index, weights, num_centroids, group_size, channels, out);
+}
+
+/*
+ * The group-all layer's combined features for one cloud: `points` (N, C1) = W [x_j, f_j] + b
+ * becomes relu(GroupNorm(1)(P - q)) in place (q the mean's centroid term, statistics over
+ * all N C1 entries, two_pass_moments), the weight and density nets give `weights` (N, 16), and
+ * out (16, C1) = weights^T . points. `work` holds neighbour_weights_work floats. Requires
+ * N % VL == 0. Returns 0, or -1 on unsupported sizes.
+ */
+int group_all_features(const LayerParameters *restrict p, float *restrict points, int64_t num_points,
+                       const float *restrict new_xyz, const float *restrict relative,
+                       const float *restrict density, float *restrict work, float *restrict weights,
+                       float *restrict out) {
+  const int64_t channels = p->channels;
+  if (channels < 1 || num_points < 1) return -1;
+  if (layer_neighbour_weights(p, relative, density, num_points, work, weights)) return -1;
+  float q[channels], scale[channels], offset[channels];
+  centroid_term(p, new_xyz, q);
+  for (int64_t i = 0; i < num_points; i++)
+    for (int64_t c = 0; c < channels; c++) points[i * channels + c] -= q[c];
+  double mean, variance;
+  two_pass_moments(points, num_points, channels, &mean, &variance);
+  norm_affine(p->first_gamma, p->first_beta, p->first_eps, channels, mean, variance, scale, offset);
+  for (int64_t c = 0; c < channels; c++)
+    for (int w = 0; w < WEIGHT_OUT; w++) out[w * channels + c] = 0.0f;
+  for (int64_t i = 0; i < num_points; i++) {
+    float *row = points + i * channels;
+    for (int64_t c = 0; c < channels; c++) {
+      float value = row[c] * scale[c] + offset[c];
+      row[c] = value > 0.0f ? value : 0.0f;
+    }
+    const float *w = weights + i * WEIGHT_OUT;
+    for (int o = 0; o < WEIGHT_OUT; o++) {
+      float *target = out + o * channels;
+      const float factor = w[o];
+      for (int64_t c = 0; c < channels; c++) target[c] += factor * row[c];
+    }
+  }
+  return 0;
+}
+
+/*
+ * The aggregate block's GroupNorm(1) and ReLU in place on `values` (R, C_out): statistics
+ * over all R C_out entries (two_pass_moments), then relu(gamma_c (v - mean) / sigma + beta_c).
+ * Returns 0, or -1 on bad sizes.
+ */
+int aggregate_norm_relu(const LayerParameters *restrict p, float *restrict values, int64_t rows) {
+  const int64_t channels = p->out_channels;
+  if (rows < 1 || channels < 1) return -1;
+  double mean, variance;
+  two_pass_moments(values, rows, channels, &mean, &variance);
+  float scale[channels], offset[channels];
+  norm_affine(p->aggregate_gamma, p->aggregate_beta, p->aggregate_eps, channels, mean, variance, scale, offset);
+  for (int64_t r = 0; r < rows; r++)
+    for (int64_t c = 0; c < channels; c++) {
+      float value = values[r * channels + c] * scale[c] + offset[c];
+      values[r * channels + c] = value > 0.0f ? value : 0.0f;
+    }
   return 0;
 }
