@@ -910,10 +910,10 @@ class PointConvSetAbstraction(nn.Module):
     def _features_native_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
         """:meth:`_features_fast_one` with the compiled kernels (same function, float rounding).
 
-        Three steps: the first Linear per input point (:func:`linear_product`), then
-        :func:`~defgoal_sys.nets.native.layer_features` in one call (the weight and density
-        nets, the first GroupNorm's statistics and the weighted sum over each group, without
-        the ``(S K, C)`` gather), then the aggregate product and
+        Two steps: :func:`~defgoal_sys.nets.native.layer_features` in one call (the first
+        Linear per input point, the weight and density nets, the first GroupNorm's statistics
+        and the weighted sum over each group, without the ``(S K, C)`` gather), then the
+        aggregate product (:func:`linear_product`) and
         :func:`~defgoal_sys.nets.native.aggregate_norm_relu`.
         """
         index = geometry.neighbour_index[item].contiguous()  # (S, K)
@@ -921,14 +921,11 @@ class PointConvSetAbstraction(nn.Module):
         length = num_centroids * group_size
         parameters = self._native_parameters()
         channels = parameters.channels
-        linear = self.first_linear
-        per_point = linear_product(
-            point_input, linear.weight, linear.bias, out=_scratch("per_point", (point_input.shape[0], channels))
-        )  # (N, C1) = P
         combined = native.layer_features(
-            parameters, per_point, geometry.new_xyz[item].contiguous(), index,
+            parameters, point_input.contiguous(), geometry.new_xyz[item].contiguous(), index,
             geometry.relative_xyz[item].reshape(length, 3).contiguous(),
             geometry.density_input[item].reshape(length).contiguous(),
+            points=_scratch("per_point", (point_input.shape[0], channels)),
             work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(length),)),
             centre_work=_scratch("centre_terms", (2 * num_centroids * channels,)),
             weights=_scratch("native_weights", (length, WEIGHT_NET_OUT)),
@@ -941,16 +938,17 @@ class PointConvSetAbstraction(nn.Module):
     def _native_parameters(self) -> native.LayerParameters:
         """The layer's :class:`~defgoal_sys.nets.native.LayerParameters`, cached until a parameter changes.
 
-        The cache is keyed on every parameter's identity and version counter (optimiser steps
-        and ``load_state_dict`` bump it), as for :func:`_float64_parameters`; the parameters
-        are read from their modules' parameter dictionaries, which costs less per call than
-        module attribute access.
+        The block views the parameters' memory where it can, so in-place updates (optimiser
+        steps, ``load_state_dict``) show without a rebuild; it is rebuilt when a parameter is
+        replaced (identity) or one it holds a copy of changes (version counter). The
+        parameters are read from their modules' parameter dictionaries, which costs less per
+        call than module attribute access.
         """
         cache = self.__dict__.get("_native_parameters_cache")
         if cache is not None:
-            owners, tensors, versions, parameters = cache
-            current = _owned_parameters(owners)
-            if all(map(operator.is_, current, tensors)) and [tensor._version for tensor in tensors] == versions:
+            owners, tensors, copied, versions, parameters = cache
+            if all(map(operator.is_, _owned_parameters(owners), tensors)) and [
+                    tensor._version for tensor in copied] == versions:
                 return parameters
         density_net = self.density_net
         owners = (*self.weight_net.linears, *self.weight_net.norms, *density_net.hidden.linears,
@@ -959,8 +957,9 @@ class PointConvSetAbstraction(nn.Module):
             (self.weight_net.linears, self.weight_net.norms), (density_net.hidden.linears, density_net.hidden.norms),
             density_net.out, self.first_linear, self.first_norm, self.aggregate.norm,
         )
-        tensors = _owned_parameters(owners)
-        self.__dict__["_native_parameters_cache"] = (owners, tensors, [t._version for t in tensors], parameters)
+        copied = parameters.copied
+        self.__dict__["_native_parameters_cache"] = (
+            owners, _owned_parameters(owners), copied, [tensor._version for tensor in copied], parameters)
         return parameters
 
     def _group_all_fast_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
@@ -968,20 +967,18 @@ class PointConvSetAbstraction(nn.Module):
 
         The group is every point once, so the first layer's GroupNorm statistics are taken
         directly from the ``(N, C1)`` pre-activations (no closed form needed). With the
-        compiled kernels, everything between the first Linear and the aggregate product is
-        one :func:`~defgoal_sys.nets.native.group_all_features` call (as
+        compiled kernels, everything before the aggregate product is one
+        :func:`~defgoal_sys.nets.native.group_all_features` call (as
         :meth:`_features_native_one` for the other layers).
         """
         relative = geometry.relative_xyz[item, 0]  # (N, 3)
         num_points = relative.shape[0]
         if self._native_applies(num_points):
             parameters = self._native_parameters()
-            linear = self.first_linear
-            per_point = linear_product(point_input, linear.weight, linear.bias,
-                                       out=_scratch("per_point", (num_points, parameters.channels)))
             combined = native.group_all_features(
-                parameters, per_point, geometry.new_xyz[item].contiguous(), relative.contiguous(),
+                parameters, point_input.contiguous(), geometry.new_xyz[item].contiguous(), relative.contiguous(),
                 geometry.density_input[item, 0].reshape(num_points).contiguous(),
+                points=_scratch("per_point", (num_points, parameters.channels)),
                 work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(num_points),)),
                 weights=_scratch("native_weights", (num_points, WEIGHT_NET_OUT)),
                 out=_scratch("group_all_combined", (WEIGHT_NET_OUT, parameters.channels)),

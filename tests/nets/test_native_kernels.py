@@ -405,12 +405,17 @@ def test_kernels_reject_bad_buffers():
     parameters = layer._native_parameters()
     index = torch.zeros(4, 4, dtype=torch.int64)
     with pytest.raises(ValueError, match="layer_features: inconsistent shapes"):
-        native.layer_features(parameters, torch.zeros(10, 64), torch.zeros(4, 3), index, torch.zeros(16, 3),
-                              torch.zeros(16), torch.empty(10**5), torch.empty(512), torch.empty(16, 16),
-                              torch.empty(4, 16, 32))
+        native.layer_features(parameters, torch.zeros(10, 6), torch.zeros(4, 3), index, torch.zeros(16, 3),
+                              torch.zeros(16), torch.empty(10, 64), torch.empty(10**5), torch.empty(512),
+                              torch.empty(16, 16), torch.empty(4, 16, 32))
+    with pytest.raises(ValueError, match="layer_features: inconsistent shapes"):  # 5 input channels, not 3 + 3
+        native.layer_features(parameters, torch.zeros(10, 5), torch.zeros(4, 3), index, torch.zeros(16, 3),
+                              torch.zeros(16), torch.empty(10, 64), torch.empty(10**5), torch.empty(512),
+                              torch.empty(16, 16), torch.empty(4, 16, 64))
     with pytest.raises(ValueError, match="group_all_features: inconsistent shapes"):
-        native.group_all_features(parameters, torch.zeros(16, 64), torch.zeros(3), torch.zeros(16, 3),
-                                  torch.zeros(16), torch.empty(10**5), torch.empty(16, 16), torch.empty(16, 64))
+        native.group_all_features(parameters, torch.zeros(16, 6), torch.zeros(3), torch.zeros(16, 3),
+                                  torch.zeros(16), torch.empty(16, 64), torch.empty(10**5), torch.empty(16, 16),
+                                  torch.empty(16, 64))
     with pytest.raises(ValueError, match=r"aggregate_norm_relu: expected \(R, 64\)"):
         native.aggregate_norm_relu(parameters, torch.zeros(4, 32))
     with pytest.raises(ValueError, match="multiple of 16"):
@@ -418,9 +423,9 @@ def test_kernels_reject_bad_buffers():
                                (layer.density_net.hidden.linears, layer.density_net.hidden.norms),
                                layer.density_net.out, nn.Linear(6, 24), nn.GroupNorm(1, 24), nn.GroupNorm(1, 64))
     with pytest.raises(NativeKernelError, match="layer_features"):  # an index outside the cloud
-        native.layer_features(parameters, torch.zeros(10, 64), torch.zeros(4, 3), index + 10, torch.zeros(16, 3),
-                              torch.ones(16), torch.empty(10**5), torch.empty(512), torch.empty(16, 16),
-                              torch.empty(4, 16, 64))
+        native.layer_features(parameters, torch.zeros(10, 6), torch.zeros(4, 3), index + 10, torch.zeros(16, 3),
+                              torch.ones(16), torch.empty(10, 64), torch.empty(10**5), torch.empty(512),
+                              torch.empty(16, 16), torch.empty(4, 16, 64))
     with pytest.raises(ValueError, match="group_geometry: inconsistent shapes"):
         native.group_geometry(torch.zeros(10, 3), torch.zeros(2, 3), torch.zeros(2, 4, dtype=torch.int64),
                               torch.ones(9), torch.empty(2, 4, 3), torch.empty(2, 4))

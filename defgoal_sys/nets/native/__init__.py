@@ -10,8 +10,8 @@ DefGoalNet forward, in alternating blocks of two processes; see ``bench/defgoaln
   operations (bit-identical where measured).
 * :func:`layer_grouping` -- a kNN layer's densities, FPS centroids, centroid sub-matrices,
   kNN groups and group geometry; :func:`group_all_grouping` the group-all layer's.
-* :func:`layer_features` -- the weight and density nets, the first GroupNorm's statistics
-  (closed form) and the weighted neighbour sum; :func:`group_all_features` the same for the
+* :func:`layer_features` -- the first Linear per point, the weight and density nets, the
+  first GroupNorm's statistics (closed form) and the weighted neighbour sum; :func:`group_all_features` the same for the
   group-all layer. Their parameters come in one :class:`LayerParameters` block.
 * :func:`aggregate_norm_relu` -- the aggregate block's GroupNorm and ReLU after its product.
 
@@ -219,10 +219,10 @@ def _library() -> ctypes.CDLL | None:
     library.layer_grouping.restype = ctypes.c_int
     library.group_all_grouping.argtypes = [_BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_float, *[_BUFFER] * 4]
     library.group_all_grouping.restype = ctypes.c_int
-    library.layer_features.argtypes = [ctypes.c_void_p, _BUFFER, ctypes.c_int64, _BUFFER, _BUFFER, ctypes.c_int64,
-                                       ctypes.c_int64, *[_BUFFER] * 6]
+    library.layer_features.argtypes = [ctypes.c_void_p, _BUFFER, _BUFFER, ctypes.c_int64, _BUFFER, _BUFFER,
+                                       ctypes.c_int64, ctypes.c_int64, *[_BUFFER] * 6]
     library.layer_features.restype = ctypes.c_int
-    library.group_all_features.argtypes = [ctypes.c_void_p, _BUFFER, ctypes.c_int64, *[_BUFFER] * 6]
+    library.group_all_features.argtypes = [ctypes.c_void_p, _BUFFER, _BUFFER, ctypes.c_int64, *[_BUFFER] * 6]
     library.group_all_features.restype = ctypes.c_int
     library.aggregate_norm_relu.argtypes = [ctypes.c_void_p, _BUFFER, ctypes.c_int64]
     library.aggregate_norm_relu.restype = ctypes.c_int
@@ -302,6 +302,15 @@ def knn_select(rows: torch.Tensor, k: int, out: torch.Tensor | None = None) -> t
     return out
 
 
+def _float_array(tensor: torch.Tensor, copied: list[torch.Tensor]) -> np.ndarray:
+    """A contiguous float32 array of ``tensor``: a view of its memory where it is one already
+    (so in-place updates show), else a copy (``tensor`` is then appended to ``copied``)."""
+    array = np.ascontiguousarray(tensor.detach().numpy(), dtype=np.float32)
+    if array.ctypes.data != tensor.data_ptr():
+        copied.append(tensor)
+    return array
+
+
 class MlpParameters:
     """The ctypes view of a Linear -> GroupNorm(1) -> ReLU stack's parameters.
 
@@ -319,9 +328,12 @@ class MlpParameters:
         self.in_width = inputs[0]
         self.out_width = widths[-1]
         self._arrays = []
+        # The tensors whose values this block holds as copies (not views of their memory):
+        # a caller that caches the block must rebuild it when one of them changes in place.
+        self.copied: list[torch.Tensor] = []
 
         def floats(tensors: Sequence[torch.Tensor]) -> ctypes.Array:
-            arrays = [np.ascontiguousarray(t.detach().numpy(), dtype=np.float32) for t in tensors]
+            arrays = [_float_array(t, self.copied) for t in tensors]
             self._arrays.extend(arrays)
             return (_FLOAT_P * len(arrays))(*[a.ctypes.data_as(_FLOAT_P) for a in arrays])
 
@@ -622,7 +634,8 @@ class _LayerParameters(ctypes.Structure):
 
     _fields_ = [("weight_net", _MlpArguments), ("density_net", _MlpArguments),
                 ("density_out_weight", _FLOAT_P), ("density_out_bias", ctypes.c_float),
-                ("channels", ctypes.c_int64), ("xyz_weight", _FLOAT_P), ("first_gamma", _FLOAT_P),
+                ("channels", ctypes.c_int64), ("in_channels", ctypes.c_int64), ("first_weight", _FLOAT_P),
+                ("first_bias", _FLOAT_P), ("xyz_weight", _FLOAT_P), ("first_gamma", _FLOAT_P),
                 ("first_beta", _FLOAT_P), ("first_eps", ctypes.c_double), ("out_channels", ctypes.c_int64),
                 ("aggregate_gamma", _FLOAT_P), ("aggregate_beta", _FLOAT_P), ("aggregate_eps", ctypes.c_double)]
 
@@ -631,10 +644,11 @@ class LayerParameters:
     """One PointConv layer's parameters in the block the fused kernels read.
 
     The weight and density nets, the density net's output Linear, the first Linear's
-    relative-coordinate columns ``W_xyz (C1, 3)``, the first GroupNorm and the aggregate
-    block's GroupNorm, as float32 arrays (views of contiguous float32 parameters, copies of
-    the rest; the density net's output bias and the eps values by value). Built from the
-    modules by the caller, which rebuilds it when a parameter changes (see
+    relative-coordinate columns ``W_xyz (C1, 3)`` (stored transposed), the first GroupNorm and the aggregate
+    block's GroupNorm, as float32 arrays: views of contiguous float32 parameters (in-place
+    updates show at once), copies of the rest (listed in :attr:`copied`, with the density
+    net's output bias, held by value). Built from the modules by the caller, which rebuilds
+    it when a parameter is replaced or a copied one changes (see
     ``PointConvSetAbstraction._native_parameters``).
 
     Args:
@@ -668,12 +682,17 @@ class LayerParameters:
             raise ValueError(f"LayerParameters: expected a first Linear(>= 3, C1) with C1 a multiple of {LANES} and "
                              f"GroupNorm(1, C1), got Linear({first_linear.in_features}, {channels}) and GroupNorm "
                              f"of {first_norm.num_channels} channels")
-        arrays = {name: np.ascontiguousarray(tensor.detach().numpy(), dtype=np.float32) for name, tensor in (
-            ("density_out", density_out.weight.reshape(-1)), ("xyz_weight", first_linear.weight[:, :3]),
+        # Copied values (see MlpParameters.copied): the nets' copies, the transposed W_xyz,
+        # the density net's output bias (held by value) and any other non-view array.
+        self.copied = [*self.weight_net.copied, *self.density_net.copied, first_linear.weight, density_out.bias]
+        arrays = {name: _float_array(tensor, self.copied) for name, tensor in (
+            ("density_out", density_out.weight.reshape(-1)), ("first_weight", first_linear.weight.t()),
+            ("first_bias", first_linear.bias), ("xyz_weight", first_linear.weight[:, :3].t()),
             ("first_gamma", first_norm.weight), ("first_beta", first_norm.bias),
             ("aggregate_gamma", aggregate_norm.weight), ("aggregate_beta", aggregate_norm.bias))}
         self._arrays = arrays  # keeps the buffers alive
         self.channels = channels
+        self.in_channels = first_linear.in_features
         self.out_channels = aggregate_norm.num_channels
 
         def pointer(name: str) -> ctypes._Pointer:
@@ -681,7 +700,8 @@ class LayerParameters:
 
         self._struct = _LayerParameters(
             _MlpArguments(*self.weight_net.arguments()), _MlpArguments(*self.density_net.arguments()),
-            pointer("density_out"), float(density_out.bias.detach()), channels, pointer("xyz_weight"),
+            pointer("density_out"), float(density_out.bias.detach()), channels, first_linear.in_features,
+            pointer("first_weight"), pointer("first_bias"), pointer("xyz_weight"),
             pointer("first_gamma"), pointer("first_beta"), float(first_norm.eps), self.out_channels,
             pointer("aggregate_gamma"), pointer("aggregate_beta"), float(aggregate_norm.eps))
         self.address = ctypes.addressof(self._struct)
@@ -785,23 +805,26 @@ def group_all_grouping(sq_distances: torch.Tensor, xyz: torch.Tensor, bandwidth:
     return new_xyz, relative, density_input
 
 
-def layer_features(parameters: LayerParameters, points: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor,
-                   relative: torch.Tensor, density: torch.Tensor, work: torch.Tensor, centre_work: torch.Tensor,
-                   weights: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+def layer_features(parameters: LayerParameters, point_input: torch.Tensor, new_xyz: torch.Tensor,
+                   index: torch.Tensor, relative: torch.Tensor, density: torch.Tensor, points: torch.Tensor,
+                   work: torch.Tensor, centre_work: torch.Tensor, weights: torch.Tensor,
+                   out: torch.Tensor) -> torch.Tensor:
     """A kNN layer's combined features of one cloud in one call (before the aggregate Linear).
 
-    :func:`neighbour_weights`, the first layer's centroid terms ``Q = c W_xyz^T``, its
-    GroupNorm statistics of ``P[index] - Q`` (:func:`group_statistics`) folded into a scale
-    of ``points`` and a shift per centroid, then :func:`combine`.
+    The first Linear per input point, ``P = W [x_j, f_j] + b``, then
+    :func:`neighbour_weights`, the centroid terms ``Q = c W_xyz^T``, the first GroupNorm's
+    statistics of ``P[index] - Q`` (in closed form) folded into a scale of ``P`` and a shift
+    per centroid, then :func:`combine`.
 
     Args:
         parameters: The layer's :class:`LayerParameters`.
-        points: ``(N, C1)`` contiguous float32 ``P = W [x_j, f_j] + b``; scaled in place.
+        point_input: ``(N, 3 + C_in)`` contiguous float32 coordinates and features.
         new_xyz: ``(S, 3)`` contiguous float32 centroids.
-        index: ``(S, K)`` contiguous int64 neighbour indices into ``N`` (not checked, as in
-            :func:`combine`).
+        index: ``(S, K)`` contiguous int64 neighbour indices into ``N`` (checked: an index
+            outside raises :class:`NativeKernelError`).
         relative: ``(S K, 3)`` contiguous float32 neighbour-minus-centroid coordinates.
         density: ``(S K,)`` contiguous float32 normalised inverse densities.
+        points: ``(N, C1)`` contiguous float32 work buffer (``P``, then scaled).
         work: Float32 work space of at least ``neighbour_weights_work_size(S K)`` entries
             (contents undefined; it may share memory with ``out``).
         centre_work: Float32 work space of at least ``2 S C1`` entries.
@@ -815,19 +838,22 @@ def layer_features(parameters: LayerParameters, points: torch.Tensor, new_xyz: t
     if library is None:
         raise NativeKernelError("compiled kernels unavailable")
     num_centroids, group_size = index.shape
+    num_points = point_input.shape[0]
     length = num_centroids * group_size
     channels = parameters.channels
-    if (points.ndim != 2 or points.shape[1] != channels or new_xyz.shape != (num_centroids, 3)
-            or relative.shape != (length, 3) or density.shape != (length,) or length % LANES
-            or weights.shape != (length, WEIGHT_OUT) or out.shape != (num_centroids, WEIGHT_OUT, channels)
-            or work.numel() < neighbour_weights_work_size(length) or centre_work.numel() < 2 * num_centroids * channels):
-        raise ValueError(f"layer_features: inconsistent shapes points {tuple(points.shape)} (C1 = {channels}), "
-                         f"new_xyz {tuple(new_xyz.shape)}, index {tuple(index.shape)}, relative "
-                         f"{tuple(relative.shape)}, density {tuple(density.shape)}, weights {tuple(weights.shape)}, "
-                         f"out {tuple(out.shape)}, work {work.numel()}, centre_work {centre_work.numel()}")
+    if (point_input.shape != (num_points, parameters.in_channels) or points.shape != (num_points, channels)
+            or new_xyz.shape != (num_centroids, 3) or relative.shape != (length, 3) or density.shape != (length,)
+            or length % LANES or weights.shape != (length, WEIGHT_OUT)
+            or out.shape != (num_centroids, WEIGHT_OUT, channels) or work.numel() < neighbour_weights_work_size(length)
+            or centre_work.numel() < 2 * num_centroids * channels):
+        raise ValueError(f"layer_features: inconsistent shapes point_input {tuple(point_input.shape)} (3 + C_in = "
+                         f"{parameters.in_channels}), points {tuple(points.shape)} (C1 = {channels}), new_xyz "
+                         f"{tuple(new_xyz.shape)}, index {tuple(index.shape)}, relative {tuple(relative.shape)}, "
+                         f"density {tuple(density.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}, "
+                         f"work {work.numel()}, centre_work {centre_work.numel()}")
     status = library.layer_features(
-        parameters.address, _pointer(points, torch.float32, "points"), points.shape[0],
-        _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(index, torch.int64, "index"), num_centroids,
+        parameters.address, _pointer(point_input, torch.float32, "point_input"), _pointer(points, torch.float32, "points"),
+        num_points, _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(index, torch.int64, "index"), num_centroids,
         group_size, _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"),
         _pointer(work, torch.float32, "work"), _pointer(centre_work, torch.float32, "centre_work"),
         _pointer(weights, torch.float32, "weights"), _pointer(out, torch.float32, "out"))
@@ -835,18 +861,19 @@ def layer_features(parameters: LayerParameters, points: torch.Tensor, new_xyz: t
     return out
 
 
-def group_all_features(parameters: LayerParameters, points: torch.Tensor, new_xyz: torch.Tensor,
-                       relative: torch.Tensor, density: torch.Tensor, work: torch.Tensor, weights: torch.Tensor,
-                       out: torch.Tensor) -> torch.Tensor:
+def group_all_features(parameters: LayerParameters, point_input: torch.Tensor, new_xyz: torch.Tensor,
+                       relative: torch.Tensor, density: torch.Tensor, points: torch.Tensor, work: torch.Tensor,
+                       weights: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """The group-all layer's combined features of one cloud in one call.
 
     Args:
         parameters: The layer's :class:`LayerParameters`.
-        points: ``(N, C1)`` contiguous float32 ``P = W [x_j, f_j] + b``; overwritten with
-            ``relu(GroupNorm(P - W_xyz c))``.
+        point_input: ``(N, 3 + C_in)`` contiguous float32 coordinates and features.
         new_xyz: ``(1, 3)`` contiguous float32 centroid (the points' mean).
         relative: ``(N, 3)`` contiguous float32 coordinates relative to it.
         density: ``(N,)`` contiguous float32 normalised inverse densities.
+        points: ``(N, C1)`` contiguous float32 work buffer: ``P = W [x_j, f_j] + b``, then
+            ``relu(GroupNorm(P - W_xyz c))``.
         work: Float32 work space of at least ``neighbour_weights_work_size(N)`` entries.
         weights: ``(N, 16)`` contiguous float32 buffer for the neighbour weights.
         out: ``(16, C1)`` contiguous float32 result buffer.
@@ -859,16 +886,18 @@ def group_all_features(parameters: LayerParameters, points: torch.Tensor, new_xy
         raise NativeKernelError("compiled kernels unavailable")
     num_points = relative.shape[0]
     channels = parameters.channels
-    if (points.shape != (num_points, channels) or new_xyz.shape != (1, 3) or relative.shape != (num_points, 3)
-            or density.shape != (num_points,) or num_points % LANES or weights.shape != (num_points, WEIGHT_OUT)
-            or out.shape != (WEIGHT_OUT, channels) or work.numel() < neighbour_weights_work_size(num_points)):
-        raise ValueError(f"group_all_features: inconsistent shapes points {tuple(points.shape)} (C1 = {channels}), "
-                         f"new_xyz {tuple(new_xyz.shape)}, relative {tuple(relative.shape)}, density "
+    if (point_input.shape != (num_points, parameters.in_channels) or points.shape != (num_points, channels)
+            or new_xyz.shape != (1, 3) or relative.shape != (num_points, 3) or density.shape != (num_points,)
+            or num_points % LANES or weights.shape != (num_points, WEIGHT_OUT) or out.shape != (WEIGHT_OUT, channels)
+            or work.numel() < neighbour_weights_work_size(num_points)):
+        raise ValueError(f"group_all_features: inconsistent shapes point_input {tuple(point_input.shape)} (3 + C_in "
+                         f"= {parameters.in_channels}), points {tuple(points.shape)} (C1 = {channels}), new_xyz "
+                         f"{tuple(new_xyz.shape)}, relative {tuple(relative.shape)}, density "
                          f"{tuple(density.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}, work "
                          f"{work.numel()}")
     status = library.group_all_features(
-        parameters.address, _pointer(points, torch.float32, "points"), num_points,
-        _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(relative, torch.float32, "relative"),
+        parameters.address, _pointer(point_input, torch.float32, "point_input"), _pointer(points, torch.float32, "points"),
+        num_points, _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(relative, torch.float32, "relative"),
         _pointer(density, torch.float32, "density"), _pointer(work, torch.float32, "work"),
         _pointer(weights, torch.float32, "weights"), _pointer(out, torch.float32, "out"))
     _check(status, "group_all_features")

@@ -838,7 +838,10 @@ typedef struct {
   const float *density_out_weight; /* (width,) of the density net's Linear(width, 1) */
   float density_out_bias;
   int64_t channels;
-  const float *xyz_weight; /* (C1, 3): the first Linear's columns that multiply x_j - c */
+  int64_t in_channels;       /* the first Linear's inputs, 3 + C_in */
+  const float *first_weight; /* (3 + C_in, C1): the first Linear's weight, transposed */
+  const float *first_bias;   /* (C1) */
+  const float *xyz_weight;   /* (3, C1): the first Linear's columns that multiply x_j - c, transposed */
   const float *first_gamma;
   const float *first_beta;
   double first_eps;
@@ -927,37 +930,101 @@ int group_all_grouping(const float *restrict sq, const float *restrict xyz, int6
   return 0;
 }
 
+/* The sum of a vector's lanes, in lane order. */
+static inline float lane_total(vf lanes) {
+  float total = 0.0f;
+  for (int lane = 0; lane < VL; lane++) total += lanes[lane];
+  return total;
+}
+
 /* Mean and variance of all R C entries of `values` (R, C), in two passes (float32 within a
  * row, float64 across rows): deviations from the float32 mean m, corrected by (mean - m)^2,
  * so that no large sum of squares cancels (as torch's layer_norm statistics). */
 static void two_pass_moments(const float *restrict values, int64_t rows, int64_t channels, double *mean,
                              double *variance) {
   const double count = (double)rows * (double)channels;
+  const int64_t full = channels / VL * VL;
   double total = 0.0;
   for (int64_t r = 0; r < rows; r++) {
-    float row_sum = 0.0f;
-    for (int64_t c = 0; c < channels; c++) row_sum += values[r * channels + c];
+    const float *row = values + r * channels;
+    vf lanes = {0};
+    for (int64_t c = 0; c < full; c += VL) lanes += *(const vf *)(row + c);
+    float row_sum = lane_total(lanes);
+    for (int64_t c = full; c < channels; c++) row_sum += row[c];
     total += row_sum;
   }
   const float centre = (float)(total / count);
   double deviations = 0.0;
   for (int64_t r = 0; r < rows; r++) {
-    float row_sq = 0.0f;
-    for (int64_t c = 0; c < channels; c++) {
-      float deviation = values[r * channels + c] - centre;
-      row_sq += deviation * deviation;
+    const float *row = values + r * channels;
+    vf lanes = {0};
+    for (int64_t c = 0; c < full; c += VL) {
+      const vf deviation = *(const vf *)(row + c) - centre;
+      lanes += deviation * deviation;
     }
+    float row_sq = lane_total(lanes);
+    for (int64_t c = full; c < channels; c++) row_sq += (row[c] - centre) * (row[c] - centre);
     deviations += row_sq;
   }
   *mean = total / count;
   *variance = deviations / count - (*mean - centre) * (*mean - centre);
 }
 
+/*
+ * Register tile of the first Linear, out[j, c] = bias[c] + sum_i input[j, i] weight[i, c]:
+ * `rows` points from `row` times `vectors` vectors of channels from `column`. Inlined with
+ * constant `rows` and `vectors` so that the accumulators stay in registers.
+ */
+static inline __attribute__((always_inline)) void first_linear_tile(const LayerParameters *restrict p,
+                                                                   const float *restrict input, int64_t row,
+                                                                   int64_t column, int rows, int vectors,
+                                                                   float *restrict out) {
+  const int64_t channels = p->channels, in_width = p->in_channels;
+  vf acc[6][4];
+  for (int r = 0; r < rows; r++)
+    for (int v = 0; v < vectors; v++) acc[r][v] = *(const vf *)(p->first_bias + column + v * VL);
+  for (int64_t i = 0; i < in_width; i++) {
+    vf weight[4];
+    for (int v = 0; v < vectors; v++) weight[v] = *(const vf *)(p->first_weight + i * channels + column + v * VL);
+    for (int r = 0; r < rows; r++) {
+      const float value = input[(row + r) * in_width + i];
+      for (int v = 0; v < vectors; v++) acc[r][v] += value * weight[v];
+    }
+  }
+  for (int r = 0; r < rows; r++)
+    for (int v = 0; v < vectors; v++) *(vf *)(out + (row + r) * channels + column + v * VL) = acc[r][v];
+}
+
+/*
+ * The first Linear for every point, out (N, C1) = input (N, 3 + C_in) W^T + b (C1 % VL == 0):
+ * columns in blocks of 4 vectors, points in register tiles of FIRST_ROWS (6 with AVX-512's
+ * 32 registers: 24 accumulators, 4 weight vectors and a broadcast; 2 with AVX2's 16), the
+ * remaining points and channels one point at a time.
+ */
+#if VL == 16
+#define FIRST_ROWS 6
+#else
+#define FIRST_ROWS 2
+#endif
+static void first_linear_rows(const LayerParameters *restrict p, const float *restrict input, int64_t num_points,
+                              float *restrict out) {
+  const int64_t channels = p->channels;
+  for (int64_t column = 0; column < channels; column += 4 * VL) {
+    const int64_t left = (channels - column) / VL;
+    const int vectors = (int)(left < 4 ? left : 4);
+    int64_t row = 0;
+    if (vectors == 4)
+      for (; row + FIRST_ROWS <= num_points; row += FIRST_ROWS)
+        first_linear_tile(p, input, row, column, FIRST_ROWS, 4, out);
+    for (; row < num_points; row++) first_linear_tile(p, input, row, column, 1, vectors, out);
+  }
+}
+#undef FIRST_ROWS
+
 /* q[c] = W_xyz[c] . centre for the C1 channels (the centroid term of the first Linear). */
 static inline void centroid_term(const LayerParameters *p, const float *centre, float *q) {
-  for (int64_t c = 0; c < p->channels; c++)
-    q[c] = p->xyz_weight[3 * c] * centre[0] + p->xyz_weight[3 * c + 1] * centre[1] +
-           p->xyz_weight[3 * c + 2] * centre[2];
+  const float *wx = p->xyz_weight, *wy = wx + p->channels, *wz = wy + p->channels;
+  for (int64_t c = 0; c < p->channels; c++) q[c] = wx[c] * centre[0] + wy[c] * centre[1] + wz[c] * centre[2];
 }
 
 /*
@@ -984,23 +1051,24 @@ static int first_layer_sums(const LayerParameters *restrict p, const float *rest
     per_point[6 * index[e]] += 1.0;
   }
   double sum = 0.0, sum_sq = 0.0;
+  const float *wx = p->xyz_weight, *wy = wx + channels, *wz = wy + channels;
   for (int64_t j = 0; j < num_points; j++) {
-    const float *row = points + j * channels;
-    float y0 = 0.0f, y1 = 0.0f, y2 = 0.0f, row_sum = 0.0f, row_sq = 0.0f;
-    for (int64_t c = 0; c < channels; c++) {
-      const float value = row[c];
-      y0 += p->xyz_weight[3 * c] * value;
-      y1 += p->xyz_weight[3 * c + 1] * value;
-      y2 += p->xyz_weight[3 * c + 2] * value;
+    const float *row = points + j * channels; /* channels % VL == 0 (layer_features checks) */
+    vf y0 = {0}, y1 = {0}, y2 = {0}, row_sum = {0}, row_sq = {0};
+    for (int64_t c = 0; c < channels; c += VL) {
+      const vf value = *(const vf *)(row + c);
+      y0 += *(const vf *)(wx + c) * value;
+      y1 += *(const vf *)(wy + c) * value;
+      y2 += *(const vf *)(wz + c) * value;
       row_sum += value;
       row_sq += value * value;
     }
     double *entry = per_point + 6 * j;
-    entry[1] = y0;
-    entry[2] = y1;
-    entry[3] = y2;
-    sum += entry[0] * row_sum;
-    sum_sq += entry[0] * row_sq;
+    entry[1] = lane_total(y0);
+    entry[2] = lane_total(y1);
+    entry[3] = lane_total(y2);
+    sum += entry[0] * lane_total(row_sum);
+    sum_sq += entry[0] * lane_total(row_sq);
   }
   double cross = 0.0, centre_sum = 0.0, centre_sq = 0.0;
   for (int64_t s = 0; s < num_centroids; s++) {
@@ -1014,13 +1082,14 @@ static int first_layer_sums(const LayerParameters *restrict p, const float *rest
     }
     const float *centre = new_xyz + 3 * s;
     cross += centre[0] * y0 + centre[1] * y1 + centre[2] * y2;
-    float q_sum = 0.0f, q_sq = 0.0f;
-    for (int64_t c = 0; c < channels; c++) {
-      q_sum += q[s * channels + c];
-      q_sq += q[s * channels + c] * q[s * channels + c];
+    vf q_sum = {0}, q_sq = {0};
+    for (int64_t c = 0; c < channels; c += VL) {
+      const vf value = *(const vf *)(q + s * channels + c);
+      q_sum += value;
+      q_sq += value * value;
     }
-    centre_sum += q_sum;
-    centre_sq += q_sq;
+    centre_sum += lane_total(q_sum);
+    centre_sq += lane_total(q_sq);
   }
   free(per_point);
   sums[0] = sum - (double)group_size * centre_sum;
@@ -1029,8 +1098,9 @@ static int first_layer_sums(const LayerParameters *restrict p, const float *rest
 }
 
 /*
- * A kNN layer's combined features for one cloud, from `points` (N, C1) = W [x_j, f_j] + b
- * (the first Linear per input point; scaled in place): the weight and density nets
+ * A kNN layer's combined features for one cloud: the first Linear per input point, `points`
+ * (N, C1) = W [x_j, f_j] + b from `input` (N, 3 + C_in) (first_linear_rows; scaled in place
+ * below), the weight and density nets
  * (neighbour_weights, into `weights` (L, 16), L = S K), the centroid terms Q (S, C1), the
  * first GroupNorm's statistics of X = P[index] - Q (first_layer_sums) and its affine map,
  * folded as P <- scale P and shift_s = shift - scale Q_s, then out (S, 16, C1) = combine.
@@ -1038,12 +1108,13 @@ static int first_layer_sums(const LayerParameters *restrict p, const float *rest
  * combine writes), `centre_work` 2 S C1 floats. Requires C1 % VL == 0. Returns 0, or -1
  * on unsupported sizes.
  */
-int layer_features(const LayerParameters *restrict p, float *restrict points, int64_t num_points,
-                   const float *restrict new_xyz, const int64_t *restrict index, int64_t num_centroids,
+int layer_features(const LayerParameters *restrict p, const float *restrict input, float *restrict points,
+                   int64_t num_points, const float *restrict new_xyz, const int64_t *restrict index, int64_t num_centroids,
                    int64_t group_size, const float *restrict relative, const float *restrict density, float *work,
                    float *restrict centre_work, float *restrict weights, float *out) {
   const int64_t channels = p->channels;
   if (channels < 1 || channels % VL || num_points < 1 || num_centroids < 1 || group_size < 1) return -1;
+  first_linear_rows(p, input, num_points, points);
   if (layer_neighbour_weights(p, relative, density, num_centroids * group_size, work, weights)) return -1;
   float *q = centre_work, *shift = centre_work + num_centroids * channels;
   for (int64_t s = 0; s < num_centroids; s++) centroid_term(p, new_xyz + 3 * s, q + s * channels);
@@ -1063,17 +1134,18 @@ int layer_features(const LayerParameters *restrict p, float *restrict points, in
 
 /*
  * The group-all layer's combined features for one cloud: `points` (N, C1) = W [x_j, f_j] + b
- * becomes relu(GroupNorm(1)(P - q)) in place (q the mean's centroid term, statistics over
+ * from `input` (N, 3 + C_in) (first_linear_rows) becomes relu(GroupNorm(1)(P - q)) in place (q the mean's centroid term, statistics over
  * all N C1 entries, two_pass_moments), the weight and density nets give `weights` (N, 16), and
  * out (16, C1) = weights^T . points. `work` holds neighbour_weights_work floats. Requires
- * N % VL == 0. Returns 0, or -1 on unsupported sizes.
+ * N % VL == 0 and C1 % VL == 0. Returns 0, or -1 on unsupported sizes.
  */
-int group_all_features(const LayerParameters *restrict p, float *restrict points, int64_t num_points,
-                       const float *restrict new_xyz, const float *restrict relative,
+int group_all_features(const LayerParameters *restrict p, const float *restrict input, float *restrict points,
+                       int64_t num_points, const float *restrict new_xyz, const float *restrict relative,
                        const float *restrict density, float *restrict work, float *restrict weights,
                        float *restrict out) {
   const int64_t channels = p->channels;
-  if (channels < 1 || num_points < 1) return -1;
+  if (channels < 1 || channels % VL || num_points < 1) return -1;
+  first_linear_rows(p, input, num_points, points);
   if (layer_neighbour_weights(p, relative, density, num_points, work, weights)) return -1;
   float q[channels], scale[channels], offset[channels];
   centroid_term(p, new_xyz, q);
