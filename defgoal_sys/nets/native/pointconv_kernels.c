@@ -372,25 +372,33 @@ static void set_normalisation(Mlp *mlp, int block, double sum, double sum_sq, do
 }
 
 /*
- * One block's pass over the cloud: its pre-activations from the input (block 0) or from
- * the previous block's stored ones, written to `pre` in place, and their float64 sum and
- * sum of squares. Inlined with constant widths (see block_pass) so that the loops unroll and
- * the accumulators stay in registers.
+ * One block's pass over the cloud: its pre-activations from the input (block 0), from block
+ * 0 recomputed from a scalar input (block 1 when `scalar_first`: see mlp_normalise) or from
+ * the previous block's stored ones, written to `pre` in place, and their float64 sum and sum
+ * of squares. Inlined with constant widths (see block_pass) so that the loops unroll and the
+ * accumulators stay in registers.
  */
 static inline __attribute__((always_inline)) void block_pass_fixed(const Mlp *mlp, int block, int width, int in_width,
-                                                                  const float *restrict input, float *pre,
-                                                                  int64_t length, double *sum, double *sum_sq) {
+                                                                  int scalar_first, const float *restrict input,
+                                                                  float *pre, int64_t length, double *sum,
+                                                                  double *sum_sq) {
   vf x[MAX_WIDTH], values[MAX_WIDTH];
   vd total = {0}, total_sq = {0};
   int64_t stride = pre_stride(length);
   const float *weight = mlp->net.weights[block], *bias = mlp->net.biases[block];
   for (int64_t start = 0; start < length; start += VL) {
-    if (block == 0)
+    if (block == 0) {
       load_interleaved(input, in_width, start, x);
-    else
+    } else if (scalar_first) {
+      const vf u = *(const vf *)(input + start);
+      for (int c = 0; c < in_width; c++)
+        x[c] = relu_lanes((u * mlp->net.weights[0][c] + mlp->net.biases[0][c]) * mlp->scale[0][c] +
+                          mlp->shift[0][c]);
+    } else {
       for (int c = 0; c < in_width; c++)
         x[c] = relu_lanes(*(const vf *)(pre + c * stride + start) * mlp->scale[block - 1][c] +
                           mlp->shift[block - 1][c]);
+    }
     linear_fixed(weight, bias, width, in_width, x, values);
     vf lane_sum = {0}, lane_sq = {0};
     for (int o = 0; o < width; o++) {
@@ -409,19 +417,47 @@ static inline __attribute__((always_inline)) void block_pass_fixed(const Mlp *ml
   }
 }
 
-static void block_pass(const Mlp *mlp, int block, const float *restrict input, float *pre, int64_t length,
-                       double *sum, double *sum_sq) {
+static void block_pass(const Mlp *mlp, int block, int scalar_first, const float *restrict input, float *pre,
+                       int64_t length, double *sum, double *sum_sq) {
   int width = mlp->net.widths[block];
   int in_width = block == 0 ? mlp->in_width : mlp->net.widths[block - 1];
-#define BLOCK_CASE(W, I)                                                          \
-  if (width == (W) && in_width == (I)) {                                         \
-    block_pass_fixed(mlp, block, W, I, input, pre, length, sum, sum_sq);         \
-    return;                                                                      \
+#define BLOCK_CASE(W, I, F)                                                            \
+  if (width == (W) && in_width == (I) && scalar_first == (F)) {                       \
+    block_pass_fixed(mlp, block, W, I, F, input, pre, length, sum, sum_sq);            \
+    return;                                                                            \
   }
-  BLOCK_CASE(8, 3) BLOCK_CASE(8, 8) BLOCK_CASE(16, 8) BLOCK_CASE(16, 1) BLOCK_CASE(8, 16)
-  BLOCK_CASE(16, 16) BLOCK_CASE(16, 3) BLOCK_CASE(8, 1)
+  /* The shipped nets: weight net 3 -> 8 -> 8 -> 16, density net 1 -> 16 -> 8. */
+  BLOCK_CASE(8, 3, 0) BLOCK_CASE(8, 8, 0) BLOCK_CASE(16, 8, 0) BLOCK_CASE(8, 16, 1)
+  BLOCK_CASE(16, 16, 0) BLOCK_CASE(16, 3, 0) BLOCK_CASE(8, 1, 0) BLOCK_CASE(16, 1, 0)
 #undef BLOCK_CASE
-  block_pass_fixed(mlp, block, width, in_width, input, pre, length, sum, sum_sq);
+  block_pass_fixed(mlp, block, width, in_width, scalar_first, input, pre, length, sum, sum_sq);
+}
+
+/*
+ * Block 0's float64 sum and sum of squares over a scalar input u (L values) in closed form,
+ * z_o = w_o u + b_o: sum z = sum_o (w_o S1 + L b_o), sum z^2 = sum_o (w_o^2 S2 + 2 w_o b_o S1 +
+ * L b_o^2) with S1 = sum u, S2 = sum u^2 (as the torch fast path's scalar-input block).
+ */
+static void scalar_block_sums(const Mlp *mlp, const float *restrict input, int64_t length, double *sum,
+                              double *sum_sq) {
+  vd first = {0}, second = {0};
+  for (int64_t start = 0; start < length; start += VL) {
+    const vf u = *(const vf *)(input + start);
+    first += widen_lanes(u);
+    second += widen_lanes(u * u);
+  }
+  double s1 = 0.0, s2 = 0.0;
+  for (int lane = 0; lane < VL / 2; lane++) {
+    s1 += first[lane];
+    s2 += second[lane];
+  }
+  *sum = 0.0;
+  *sum_sq = 0.0;
+  for (int o = 0; o < mlp->net.widths[0]; o++) {
+    const double w = mlp->net.weights[0][o], b = mlp->net.biases[0][o];
+    *sum += w * s1 + (double)length * b;
+    *sum_sq += w * w * s2 + 2.0 * w * b * s1 + (double)length * b * b;
+  }
 }
 
 /*
@@ -430,9 +466,16 @@ static void block_pass(const Mlp *mlp, int block, const float *restrict input, f
  * block's normalisation.
  */
 static void mlp_normalise(Mlp *mlp, const float *restrict input, int64_t length, float *pre) {
+  /* A scalar input's first block (the density net's) is never stored: its statistics follow
+   * in closed form and block 1 recomputes it (a few multiply-adds per lane cost less than
+   * writing and reading its rows). */
+  const int scalar_first = mlp->in_width == 1 && mlp->net.depth > 1;
   for (int block = 0; block < mlp->net.depth; block++) {
     double sum, sum_sq;
-    block_pass(mlp, block, input, pre, length, &sum, &sum_sq);
+    if (block == 0 && scalar_first)
+      scalar_block_sums(mlp, input, length, &sum, &sum_sq);
+    else
+      block_pass(mlp, block, block == 1 && scalar_first, input, pre, length, &sum, &sum_sq);
     set_normalisation(mlp, block, sum, sum_sq, (double)length * mlp->net.widths[block]);
   }
 }
