@@ -57,16 +57,19 @@ per layer step and cloud: the distances (the same float operations, bit-identica
 measured), each layer's grouping (the centroids' FPS with the same indices as the NumPy FPS
 loop, the inverse densities, the kNN selection with the same sets, ties broken by the lower
 index, members in another order, and each group's relative coordinates and densities), each
-layer's features before its aggregate product (the weight net times the density net, the
-first layer's GroupNorm statistics in closed form, and the weighted sum over each group,
+layer's features before its aggregate product (the first Linear per point, the weight net
+times the density net, the first layer's GroupNorm statistics in closed form, and the weighted sum over each group,
 gathering, shifting and rectifying each centroid's neighbours into a small cache-resident
-block without the ``(S K, C)`` gather), and the aggregate GroupNorm. The outputs equal the
-torch fast path's to float rounding
+block without the ``(S K, C)`` gather), and the aggregate GroupNorm. For one cloud the
+encoder's :meth:`PointConvEncoder.forward` calls them directly, without the per-layer module
+and geometry bookkeeping (:meth:`PointConvEncoder._forward_one_native`, bit-identical to
+:meth:`PointConvEncoder.forward_levels`). The outputs equal the torch fast path's to float
+rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
 :func:`native_kernels`, keeps the torch implementation.
 
-**Matrix products.** The fast path's large products (the aggregate layers and the first
-layers' per-point products) go through :func:`defgoal_sys.nets.matrix_products.linear_product`:
+**Matrix products.** The fast path's large products (the aggregate layers, and without the
+compiled kernels the first layers' per-point products) go through :func:`defgoal_sys.nets.matrix_products.linear_product`:
 oneDNN's float32 linear on CPUs with AVX-512, where MKL ran its AVX2 code at less than half
 the rate, ``addmm`` elsewhere (``$DEFGOAL_SYS_ONEDNN`` forces either). The reference path
 always uses ``addmm``.
@@ -621,11 +624,7 @@ class PointConvSetAbstraction(nn.Module):
     def _geometry_native(
         self, xyz: torch.Tensor, sq_distances: torch.Tensor
     ) -> tuple[LayerGeometry, torch.Tensor | None]:
-        """:meth:`_geometry_fast` with the compiled kernels: one call per cloud.
-
-        :func:`~defgoal_sys.nets.native.layer_grouping` (densities, FPS, the centroid
-        sub-matrices, kNN and group geometry; the same values as the separate kernels, bit
-        for bit) or, for the group-all layer, :func:`~defgoal_sys.nets.native.group_all_grouping`.
+        """:meth:`_geometry_fast` with the compiled kernels: one call per cloud (:meth:`_grouping_native`).
 
         Args:
             xyz: ``(B, N, 3)`` contiguous layer input coordinates.
@@ -635,26 +634,17 @@ class PointConvSetAbstraction(nn.Module):
             As :meth:`_geometry_fast`.
         """
         batch_size, num_points, _ = xyz.shape
-        bandwidth = self.config.bandwidth
+        centroid_rows, next_sq = self._grouping_buffers(batch_size, num_points)
+        parts = [
+            self._grouping_native(sq_distances[item], xyz[item], None if centroid_rows is None else centroid_rows[item],
+                                  None if next_sq is None else next_sq[item])
+            for item in range(batch_size)
+        ]
         if self.config.group_all:
-            parts = [native.group_all_grouping(sq_distances[item], xyz[item], bandwidth) for item in range(batch_size)]
             new_xyz, relative, density = (torch.stack(column) for column in zip(*parts, strict=True))
             geometry = LayerGeometry(new_xyz=new_xyz, centroid_index=None, neighbour_index=None,
                                      relative_xyz=relative.unsqueeze(1), density_input=density.view(batch_size, 1, -1, 1))
             return geometry, None
-        npoint, k = self.config.npoint, self.config.k
-        sampled = npoint < num_points
-        centroid_rows = next_sq = None
-        if sampled:
-            centroid_rows = _scratch("centroid_rows", (batch_size, npoint, num_points))
-            # Named by size: never the buffer of this layer's input (npoint < N).
-            next_sq = _scratch(f"next_sq_{npoint}", (batch_size, npoint, npoint))
-        parts = [
-            native.layer_grouping(sq_distances[item], xyz[item], npoint, k, bandwidth,
-                                  centroid_rows=None if centroid_rows is None else centroid_rows[item],
-                                  next_sq=None if next_sq is None else next_sq[item])
-            for item in range(batch_size)
-        ]
         if batch_size == 1:
             centroid_index, new_xyz, neighbour_index, relative, density = (
                 None if part is None else part.unsqueeze(0) for part in parts[0])
@@ -663,7 +653,42 @@ class PointConvSetAbstraction(nn.Module):
                 None if column[0] is None else torch.stack(column) for column in zip(*parts, strict=True))
         geometry = LayerGeometry(new_xyz=new_xyz, centroid_index=centroid_index, neighbour_index=neighbour_index,
                                  relative_xyz=relative, density_input=density.unsqueeze(-1))
-        return geometry, next_sq if sampled else sq_distances
+        return geometry, sq_distances if next_sq is None else next_sq
+
+    def _grouping_buffers(self, batch_size: int, num_points: int) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The :func:`_scratch` buffers of a sampling kNN layer's centroid rows ``(B, S, N)`` and
+        centroid distances ``(B, S, S)``; ``(None, None)`` when every point is a centroid or for
+        group-all."""
+        npoint = self.config.npoint
+        if self.config.group_all or npoint >= num_points:
+            return None, None
+        # Named by size: never the buffer of this layer's input (npoint < N).
+        return (_scratch("centroid_rows", (batch_size, npoint, num_points)),
+                _scratch(f"next_sq_{npoint}", (batch_size, npoint, npoint)))
+
+    def _grouping_native(self, sq_distances: torch.Tensor, xyz: torch.Tensor, centroid_rows: torch.Tensor | None,
+                         next_sq: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:
+        """One cloud's grouping in one compiled call.
+
+        :func:`~defgoal_sys.nets.native.layer_grouping` (densities, FPS, the centroid
+        sub-matrices, kNN and group geometry; the same values as the separate kernels, bit
+        for bit) or, for the group-all layer, :func:`~defgoal_sys.nets.native.group_all_grouping`.
+
+        Args:
+            sq_distances: ``(N, N)`` squared distances of ``xyz``.
+            xyz: ``(N, 3)`` contiguous coordinates.
+            centroid_rows: ``(S, N)`` buffer when ``S < N`` (:meth:`_grouping_buffers`), else ``None``.
+            next_sq: ``(S, S)`` buffer when ``S < N``, else ``None``.
+
+        Returns:
+            The kernel's tuple: ``(centroid_index, new_xyz, neighbour_index, relative,
+            density_input)``, or ``(new_xyz, relative, density_input)`` for group-all.
+        """
+        if self.config.group_all:
+            return native.group_all_grouping(sq_distances, xyz, self.config.bandwidth)
+        npoint = min(self.config.npoint, xyz.shape[0])  # more centroids than points: every point, in order
+        return native.layer_grouping(sq_distances, xyz, npoint, self.config.k, self.config.bandwidth,
+                                     centroid_rows=centroid_rows, next_sq=next_sq)
 
     def _fast_geometry_applies(self, xyz: torch.Tensor) -> bool:
         """Whether :meth:`_geometry_fast` may replace :meth:`geometry` for this call."""
@@ -908,23 +933,38 @@ class PointConvSetAbstraction(nn.Module):
         )
 
     def _features_native_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:
-        """:meth:`_features_fast_one` with the compiled kernels (same function, float rounding).
+        """:meth:`_features_fast_one` with the compiled kernels (same function, float rounding)."""
+        index = geometry.neighbour_index[item]
+        return self._features_native(point_input, geometry.new_xyz[item], index, geometry.relative_xyz[item],
+                                     geometry.density_input[item])
+
+    def _features_native(self, point_input: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor,
+                         relative: torch.Tensor, density: torch.Tensor) -> torch.Tensor:
+        """A kNN layer's features of one cloud with the compiled kernels.
 
         Two steps: :func:`~defgoal_sys.nets.native.layer_features` in one call (the first
         Linear per input point, the weight and density nets, the first GroupNorm's statistics
         and the weighted sum over each group, without the ``(S K, C)`` gather), then the
         aggregate product (:func:`linear_product`) and
         :func:`~defgoal_sys.nets.native.aggregate_norm_relu`.
+
+        Args:
+            point_input: ``(N, 3 + C_in)`` coordinates and features.
+            new_xyz: ``(S, 3)`` centroids.
+            index: ``(S, K)`` neighbour indices.
+            relative: ``(S, K, 3)`` (or ``(S K, 3)``) neighbour-minus-centroid coordinates.
+            density: ``(S, K)`` (or any shape of ``S K`` entries) normalised inverse densities.
+
+        Returns:
+            ``(S, C_out)`` features.
         """
-        index = geometry.neighbour_index[item].contiguous()  # (S, K)
         num_centroids, group_size = index.shape
         length = num_centroids * group_size
         parameters = self._native_parameters()
         channels = parameters.channels
         combined = native.layer_features(
-            parameters, point_input.contiguous(), geometry.new_xyz[item].contiguous(), index,
-            geometry.relative_xyz[item].reshape(length, 3).contiguous(),
-            geometry.density_input[item].reshape(length).contiguous(),
+            parameters, point_input.contiguous(), new_xyz.contiguous(), index.contiguous(),
+            relative.reshape(length, 3).contiguous(), density.reshape(length).contiguous(),
             points=_scratch("per_point", (point_input.shape[0], channels)),
             work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(length),)),
             centre_work=_scratch("centre_terms", (2 * num_centroids * channels,)),
@@ -933,6 +973,36 @@ class PointConvSetAbstraction(nn.Module):
         )
         aggregate = self.aggregate.linear
         result = linear_product(combined.view(num_centroids, -1), aggregate.weight, aggregate.bias)
+        return native.aggregate_norm_relu(parameters, result)
+
+    def _group_all_native(self, point_input: torch.Tensor, new_xyz: torch.Tensor, relative: torch.Tensor,
+                          density: torch.Tensor) -> torch.Tensor:
+        """The group-all layer's features of one cloud with the compiled kernels.
+
+        Everything before the aggregate product is one
+        :func:`~defgoal_sys.nets.native.group_all_features` call (as :meth:`_features_native`).
+
+        Args:
+            point_input: ``(N, 3 + C_in)`` coordinates and features.
+            new_xyz: ``(1, 3)`` the points' mean.
+            relative: ``(N, 3)`` coordinates relative to it.
+            density: ``N`` normalised inverse densities (any shape).
+
+        Returns:
+            ``(1, C_out)`` features.
+        """
+        num_points = relative.shape[0]
+        parameters = self._native_parameters()
+        combined = native.group_all_features(
+            parameters, point_input.contiguous(), new_xyz.contiguous(), relative.contiguous(),
+            density.reshape(num_points).contiguous(),
+            points=_scratch("per_point", (num_points, parameters.channels)),
+            work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(num_points),)),
+            weights=_scratch("native_weights", (num_points, WEIGHT_NET_OUT)),
+            out=_scratch("group_all_combined", (WEIGHT_NET_OUT, parameters.channels)),
+        )
+        aggregate = self.aggregate.linear
+        result = torch.addmm(aggregate.bias, combined.view(1, -1), aggregate.weight.t())
         return native.aggregate_norm_relu(parameters, result)
 
     def _native_parameters(self) -> native.LayerParameters:
@@ -967,25 +1037,11 @@ class PointConvSetAbstraction(nn.Module):
 
         The group is every point once, so the first layer's GroupNorm statistics are taken
         directly from the ``(N, C1)`` pre-activations (no closed form needed). With the
-        compiled kernels, everything before the aggregate product is one
-        :func:`~defgoal_sys.nets.native.group_all_features` call (as
-        :meth:`_features_native_one` for the other layers).
+        compiled kernels, :meth:`_group_all_native`.
         """
         relative = geometry.relative_xyz[item, 0]  # (N, 3)
-        num_points = relative.shape[0]
-        if self._native_applies(num_points):
-            parameters = self._native_parameters()
-            combined = native.group_all_features(
-                parameters, point_input.contiguous(), geometry.new_xyz[item].contiguous(), relative.contiguous(),
-                geometry.density_input[item, 0].reshape(num_points).contiguous(),
-                points=_scratch("per_point", (num_points, parameters.channels)),
-                work=_scratch(_SHARED_BUFFER, (native.neighbour_weights_work_size(num_points),)),
-                weights=_scratch("native_weights", (num_points, WEIGHT_NET_OUT)),
-                out=_scratch("group_all_combined", (WEIGHT_NET_OUT, parameters.channels)),
-            )
-            aggregate = self.aggregate.linear
-            result = torch.addmm(aggregate.bias, combined.view(1, -1), aggregate.weight.t())
-            return native.aggregate_norm_relu(parameters, result)
+        if self._native_applies(relative.shape[0]):
+            return self._group_all_native(point_input, geometry.new_xyz[item], relative, geometry.density_input[item, 0])
         weights = relative.t()
         for linear, norm in zip(self.weight_net.linears, self.weight_net.norms, strict=True):
             weights = _linear_group_norm_relu(weights, linear, norm)
@@ -1188,6 +1244,11 @@ class PointConvEncoder(nn.Module):
                 geometries: Sequence[LayerGeometry] | None = None) -> torch.Tensor:
         """Encodes clouds into global features.
 
+        One cloud without precomputed groupings, on the inference fast path with the compiled
+        kernels, takes :meth:`_forward_one_native` (the same kernel calls as
+        :meth:`forward_levels`, so the same result bit for bit, without its per-layer module,
+        batching and geometry bookkeeping).
+
         Args:
             xyz: ``(B, N, 3)`` float32 coordinates.
             features: ``(B, N, C_in)`` float32 features or ``None`` when ``C_in == 0``.
@@ -1196,4 +1257,65 @@ class PointConvEncoder(nn.Module):
         Returns:
             ``(B, C_last)`` global feature (256 with the default layers).
         """
+        if geometries is None and self._one_native_applies(xyz, features):
+            return self._forward_one_native(xyz, features)
         return self.forward_levels(xyz, features, geometries)[-1][1].squeeze(1)
+
+    def _one_native_applies(self, xyz: torch.Tensor, features: torch.Tensor | None) -> bool:
+        """Whether :meth:`_forward_one_native` computes :meth:`forward` for these inputs."""
+        if (torch.is_grad_enabled() or xyz.ndim != 3 or xyz.shape[0] != 1 or xyz.shape[2] != 3
+                or xyz.dtype != torch.float32 or not xyz.is_cpu or (features is None) != (self.in_channels == 0)):
+            return False
+        num_points = xyz.shape[1]
+        if features is not None and (features.shape != (1, num_points, self.in_channels)
+                                     or features.dtype != torch.float32 or not features.is_cpu):
+            return False  # forward_levels raises the error
+        for layer in self.layers:
+            if not (layer.fast_inference and layer.use_native and not len(layer.mlp)):
+                return False
+            if layer.config.group_all:
+                return layer._native_applies(num_points)
+            if not 1 <= layer.config.k <= num_points:
+                return False
+            num_points = min(layer.config.npoint, num_points)
+            if not layer._native_applies(num_points * layer.config.k):
+                return False
+        return False
+
+    def _forward_one_native(self, xyz: torch.Tensor, features: torch.Tensor | None) -> torch.Tensor:
+        """:meth:`forward` of one cloud with the compiled kernels (see :meth:`_one_native_applies`).
+
+        Every grouping first (the distances in the shared buffer, as :meth:`_groupings`),
+        then every layer's features; per layer one grouping call, one features call, the
+        aggregate product and its norm.
+
+        Args:
+            xyz: ``(1, N, 3)`` float32 coordinates.
+            features: ``(1, N, C_in)`` float32 features or ``None``.
+
+        Returns:
+            ``(1, C_last)`` global feature.
+        """
+        cloud = xyz[0].contiguous()
+        num_points = cloud.shape[0]
+        sq_distances = _scratch(_SHARED_BUFFER, (num_points, num_points))
+        native.sq_distances(cloud - cloud.mean(dim=0), out=sq_distances)
+        groupings = []
+        points = cloud
+        for layer in self.layers:
+            centroid_rows, next_sq = layer._grouping_buffers(1, points.shape[0])
+            groupings.append(layer._grouping_native(
+                sq_distances, points, None if centroid_rows is None else centroid_rows[0],
+                None if next_sq is None else next_sq[0]))
+            if layer.config.group_all:
+                break
+            points = groupings[-1][1]
+            if next_sq is not None:
+                sq_distances = next_sq[0]
+        extra = cloud if features is None else torch.cat([cloud, features[0]], dim=-1)
+        point_input = torch.cat([cloud, extra], dim=-1)  # [x_j, x_j, extra_j] (see the class docstring)
+        *knn_layers, group_all = self.layers  # validate_encoder_layers: only the last is group-all
+        for layer, (_, new_xyz, index, relative, density) in zip(knn_layers, groupings, strict=False):
+            features_out = layer._features_native(point_input, new_xyz, index, relative, density)
+            point_input = torch.cat([new_xyz, features_out], dim=-1)
+        return group_all._group_all_native(point_input, *groupings[-1])

@@ -19,9 +19,15 @@ from torch import nn
 
 from defgoal_sys.nets import native
 from defgoal_sys.nets.native import NativeKernelError
-from defgoal_sys.nets.config import PointConvLayerConfig
+from defgoal_sys.nets.config import PointConvLayerConfig, scaled_encoder_layers
 from defgoal_sys.nets.layers import materialise_and_initialise, meta_construction
-from defgoal_sys.nets.pointconv import PointConvSetAbstraction, inverse_kernel_density, pairwise_sq_distances
+from defgoal_sys.nets.pointconv import (
+    PointConvEncoder,
+    PointConvSetAbstraction,
+    inverse_kernel_density,
+    native_kernels,
+    pairwise_sq_distances,
+)
 from defgoal_sys.ops.farthest_point_sample import _fps_batched_numpy
 
 REPO = Path(__file__).resolve().parents[2]
@@ -333,6 +339,29 @@ def test_fused_layer_sees_parameter_updates():
     torch.testing.assert_close(replaced, unfused, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize(("points", "in_channels"), [(512, 0), (256, 2)])
+def test_one_cloud_encoder_path_is_bit_identical_to_forward_levels(points, in_channels):
+    layers = scaled_encoder_layers(points)
+    with meta_construction():
+        encoder = PointConvEncoder(layers, in_channels=in_channels)
+    materialise_and_initialise(encoder, 11)
+    generator = torch.Generator().manual_seed(points)
+    xyz = torch.randn(1, points, 3, generator=generator) * 0.3
+    features = torch.randn(1, points, in_channels, generator=generator) if in_channels else None
+    with torch.inference_mode():
+        assert encoder._one_native_applies(xyz, features)
+        one = encoder(xyz, features)
+        levels = encoder.forward_levels(xyz, features)[-1][1].squeeze(1)
+        assert torch.equal(one, levels)
+        batched = encoder(torch.cat([xyz, xyz]), None if features is None else torch.cat([features, features]))
+        assert not encoder._one_native_applies(torch.cat([xyz, xyz]), features)
+        torch.testing.assert_close(batched, torch.cat([one, one]), rtol=0, atol=0)
+        with native_kernels(encoder, False):
+            assert not encoder._one_native_applies(xyz, features)
+            torch.testing.assert_close(encoder(xyz, features), one, rtol=1e-4, atol=1e-5)
+    assert not encoder._one_native_applies(xyz, features)  # autograd on: the reference path
+
+
 @pytest.mark.parametrize(("points", "k", "start", "duplicates"),
                          [(512, 128, 0, False), (1024, 512, 0, False), (37, 37, 5, False), (300, 120, 7, True),
                           (20, 1, 3, False)])
@@ -463,7 +492,7 @@ def test_kernels_built_with_the_other_lane_count_pass_the_same_checks(tmp_path):
     other = "8" if native.compiled_lanes() == 16 else "16"
     environment = {**os.environ, native.LANES_VARIABLE: other, "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")}
     checks = ("match_torch or full_sort or numpy_loop or bit_identical or ties or same_with_and_without or accurate"
-              " or member_order or match_the or parameter_updates")
+              " or member_order or match_the or parameter_updates or bit_identical_to_forward_levels")
     result = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__, "-k", checks],
         capture_output=True, text=True, cwd=REPO, env=environment, timeout=600, check=False,
