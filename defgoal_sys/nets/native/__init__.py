@@ -3,24 +3,26 @@
 The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls six fused entry points
 through ``ctypes`` when they are available, and its torch/NumPy implementation otherwise.
 Per cloud, each runs one layer step in one call, so that a layer costs a few foreign calls
-instead of some thirty torch, NumPy and ctypes operations (2-core Zen 5: 21 % off the
-DefGoalNet forward, in alternating blocks of two processes; see ``bench/defgoalnet.py``):
+instead of some thirty torch, NumPy and ctypes operations (2-core Zen 5: the DefGoalNet
+forward in 0.79 of its time before, alternating blocks of two processes; see the README):
 
 * :func:`sq_distances` -- the cloud's squared distances, in the torch fast path's float
   operations (bit-identical where measured).
 * :func:`layer_grouping` -- a kNN layer's densities, FPS centroids, centroid sub-matrices,
   kNN groups and group geometry; :func:`group_all_grouping` the group-all layer's.
 * :func:`layer_features` -- the first Linear per point, the weight and density nets, the
-  first GroupNorm's statistics (closed form) and the weighted neighbour sum; :func:`group_all_features` the same for the
-  group-all layer. Their parameters come in one :class:`LayerParameters` block.
+  first GroupNorm's statistics (closed form) and the weighted neighbour sum;
+  :func:`group_all_features` the same for the group-all layer. Their parameters come in
+  one :class:`LayerParameters` block.
 * :func:`aggregate_norm_relu` -- the aggregate block's GroupNorm and ReLU after its product.
 
-They are built from seven kernels, which stay callable on their own (tests and the
-benchmark's ``native_part`` lines compare each with the torch code it replaces):
+Inside them run the kernels below, which stay callable on their own (tests and the
+benchmark's ``native_part`` lines compare each with the torch code it replaces;
+:func:`group_statistics`, the direct form of the first GroupNorm's sums, is no longer on
+the path: the closed form costs less):
 
 * :func:`farthest_point_sample` -- each layer's centroids, the same indices as the NumPy
   FPS loop of :mod:`defgoal_sys.ops.farthest_point_sample`.
-
 * :func:`knn_select` -- the ``k`` smallest entries of every row (the kNN grouping), ties
   broken by the lower index.
 * :func:`neighbour_weights` -- the weight net times the density net's scale per neighbour,
