@@ -52,24 +52,26 @@ batched implementation above stays the reference path: training (autograd) alway
 it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
 
 **Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
-is present), the fast path hands every step but the matrix products to it, in one call
+is present), the fast path hands every step but the aggregate products to it, in one call
 per layer step and cloud: the distances (the same float operations, bit-identical where
-measured), each layer's grouping (the centroids' FPS with the same indices as the NumPy FPS
-loop, the inverse densities, the kNN selection with the same sets, ties broken by the lower
-index, members in another order, and each group's relative coordinates and densities), each
-layer's features before its aggregate product (the first Linear per point, the weight net
-times the density net, the first layer's GroupNorm statistics in closed form, and the weighted sum over each group,
-gathering, shifting and rectifying each centroid's neighbours into a small cache-resident
-block without the ``(S K, C)`` gather), and the aggregate GroupNorm. For one cloud the
-encoder's :meth:`PointConvEncoder.forward` calls them directly, without the per-layer module
-and geometry bookkeeping (:meth:`PointConvEncoder._forward_one_native`, bit-identical to
+measured); each layer's grouping (the centroids' FPS with the same indices as the NumPy
+FPS loop, the inverse densities, the kNN selection with the same sets, ties broken by the
+lower index, members in another order, and each group's relative coordinates and
+densities); each layer's features before its aggregate product (the first Linear per
+point, the weight net times the density net, the first layer's GroupNorm statistics in
+closed form, and the weighted sum over each group, gathering, shifting and rectifying each
+centroid's neighbours into a small cache-resident block without the ``(S K, C)`` gather);
+and the aggregate GroupNorm. For one cloud the encoder's :meth:`PointConvEncoder.forward`
+calls them directly, without the per-layer module and geometry bookkeeping
+(:meth:`PointConvEncoder._forward_one_native`, bit-identical to
 :meth:`PointConvEncoder.forward_levels`). The outputs equal the torch fast path's to float
 rounding
 (``tests/nets/test_native_kernels.py``); ``use_native = False`` on a layer, or
 :func:`native_kernels`, keeps the torch implementation.
 
 **Matrix products.** The fast path's large products (the aggregate layers, and without the
-compiled kernels the first layers' per-point products) go through :func:`defgoal_sys.nets.matrix_products.linear_product`:
+compiled kernels the first layers' per-point products) go through
+:func:`defgoal_sys.nets.matrix_products.linear_product`:
 oneDNN's float32 linear on CPUs with AVX-512, where MKL ran its AVX2 code at less than half
 the rate, ``addmm`` elsewhere (``$DEFGOAL_SYS_ONEDNN`` forces either). The reference path
 always uses ``addmm``.
@@ -643,7 +645,8 @@ class PointConvSetAbstraction(nn.Module):
         if self.config.group_all:
             new_xyz, relative, density = (torch.stack(column) for column in zip(*parts, strict=True))
             geometry = LayerGeometry(new_xyz=new_xyz, centroid_index=None, neighbour_index=None,
-                                     relative_xyz=relative.unsqueeze(1), density_input=density.view(batch_size, 1, -1, 1))
+                                     relative_xyz=relative.unsqueeze(1),
+                                     density_input=density.view(batch_size, 1, -1, 1))
             return geometry, None
         if batch_size == 1:
             centroid_index, new_xyz, neighbour_index, relative, density = (
@@ -1041,7 +1044,8 @@ class PointConvSetAbstraction(nn.Module):
         """
         relative = geometry.relative_xyz[item, 0]  # (N, 3)
         if self._native_applies(relative.shape[0]):
-            return self._group_all_native(point_input, geometry.new_xyz[item], relative, geometry.density_input[item, 0])
+            return self._group_all_native(point_input, geometry.new_xyz[item], relative,
+                                          geometry.density_input[item, 0])
         weights = relative.t()
         for linear, norm in zip(self.weight_net.linears, self.weight_net.norms, strict=True):
             weights = _linear_group_norm_relu(weights, linear, norm)

@@ -854,7 +854,8 @@ def layer_features(parameters: LayerParameters, point_input: torch.Tensor, new_x
                          f"density {tuple(density.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}, "
                          f"work {work.numel()}, centre_work {centre_work.numel()}")
     status = library.layer_features(
-        parameters.address, _pointer(point_input, torch.float32, "point_input"), _pointer(points, torch.float32, "points"),
+        parameters.address, _pointer(point_input, torch.float32, "point_input"),
+        _pointer(points, torch.float32, "points"),
         num_points, _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(index, torch.int64, "index"), num_centroids,
         group_size, _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"),
         _pointer(work, torch.float32, "work"), _pointer(centre_work, torch.float32, "centre_work"),
@@ -898,7 +899,8 @@ def group_all_features(parameters: LayerParameters, point_input: torch.Tensor, n
                          f"{tuple(density.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}, work "
                          f"{work.numel()}")
     status = library.group_all_features(
-        parameters.address, _pointer(point_input, torch.float32, "point_input"), _pointer(points, torch.float32, "points"),
+        parameters.address, _pointer(point_input, torch.float32, "point_input"),
+        _pointer(points, torch.float32, "points"),
         num_points, _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(relative, torch.float32, "relative"),
         _pointer(density, torch.float32, "density"), _pointer(work, torch.float32, "work"),
         _pointer(weights, torch.float32, "weights"), _pointer(out, torch.float32, "out"))
