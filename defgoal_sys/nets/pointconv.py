@@ -1013,15 +1013,17 @@ class PointConvSetAbstraction(nn.Module):
 
         The block views the parameters' memory where it can, so in-place updates (optimiser
         steps, ``load_state_dict``) show without a rebuild; it is rebuilt when a parameter is
-        replaced (identity) or one it holds a copy of changes (version counter). The
+        replaced (identity), gets new memory (``.data`` assigned, ``.to(...)``: its address)
+        or one it holds a copy of changes (version counter). The
         parameters are read from their modules' parameter dictionaries, which costs less per
         call than module attribute access.
         """
         cache = self.__dict__.get("_native_parameters_cache")
         if cache is not None:
-            owners, tensors, copied, versions, parameters = cache
-            if all(map(operator.is_, _owned_parameters(owners), tensors)) and [
-                    tensor._version for tensor in copied] == versions:
+            owners, tensors, addresses, copied, versions, parameters = cache
+            if (all(map(operator.is_, _owned_parameters(owners), tensors))
+                    and [tensor.data_ptr() for tensor in tensors] == addresses
+                    and [tensor._version for tensor in copied] == versions):
                 return parameters
         density_net = self.density_net
         owners = (*self.weight_net.linears, *self.weight_net.norms, *density_net.hidden.linears,
@@ -1030,9 +1032,10 @@ class PointConvSetAbstraction(nn.Module):
             (self.weight_net.linears, self.weight_net.norms), (density_net.hidden.linears, density_net.hidden.norms),
             density_net.out, self.first_linear, self.first_norm, self.aggregate.norm,
         )
-        copied = parameters.copied
+        copied, tensors = parameters.copied, _owned_parameters(owners)
         self.__dict__["_native_parameters_cache"] = (
-            owners, _owned_parameters(owners), copied, [tensor._version for tensor in copied], parameters)
+            owners, tensors, [tensor.data_ptr() for tensor in tensors], copied,
+            [tensor._version for tensor in copied], parameters)
         return parameters
 
     def _group_all_fast_one(self, point_input: torch.Tensor, geometry: LayerGeometry, item: int) -> torch.Tensor:

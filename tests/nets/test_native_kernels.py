@@ -337,6 +337,10 @@ def test_fused_layer_sees_parameter_updates():
     replaced, unfused = both()
     assert not torch.allclose(replaced, updated, atol=1e-3)
     torch.testing.assert_close(replaced, unfused, rtol=1e-4, atol=1e-5)
+    layer.aggregate.norm.weight.data = layer.aggregate.norm.weight.data * 0.5  # new memory, same parameter
+    moved, unfused = both()
+    assert not torch.allclose(moved, replaced, atol=1e-3)
+    torch.testing.assert_close(moved, unfused, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.parametrize(("points", "in_channels"), [(512, 0), (256, 2)])
