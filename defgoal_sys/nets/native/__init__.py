@@ -684,9 +684,9 @@ class LayerParameters:
             raise ValueError(f"LayerParameters: expected a first Linear(>= 3, C1) with C1 a multiple of {LANES} and "
                              f"GroupNorm(1, C1), got Linear({first_linear.in_features}, {channels}) and GroupNorm "
                              f"of {first_norm.num_channels} channels")
-        # Copied values (see MlpParameters.copied): the nets' copies, the transposed W_xyz,
-        # the density net's output bias (held by value) and any other non-view array.
-        self.copied = [*self.weight_net.copied, *self.density_net.copied, first_linear.weight, density_out.bias]
+        # Copied values (see MlpParameters.copied): the nets' copies, the density net's output
+        # bias (held by value) and every non-view array below (the transposed weights).
+        self.copied = [*self.weight_net.copied, *self.density_net.copied, density_out.bias]
         arrays = {name: _float_array(tensor, self.copied) for name, tensor in (
             ("density_out", density_out.weight.reshape(-1)), ("first_weight", first_linear.weight.t()),
             ("first_bias", first_linear.bias), ("xyz_weight", first_linear.weight[:, :3].t()),
@@ -807,6 +807,11 @@ def group_all_grouping(sq_distances: torch.Tensor, xyz: torch.Tensor, bandwidth:
     return new_xyz, relative, density_input
 
 
+def _shapes(**tensors: torch.Tensor) -> str:
+    """``name (shape)`` of every tensor, for the fused wrappers' error messages."""
+    return ", ".join(f"{name} {tuple(tensor.shape)}" for name, tensor in tensors.items())
+
+
 def layer_features(parameters: LayerParameters, point_input: torch.Tensor, new_xyz: torch.Tensor,
                    index: torch.Tensor, relative: torch.Tensor, density: torch.Tensor, points: torch.Tensor,
                    work: torch.Tensor, centre_work: torch.Tensor, weights: torch.Tensor,
@@ -848,11 +853,10 @@ def layer_features(parameters: LayerParameters, point_input: torch.Tensor, new_x
             or length % LANES or weights.shape != (length, WEIGHT_OUT)
             or out.shape != (num_centroids, WEIGHT_OUT, channels) or work.numel() < neighbour_weights_work_size(length)
             or centre_work.numel() < 2 * num_centroids * channels):
-        raise ValueError(f"layer_features: inconsistent shapes point_input {tuple(point_input.shape)} (3 + C_in = "
-                         f"{parameters.in_channels}), points {tuple(points.shape)} (C1 = {channels}), new_xyz "
-                         f"{tuple(new_xyz.shape)}, index {tuple(index.shape)}, relative {tuple(relative.shape)}, "
-                         f"density {tuple(density.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}, "
-                         f"work {work.numel()}, centre_work {centre_work.numel()}")
+        shapes = _shapes(point_input=point_input, points=points, new_xyz=new_xyz, index=index, relative=relative,
+                         density=density, weights=weights, out=out, work=work, centre_work=centre_work)
+        raise ValueError(f"layer_features: inconsistent shapes (3 + C_in = {parameters.in_channels}, C1 = "
+                         f"{channels}): {shapes}")
     status = library.layer_features(
         parameters.address, _pointer(point_input, torch.float32, "point_input"),
         _pointer(points, torch.float32, "points"),
@@ -893,11 +897,10 @@ def group_all_features(parameters: LayerParameters, point_input: torch.Tensor, n
             or new_xyz.shape != (1, 3) or relative.shape != (num_points, 3) or density.shape != (num_points,)
             or num_points % LANES or weights.shape != (num_points, WEIGHT_OUT) or out.shape != (WEIGHT_OUT, channels)
             or work.numel() < neighbour_weights_work_size(num_points)):
-        raise ValueError(f"group_all_features: inconsistent shapes point_input {tuple(point_input.shape)} (3 + C_in "
-                         f"= {parameters.in_channels}), points {tuple(points.shape)} (C1 = {channels}), new_xyz "
-                         f"{tuple(new_xyz.shape)}, relative {tuple(relative.shape)}, density "
-                         f"{tuple(density.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}, work "
-                         f"{work.numel()}")
+        shapes = _shapes(point_input=point_input, points=points, new_xyz=new_xyz, relative=relative, density=density,
+                         weights=weights, out=out, work=work)
+        raise ValueError(f"group_all_features: inconsistent shapes (3 + C_in = {parameters.in_channels}, C1 = "
+                         f"{channels}): {shapes}")
     status = library.group_all_features(
         parameters.address, _pointer(point_input, torch.float32, "point_input"),
         _pointer(points, torch.float32, "points"),

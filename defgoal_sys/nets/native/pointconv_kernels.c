@@ -1083,15 +1083,15 @@ static int first_layer_sums(const LayerParameters *restrict p, const float *rest
                             const float *restrict new_xyz, const float *restrict q, const int64_t *restrict index,
                             int64_t num_centroids, int64_t group_size, double *restrict sums) {
   const int64_t channels = p->channels;
-  double *per_point = malloc((size_t)num_points * 6 * sizeof(double)); /* n_j, then Y_j (3), row sum, |P_j|^2 */
+  double *per_point = malloc((size_t)num_points * 4 * sizeof(double)); /* n_j, then Y_j (3) */
   if (per_point == NULL) return -1;
-  for (int64_t j = 0; j < num_points; j++) per_point[6 * j] = 0.0;
+  for (int64_t j = 0; j < num_points; j++) per_point[4 * j] = 0.0;
   for (int64_t e = 0; e < num_centroids * group_size; e++) {
     if (index[e] < 0 || index[e] >= num_points) {
       free(per_point);
       return -1;
     }
-    per_point[6 * index[e]] += 1.0;
+    per_point[4 * index[e]] += 1.0;
   }
   double sum = 0.0, sum_sq = 0.0;
   const float *wx = p->xyz_weight, *wy = wx + channels, *wz = wy + channels;
@@ -1106,7 +1106,7 @@ static int first_layer_sums(const LayerParameters *restrict p, const float *rest
       row_sum += value;
       row_sq += value * value;
     }
-    double *entry = per_point + 6 * j;
+    double *entry = per_point + 4 * j;
     entry[1] = lane_total(y0);
     entry[2] = lane_total(y1);
     entry[3] = lane_total(y2);
@@ -1118,7 +1118,7 @@ static int first_layer_sums(const LayerParameters *restrict p, const float *rest
     const int64_t *neighbours = index + s * group_size;
     double y0 = 0.0, y1 = 0.0, y2 = 0.0;
     for (int64_t k = 0; k < group_size; k++) {
-      const double *entry = per_point + 6 * neighbours[k];
+      const double *entry = per_point + 4 * neighbours[k];
       y0 += entry[1];
       y1 += entry[2];
       y2 += entry[3];
