@@ -293,8 +293,9 @@ def MakeRetractionDiagram(scenario: Scenario, params: RetractionParams, *, mesh_
     tissue = AddTissue(plant, name="tissue", mesh_path=paths["tissue_vtk"],
                        vertices_W=layout.tissue_mesh_W.vertices, num_tetrahedra=layout.tissue_mesh_W.num_tets,
                        tissue=scenario.tissue, label=LABEL_TISSUE, rgba=TISSUE_RGBA, friction=k.friction)
-    plant.mutable_deformable_model().SetWallBoundaryCondition(
-        tissue.body_id, layout.anchor_point_W, layout.anchor_normal_W)
+    if scenario.tissue.anchor == "wall":
+        plant.mutable_deformable_model().SetWallBoundaryCondition(
+            tissue.body_id, layout.anchor_point_W, layout.anchor_normal_W)
     robot = AddTaskRobot(plant, scenario)
     if grasp_point_W is None:
         top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]

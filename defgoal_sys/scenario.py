@@ -26,7 +26,7 @@ DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
 
 MATERIAL_MODELS = ("linear_corotated", "corotated", "neohookean", "linear")
 CONTACT_APPROXIMATIONS = ("sap", "similar", "lagged")
-ANCHOR_MODES = ("wall",)
+ANCHOR_MODES = ("wall", "none")
 
 
 class ScenarioError(ValueError):
@@ -97,6 +97,8 @@ class TissueConfig:
     material_model: str = "linear_corotated"
     mass_damping_1_s: float = 0.0
     stiffness_damping_s: float = 0.01
+    # "wall": zero-displacement boundary condition on the vertices within anchor_width_m
+    # of the anchored edge; "none": the layer is free (physics tests and mutation checks).
     anchor: str = "wall"
     anchor_width_m: float = 0.01
     drape_clearance_m: float = 5.0e-4

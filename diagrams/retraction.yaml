@@ -36,7 +36,7 @@ tissue:                       # box-like layer, uniform sizes
   material_model: linear_corotated
   mass_damping_1_s: 0.0
   stiffness_damping_s: 0.01
-  anchor: wall                # zero-displacement boundary condition on the anchored edge
+  anchor: wall                # zero-displacement boundary condition on the anchored edge; none: free
   anchor_width_m: 0.01
   drape_clearance_m: 5.0e-4
   drape_max_slope: 0.8         # steepest slope of the draped layer (rise over run)
