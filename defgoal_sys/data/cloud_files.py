@@ -15,7 +15,8 @@ Supported (no third-party dependency):
 * **PCD** (PCL, v0.7 header): ``DATA ascii`` and ``DATA binary``, ``FIELDS`` with ``x y
   z`` of ``TYPE F`` (``SIZE`` 4 or 8, ``COUNT`` 1); other fields ignored.
   ``binary_compressed`` is refused with a message saying how to convert it.
-* **NPY**: one ``(N, 3)`` float array. **NPZ**: exactly one array, or an array named
+* **NPY**: one ``(N, 3)`` float array (:func:`read_npy_cloud`: of one given dtype, kept
+  as stored). **NPZ**: exactly one array, or an array named
   ``points`` (:func:`read_npz_arrays` gives all arrays, for the one-file-per-demo form).
 
 Nothing is unpickled (``allow_pickle=False``).
@@ -159,6 +160,35 @@ def read_cloud(path: str | Path) -> np.ndarray:
     _check_non_empty_file(path)
     cloud = readers[suffix](path)
     return validate_cloud(cloud, path)
+
+
+def read_npy_cloud(path: str | Path, dtype: np.dtype | type = np.float32) -> np.ndarray:
+    """Reads and validates the cloud of an ``.npy`` file that holds exactly ``dtype``.
+
+    Unlike :func:`read_cloud` the array keeps its dtype (e.g. a goal cloud saved by
+    ``python -m defgoal_sys.sim --save-clouds``, float32 world metres).
+
+    Args:
+        path: The ``.npy`` file (suffix case-insensitive).
+        dtype: The one accepted dtype.
+
+    Returns:
+        The ``(N, 3)`` cloud as stored, N >= 1, finite, in the file's own units.
+
+    Raises:
+        CloudFileError: If the file is missing, not a regular file, empty, not named or
+            not formatted as ``.npy``, unreadable, holds an object (pickled) array,
+            another dtype, a shape other than ``(N, 3)``, zero points or NaN/inf.
+    """
+    path = Path(path)
+    if path.suffix.lower() != NPY_SUFFIX:
+        raise CloudFileError(path, f"expected a file ending in {NPY_SUFFIX!r}, got {path.suffix!r}")
+    _check_non_empty_file(path)
+    cloud = _read_npy(path)
+    validate_cloud(cloud, path)
+    if cloud.dtype != np.dtype(dtype):
+        raise CloudFileError(path, f"expected dtype {np.dtype(dtype)}, got {cloud.dtype}")
+    return cloud
 
 
 def read_npz_arrays(
@@ -637,8 +667,11 @@ def _read_pcd_binary(
 
 def _read_npy(path: Path) -> np.ndarray:
     """The array of an ``.npy`` file."""
-    with open(path, "rb") as handle:
-        magic = handle.read(len(_NPY_MAGIC))
+    try:
+        with open(path, "rb") as handle:
+            magic = handle.read(len(_NPY_MAGIC))
+    except OSError as error:
+        raise CloudFileError(path, f"cannot read the file: {error.strerror or error}") from error
     if magic != _NPY_MAGIC:
         raise CloudFileError(
             path, f"not an .npy file: expected the NumPy magic, got {_preview(magic)}"

@@ -16,6 +16,7 @@ from defgoal_sys.data.cloud_files import (
     MAX_HEADER_BYTES,
     CloudFileError,
     read_cloud,
+    read_npy_cloud,
     read_npz_arrays,
 )
 
@@ -253,3 +254,18 @@ def test_npz_arrays_by_name(tmp_path: Path) -> None:
     assert sorted(read_npz_arrays(path)) == ["initial", "seed", "units"]
     selected = read_npz_arrays(path, ("units", "absent"))
     assert list(selected) == ["units"] and selected["units"].item() == "mm"
+
+
+def test_npy_cloud_of_one_dtype_is_kept_as_stored(tmp_path: Path) -> None:
+    points = sample_points(20)
+    np.save(tmp_path / "goal.npy", points)
+    cloud = read_npy_cloud(tmp_path / "goal.npy")
+    assert cloud.dtype == np.float32
+    np.testing.assert_array_equal(cloud, points)
+    np.save(tmp_path / "double.npy", points.astype(np.float64))
+    with pytest.raises(CloudFileError, match="double.npy: expected dtype float32, got float64"):
+        read_npy_cloud(tmp_path / "double.npy")
+    assert read_npy_cloud(tmp_path / "double.npy", np.float64).dtype == np.float64
+    write_ply(tmp_path / "goal.ply", points)
+    with pytest.raises(CloudFileError, match=r"goal.ply: expected a file ending in '.npy', got '.ply'"):
+        read_npy_cloud(tmp_path / "goal.ply")
