@@ -491,19 +491,30 @@ def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarr
     return goal, points.reshape(num_arms, 3)
 
 
-def _report_final_to_goal(result: EpisodeResult, artifacts: EpisodeArtifacts, goal: np.ndarray) -> None:
-    """Adds ``final_to_goal_chamfer_m2`` (m^2) and ``final_to_goal_mean_nn_mm`` (mm): the final
-    camera cloud against the goal the servo drove to (nothing when the final cloud is empty)."""
-    if not len(artifacts.final_object_cloud):
+def report_final_to_goal(result: EpisodeResult, final_cloud_W: np.ndarray, goal_W: np.ndarray) -> None:
+    """Adds ``final_to_goal_chamfer_m2`` (m^2) and ``final_to_goal_mean_nn_mm`` (mm, the
+    symmetric mean nearest-neighbour distance) to ``result.extra``: the final camera cloud
+    against the goal, both ``(N, 3)`` world metres. Both keys are always set; NaN (null in
+    the JSON) when the final cloud is empty (diverged, or hidden from the camera)."""
+    if not len(final_cloud_W):
+        result.extra["final_to_goal_chamfer_m2"] = float("nan")
+        result.extra["final_to_goal_mean_nn_mm"] = float("nan")
         return
     import torch
 
     from defgoal_sys.ops.chamfer import chamfer_distance
 
-    final_to_goal = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None],
-                                     torch.from_numpy(goal)[None])
+    final_to_goal = chamfer_distance(torch.from_numpy(np.asarray(final_cloud_W, np.float32))[None],
+                                     torch.from_numpy(np.asarray(goal_W, np.float32))[None])
     result.extra["final_to_goal_chamfer_m2"] = float(final_to_goal.sum_sq_m2[0])
     result.extra["final_to_goal_mean_nn_mm"] = 1e3 * float(final_to_goal.mean_nn_m[0])
+
+
+def _goal_source(goal_source: str | None, oracle_goal_W: np.ndarray | None) -> str:
+    """The reported ``goal_source``: the caller's, else ``oracle`` or ``predicted``."""
+    if goal_source is not None:
+        return goal_source
+    return "oracle" if oracle_goal_W is not None else "predicted"
 
 
 def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagram, *, goal_predictor, servo,
@@ -548,7 +559,8 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagr
 
 def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
                            policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
-                           reference_goal_W: np.ndarray | None = None, meshcat: Meshcat | None = None,
+                           goal_source: str | None = None, reference_goal_W: np.ndarray | None = None,
+                           meshcat: Meshcat | None = None,
                            progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
     """The learned pipeline: sense, predict the goal (DefGoalNet), pick the grasp (dense
     predictor), then servo (DeformerNet) through differential IK.
@@ -560,7 +572,10 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
         servo: ``predict(current_W, goal_W, p_manip_W) -> (delta_p_W, delta_R_W)``.
         grasp_selector: ``predict(current_W, goal_W, mode) -> (1, 3)``.
         policy_name: Reported policy name.
-        oracle_goal_W: Use this goal instead of the prediction (``--goal oracle``).
+        oracle_goal_W: Use this goal instead of the prediction (``--goal oracle`` or
+            ``--goal PATH``), (K, 3) world metres.
+        goal_source: The reported ``goal_source`` (default: ``oracle`` when
+            ``oracle_goal_W`` is given, else ``predicted``).
         reference_goal_W: The demonstrated goal of this configuration, if known: the
             result then reports the goal Chamfer (predicted vs. demonstrated) and the
             final tissue's distance to it (``final_to_reference_*``); for the hand task
@@ -581,9 +596,9 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
             scenario, params, mesh_dir=workdir, grasp_point_W=grasp, meshcat=meshcat, policy_builder=policy_builder),
         goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector, policy_name=policy_name,
         oracle_goal_W=oracle_goal_W, num_arms=None, progress=progress)
-    result.extra["goal_source"] = "oracle" if oracle_goal_W is not None else "predicted"
+    result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)
     result.extra["p_grasp_W"] = [float(v) for v in p_grasp]
-    _report_final_to_goal(result, artifacts, goal)
+    report_final_to_goal(result, artifacts.final_object_cloud, goal)
     if reference_goal_W is not None:
         import torch
 
@@ -605,7 +620,7 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
 
 def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
                          policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
-                         meshcat: Meshcat | None = None,
+                         goal_source: str | None = None, meshcat: Meshcat | None = None,
                          progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
     """The bimanual learned loop of the wrapping task: sense (both PSMs parked), predict
     the goal (DefGoalNet), pick both manipulation points (2-arm dense predictor), then
@@ -623,7 +638,10 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
         servo: ``predict(current_W, goal_W, p_manip_W (2, 3)) -> (delta_p_W (2, 3), delta_R_W (2, 3, 3))``.
         grasp_selector: ``predict(current_W, goal_W, mode) -> (2, 3)``.
         policy_name: Reported policy name.
-        oracle_goal_W: Use this goal instead of the prediction (``--goal oracle``).
+        oracle_goal_W: Use this goal instead of the prediction (``--goal oracle`` or
+            ``--goal PATH``), (K, 3) world metres.
+        goal_source: The reported ``goal_source`` (default: ``oracle`` when
+            ``oracle_goal_W`` is given, else ``predicted``).
         meshcat: Optional live visualisation.
         progress: Optional ``f(step, max_steps)``.
 
@@ -649,8 +667,8 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     arm_names = [arm.name for arm in task.arms]
     result.extra["coverage_percentage"] = result.success_percentage
     result.extra["arm_names"] = arm_names
-    result.extra["goal_source"] = "oracle" if oracle_goal_W is not None else "predicted"
+    result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)
     result.extra["p_grasp_W"] = {name: [float(v) for v in point] for name, point in zip(arm_names, p_grasp)}
-    _report_final_to_goal(result, artifacts, goal)
+    report_final_to_goal(result, artifacts.final_object_cloud, goal)
     artifacts.goal_cloud_W = goal
     return result, artifacts, params
