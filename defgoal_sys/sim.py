@@ -2,12 +2,16 @@
 
 Logs go to stderr; with ``--json`` the last line on stdout is the episode's JSON object
 (``task``, ``policy``, ``seed``, ``success_percentage``, ``sim_time_s``, ``wall_time_s``,
-``n_tetrahedra``, ``diverged``, ``reason``, ...; ``wrapping`` adds ``coverage_percentage``).
-Exit status: 0 when the episode ran (successful or not, diverged or not), 2 on bad
-arguments, an invalid scenario or a policy that cannot run. ``wrapping`` runs the
-bimanual learned loop by default (``models/checkpoints/wrapping_*.pt``; when they are
-missing it exits 2 naming them and the commands that make them), ``--policy scripted``
-the bimanual demonstrator.
+``n_tetrahedra``, ``diverged``, ``reason``, ...; ``wrapping`` adds ``coverage_percentage``;
+whenever there is a goal (learned policies, or ``--goal PATH``) ``final_to_goal_mean_nn_mm``,
+the final camera cloud's symmetric mean nearest-neighbour distance to it, null when that
+cloud is empty). ``--goal PATH`` servos to a saved (N, 3) float32 ``.npy`` cloud instead of
+DefGoalNet's prediction; ``--save-clouds DIR`` writes the episode's initial, context, final
+(and goal) clouds there. Exit status: 0 when the episode ran (successful or not, diverged
+or not), 2 on bad arguments (a bad ``--goal`` file included), an invalid scenario or a
+policy that cannot run. ``wrapping`` runs the bimanual learned loop by default
+(``models/checkpoints/wrapping_*.pt``; when they are missing it exits 2 naming them and
+the commands that make them), ``--policy scripted`` the bimanual demonstrator.
 """
 
 import argparse
@@ -15,6 +19,7 @@ import logging
 import sys
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
@@ -22,6 +27,10 @@ from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
 LOGGER = logging.getLogger("defgoal_sys.sim")
 POLICIES = ("learned", "scripted", "zenoh")
 TASKS = ("retraction", "hand_retraction", "wrapping")
+# ``--goal`` keywords; any other value is the path of an .npy goal cloud.
+GOAL_KEYWORDS = ("predicted", "oracle")
+# ``--save-clouds`` file names (each (N, 3) float32, world metres).
+CLOUD_FILES = {"initial": "initial.npy", "context": "context.npy", "final": "final.npy", "goal": "goal.npy"}
 # Tasks without a learned pipeline yet: only ``--policy scripted`` runs.
 SCRIPTED_ONLY_TASKS: tuple[str, ...] = ()
 # Tasks whose default policy is the learned one even without checkpoints (a missing
@@ -69,9 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="who drives the PSM: the learned pipeline from the shipped checkpoints "
                              "(default when they exist), the scripted demonstrator, or the learned "
                              "pipeline served over Zenoh")
-    parser.add_argument("--goal", choices=("predicted", "oracle"), default="predicted",
-                        help="learned policies: DefGoalNet's goal, or the demonstrator's real final "
-                             "shape of this scene (separates goal error from control error)")
+    parser.add_argument("--goal", default="predicted", metavar="{predicted,oracle,PATH}",
+                        help="learned policies: DefGoalNet's goal (default), the demonstrator's real "
+                             "final shape of this scene (oracle: separates goal error from control "
+                             "error), or PATH, an .npy (N, 3) float32 goal cloud in world metres (e.g. "
+                             "a --save-clouds final.npy); with --policy scripted a PATH goal is only "
+                             "measured against (final_to_goal_mean_nn_mm)")
     parser.add_argument("--checkpoints", type=Path, default=CHECKPOINT_DIR, help="checkpoint folder")
     parser.add_argument("--zenoh-config", default=None, help="--policy zenoh: client json5 config")
     parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
@@ -82,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scenario", default=None, help="scenario YAML (default: diagrams/<task>.yaml)")
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE",
                         help="override a scenario key, e.g. --set tissue.divisions=[6,5,1]")
+    parser.add_argument("--save-clouds", type=Path, default=None, metavar="DIR",
+                        help="write initial.npy, context.npy, final.npy (and goal.npy when there is a "
+                             "goal) into DIR, created if missing: (N, 3) float32 world metres; "
+                             "final.npy is (0, 3) when the episode diverged")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON line last")
     parser.add_argument("--meshcat", action="store_true", help="serve a live MeshCat view on 127.0.0.1")
     parser.add_argument("--meshcat-port", type=int, default=7000, help="first MeshCat port to try")
@@ -134,29 +150,89 @@ class PolicyUnavailable(RuntimeError):
     """The requested policy cannot run (missing checkpoints, no Zenoh service)."""
 
 
-def _run(args, scenario, policy: str, meshcat, progress):
-    from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction, run_scripted_wrapping
+class BadArgument(ValueError):
+    """A command-line value that cannot be used (a bad ``--goal`` file, ``--save-clouds`` target)."""
+
+
+def load_goal_file(goal: str) -> np.ndarray | None:
+    """The ``--goal PATH`` cloud, (N, 3) float32 world metres; None for ``predicted``/``oracle``.
+
+    Raises:
+        BadArgument: Naming the file and its problem (missing, not ``.npy``, unreadable,
+            an object array, not float32 (N, 3), no points, NaN/inf).
+    """
+    from defgoal_sys.data.cloud_files import NPY_SUFFIX, CloudFileError, read_npy_cloud
+
+    if goal in GOAL_KEYWORDS:
+        return None
+    try:
+        return read_npy_cloud(goal, np.float32)
+    except CloudFileError as error:
+        hint = ("" if Path(goal).suffix.lower() == NPY_SUFFIX
+                else f" (--goal takes {', '.join(GOAL_KEYWORDS)} or an .npy file)")
+        raise BadArgument(f"--goal {error}{hint}") from error
+
+
+def prepare_clouds_dir(directory: Path | None) -> None:
+    """Creates the ``--save-clouds`` folder (and its parents) if missing.
+
+    Raises:
+        BadArgument: If it is an existing file, or cannot be created.
+    """
+    if directory is None:
+        return
+    if directory.exists() and not directory.is_dir():
+        raise BadArgument(f"--save-clouds {directory}: expected a folder, got an existing file")
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise BadArgument(f"--save-clouds {directory}: cannot create the folder: {error.strerror or error}") from error
+
+
+def save_clouds(directory: Path, artifacts, goal_W: np.ndarray | None) -> None:
+    """Writes the episode's clouds into ``directory`` (see :data:`CLOUD_FILES`).
+
+    Args:
+        directory: An existing folder.
+        artifacts: The episode's :class:`defgoal_sys.episode.EpisodeArtifacts`.
+        goal_W: The goal cloud, or None (no ``goal.npy``).
+
+    Raises:
+        OSError: If a file cannot be written.
+    """
+    clouds = {"initial": artifacts.initial_object_cloud, "context": artifacts.context_cloud,
+              "final": artifacts.final_object_cloud, "goal": goal_W}
+    for name, cloud in clouds.items():
+        if cloud is not None:
+            np.save(directory / CLOUD_FILES[name], np.asarray(cloud, np.float32), allow_pickle=False)
+
+
+def _run(args, scenario, policy: str, meshcat, progress, goal_file_W: np.ndarray | None):
+    """Runs the episode -> ``(result, artifacts)``; ``goal_file_W``: the ``--goal PATH`` cloud or None."""
+    from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
 
     if args.task == "wrapping":
-        return _run_wrapping(args, scenario, policy, meshcat, progress)
+        return _run_wrapping(args, scenario, policy, meshcat, progress, goal_file_W)
     if policy == "scripted":
-        return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
-    oracle = reference = None
+        return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[:2]
+    oracle, reference = goal_file_W, None
     # The hand task's success is measured against the demonstrated goal of the scene.
     if args.goal == "oracle" or args.task == "hand_retraction":
         LOGGER.info("running the demonstrator on seed %d first (its final shape: %s)", args.seed,
                     "the oracle goal" if args.goal == "oracle" else "the demonstrated goal")
         reference = run_scripted_retraction(scenario, args.seed)[1].final_object_cloud
-        oracle = reference if args.goal == "oracle" else None
+        oracle = reference if args.goal == "oracle" else oracle
+    goal_source = None if goal_file_W is None else "file"
     if policy == "learned":
         pipelines = _load_learned(args)
         return run_learned_retraction(
             scenario, args.seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
-            grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, reference_goal_W=reference,
-            meshcat=meshcat, progress=progress)[0]
+            grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, goal_source=goal_source,
+            reference_goal_W=reference, meshcat=meshcat, progress=progress)[:2]
     return _run_over_zenoh(args, lambda goal, servo, grasp: run_learned_retraction(
         scenario, args.seed, goal_predictor=goal, servo=servo, grasp_selector=grasp, policy_name="zenoh",
-        oracle_goal_W=oracle, reference_goal_W=reference, meshcat=meshcat, progress=progress)[0])
+        oracle_goal_W=oracle, goal_source=goal_source, reference_goal_W=reference, meshcat=meshcat,
+        progress=progress)[:2])
 
 
 def _load_learned(args):
@@ -191,13 +267,15 @@ def _run_over_zenoh(args, run_episode_fn):
             raise PolicyUnavailable(f"Zenoh service failed: {error}") from error
 
 
-def _run_wrapping(args, scenario, policy: str, meshcat, progress):
-    """``sim wrapping``: the bimanual demonstrator, or the bimanual learned loop (local or Zenoh)."""
+def _run_wrapping(args, scenario, policy: str, meshcat, progress, goal_file_W: np.ndarray | None):
+    """``sim wrapping``: the bimanual demonstrator, or the bimanual learned loop (local or Zenoh)
+    -> ``(result, artifacts)``."""
     from defgoal_sys.episode import run_learned_wrapping, run_scripted_wrapping
 
     if policy == "scripted":
-        return run_scripted_wrapping(scenario, args.seed, meshcat=meshcat, progress=progress)[0]
-    oracle = None
+        return run_scripted_wrapping(scenario, args.seed, meshcat=meshcat, progress=progress)[:2]
+    oracle = goal_file_W
+    goal_source = None if goal_file_W is None else "file"
     if args.goal == "oracle":
         LOGGER.info("running the demonstrator on seed %d first (its final shape: the oracle goal)", args.seed)
         oracle = run_scripted_wrapping(scenario, args.seed)[1].final_object_cloud
@@ -216,13 +294,13 @@ def _run_wrapping(args, scenario, policy: str, meshcat, progress):
         try:
             return run_learned_wrapping(
                 scenario, args.seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
-                grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, meshcat=meshcat,
-                progress=progress)[0]
+                grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, goal_source=goal_source,
+                meshcat=meshcat, progress=progress)[:2]
         except ValueError as error:  # E.g. a 1-arm checkpoint under a wrapping_*.pt name.
             raise PolicyUnavailable(f"the learned wrapping loop cannot run: {error}") from error
     return _run_over_zenoh(args, lambda goal, servo, grasp: run_learned_wrapping(
         scenario, args.seed, goal_predictor=goal, servo=servo, grasp_selector=grasp, policy_name="zenoh",
-        oracle_goal_W=oracle, meshcat=meshcat, progress=progress)[0])
+        oracle_goal_W=oracle, goal_source=goal_source, meshcat=meshcat, progress=progress)[:2])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -243,6 +321,12 @@ def main(argv: list[str] | None = None) -> int:
               f"exist yet; got --policy {args.policy or '(default: learned)'}, expected --policy scripted",
               file=sys.stderr)
         return 2
+    try:
+        goal_file_W = load_goal_file(args.goal)
+        prepare_clouds_dir(args.save_clouds)
+    except BadArgument as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     policy = args.policy or ("learned" if args.task in LEARNED_DEFAULT_TASKS
                              or shipped_checkpoints_exist(args.task, args.checkpoints) else "scripted")
     if args.policy is None and policy == "scripted":
@@ -261,13 +345,29 @@ def main(argv: list[str] | None = None) -> int:
             bar.update(step + 1 - bar.n)
 
     try:
-        result = _run(args, scenario, policy, meshcat, progress)
+        result, artifacts = _run(args, scenario, policy, meshcat, progress, goal_file_W)
     except PolicyUnavailable as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     finally:
         if bar is not None:
             bar.close()
+    goal_W = goal_file_W if policy == "scripted" else artifacts.goal_cloud_W
+    if goal_file_W is not None:
+        result.extra["goal_file"] = args.goal
+        if policy == "scripted":  # The learned loops report their own goal's distance.
+            from defgoal_sys.episode import report_final_to_goal
+
+            result.extra["goal_source"] = "file"
+            report_final_to_goal(result, artifacts.final_object_cloud, goal_file_W)
+    if args.save_clouds is not None:
+        try:
+            save_clouds(args.save_clouds, artifacts, goal_W)
+        except OSError as error:
+            print(f"error: --save-clouds {args.save_clouds}: cannot write the clouds: {error.strerror or error}",
+                  file=sys.stderr)
+            return 2
+        result.extra["clouds_dir"] = str(args.save_clouds)
     if args.task == "wrapping":
         LOGGER.info("seed %d: coverage %.1f%%, %s, sim %.2f s in %.2f s wall", result.seed,
                     result.success_percentage, result.reason, result.sim_time_s, result.wall_time_s)
