@@ -180,6 +180,35 @@ def scaled_encoder_layers(num_points: int) -> tuple[PointConvLayerConfig, ...]:
     )
 
 
+def compact_encoder_layers(
+    num_points: int, widths: tuple[int, int, int] = (32, 64, 128), k: int = 16
+) -> tuple[PointConvLayerConfig, ...]:
+    """A narrow encoder for small clouds that trains fast on a CPU (DeformerNet).
+
+    Centroids ``num_points // 2`` then ``num_points // 8``, ``k`` neighbours each (capped by
+    the layer's input), MLP widths ``widths``, bandwidths as :func:`default_encoder_layers`.
+
+    Args:
+        num_points: Points per input cloud ``N`` (>= 8).
+        widths: Output widths of the three layers.
+        k: Neighbours per centroid.
+
+    Returns:
+        Three layer configs, the last group-all.
+    """
+    check_int(num_points, "num_points", minimum=8)
+    check_int_tuple(tuple(widths), "widths")
+    if len(widths) != 3:
+        raise ConfigError(f"widths: expected 3 layer widths, got {len(widths)}")
+    check_int(k, "k", minimum=1)
+    first, second = num_points // 2, num_points // 8
+    return (
+        PointConvLayerConfig(npoint=first, k=min(k, num_points), mlp=(widths[0],), bandwidth=0.1),
+        PointConvLayerConfig(npoint=second, k=min(k, first), mlp=(widths[1],), bandwidth=0.2),
+        PointConvLayerConfig(npoint=None, k=None, mlp=(widths[2],), bandwidth=0.4, group_all=True),
+    )
+
+
 def validate_encoder_layers(layers: object, num_points: int, name: str = "encoder_layers") -> None:
     """Checks a layer stack against the cloud size it will see.
 

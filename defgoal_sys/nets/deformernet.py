@@ -3,10 +3,29 @@
 Architecture: two PointConv encoder towers with separate weights. The current-cloud tower
 takes ``num_arms`` extra per-point channels: channel ``a`` is 1 on the
 ``MANIPULATION_POINT_NEIGHBOURS`` (50) current points nearest to arm ``a``'s manipulation
-point and 0 elsewhere. The goal tower sees bare coordinates. The 512-d concatenation goes
-through a head FC 512-256-128-64 (Linear + GroupNorm(1, C) + ReLU each) and a final Linear
-to ``9 * num_arms`` numbers: per arm a translation (3) and a 6-D rotation (two 3-vectors,
-turned into a rotation matrix by Gram-Schmidt, :func:`gram_schmidt_6d_to_matrix`).
+point and 0 elsewhere. The goal tower sees bare coordinates. The towers' concatenated
+vectors (with a short geometric summary, below) go through a head FC 512-256-128-64
+(Linear + ReLU each) and a final Linear to ``9 * num_arms`` numbers: per arm a translation
+(3) and a 6-D rotation (two 3-vectors, turned into a rotation matrix by Gram-Schmidt,
+:func:`gram_schmidt_6d_to_matrix`).
+
+Four parts keep the output tied to the inputs; without them the first networks answered
+every input with one action (``docs/servo.md`` has the measurements). Each is a config
+flag, and configs stored before the flags existed load with the first networks' values:
+
+* ``head_norm=False``: the head's blocks are ``Linear -> ReLU``. With ``GroupNorm(1, C)``
+  normalising each sample's head vector, training drove the output to one constant within
+  ~50 steps: a component common to every input dominates the vector, and the
+  normalisation maps every input to nearly the same unit vector;
+* ``standardize_head_input``: the head input is standardised per channel with a mean and
+  standard deviation measured on training samples before training starts
+  (:meth:`DeformerNet.fit_head_input_statistics`; buffers saved with the weights and fixed
+  afterwards, so a sample's output never depends on the rest of its batch);
+* ``geometry_features``: the head also gets :func:`pair_geometry` (the goal's centroid and
+  per-axis spread relative to the current cloud's, the flagged manipulation points' mean),
+  in units of ``input_scale_m``;
+* ``rotation_residual``: the 6-D rotation output is added to the identity's, so a fresh
+  network predicts "no rotation" and the rotation term does not dominate the early loss.
 
 Action units and frames:
 
@@ -27,8 +46,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Sequence
-from typing import NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch
@@ -61,6 +80,16 @@ from defgoal_sys.ops.errors import PointCloudError, check_points
 from defgoal_sys.ops.knn import knn_points
 
 MM_PER_M = 1000.0
+LR_SCHEDULES = ("constant", "cosine")
+# Per arm 3 numbers (the manipulation point), plus 6 per pair (goal centroid, spread).
+PAIR_GEOMETRY_PER_PAIR = 6
+PAIR_GEOMETRY_PER_ARM = 3
+# The 6-D representation of the identity rotation (its first two columns).
+IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+# Floor of a head-input channel's standard deviation, as a share of the median channel's:
+# a channel that barely varies on the training samples is not blown up to unit spread.
+STD_FLOOR_FRACTION = 0.05
+ROTATION_ANGLE_FLOOR_RAD = 0.02
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,6 +115,15 @@ class DeformerNetConfig(ConfigDictMixin):
         batch_size: Samples per training step.
         seed: Parameter-initialisation seed.
         grad_clip_norm: Max global gradient norm, or ``None``.
+        geometry_features: Feed :func:`pair_geometry` to the head beside the encoders'
+            vectors.
+        standardize_head_input: Standardise the head input per channel with statistics
+            fitted on training samples (:meth:`DeformerNet.fit_head_input_statistics`).
+        rotation_residual: The 6-D rotation output is an offset from the identity's.
+        lr_schedule: ``"constant"`` or ``"cosine"`` (decay from ``learning_rate`` to 1 % of
+            it over the run's steps).
+        head_norm: Whether the head's blocks normalise each sample's vector
+            (``GroupNorm(1, C)``, the first networks) before their ReLU.
     """
 
     num_arms: int = 1
@@ -103,8 +141,19 @@ class DeformerNetConfig(ConfigDictMixin):
     batch_size: int = 8
     seed: int = 0
     grad_clip_norm: float | None = None
+    geometry_features: bool = True
+    standardize_head_input: bool = True
+    rotation_residual: bool = True
+    lr_schedule: str = "cosine"
+    head_norm: bool = False
 
     _TUPLE_FIELDS = ("head_hidden",)
+    # Values of fields added later, for configs stored before they existed (the first
+    # DeformerNet checkpoints): the architecture those checkpoints were trained with.
+    _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {
+        "geometry_features": False, "standardize_head_input": False, "rotation_residual": False,
+        "lr_schedule": "constant", "head_norm": True,
+    }
 
     def __post_init__(self) -> None:
         check_int(self.num_arms, "num_arms", minimum=1)
@@ -129,6 +178,24 @@ class DeformerNetConfig(ConfigDictMixin):
         check_int(self.seed, "seed", minimum=0)
         if self.grad_clip_norm is not None:
             check_float(self.grad_clip_norm, "grad_clip_norm", strictly_positive=True)
+        for name in ("geometry_features", "standardize_head_input", "rotation_residual", "head_norm"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule: expected one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DeformerNetConfig:
+        """:meth:`ConfigDictMixin.from_dict`, filling fields a stored config predates with
+        the values its network was built with (``_LEGACY_DEFAULTS``).
+
+        Raises:
+            ConfigError: On unknown keys, other missing keys or invalid values.
+        """
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"DeformerNetConfig: expected a dict, got {type(data).__name__}")
+        filled = {**{k: v for k, v in cls._LEGACY_DEFAULTS.items() if k not in data}, **data}
+        return super().from_dict(filled)
 
     @classmethod
     def for_num_points(cls, num_points: int, **overrides: object) -> DeformerNetConfig:
@@ -236,6 +303,27 @@ def manipulation_channels(
     return flags.transpose(1, 2).contiguous()
 
 
+def pair_geometry(current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor) -> torch.Tensor:
+    """A geometric summary of one (current, goal, manipulation points) sample per row.
+
+    Args:
+        current: ``(B, N, 3)`` current clouds (the network's frame: centred on the
+            current cloud's mean, units of ``input_scale_m``).
+        goal: ``(B, N, 3)`` goal clouds, same frame.
+        manipulation: ``(B, N, A)`` manipulation-point flags (:func:`manipulation_channels`).
+
+    Returns:
+        ``(B, 6 + 3 A)``: goal centroid minus current centroid (3), goal minus current
+        per-axis standard deviation (3), and per arm the flagged current points' mean
+        minus the current centroid (3 each), all in the clouds' units.
+    """
+    centre = current.mean(dim=1)
+    spread = goal.std(dim=1) - current.std(dim=1)
+    weights = manipulation / manipulation.sum(dim=1, keepdim=True).clamp_min(1.0)
+    grasped = torch.einsum("bna,bnc->bac", weights, current) - centre[:, None, :]
+    return torch.cat([goal.mean(dim=1) - centre, spread, grasped.flatten(1)], dim=-1)
+
+
 class DeformerNet(nn.Module):
     """Shape-servo policy ``pi(P_c, P_g, p_m) = A`` (see the module docstring).
 
@@ -252,10 +340,59 @@ class DeformerNet(nn.Module):
             self.current_encoder = PointConvEncoder(config.encoder_layers, config.num_arms)
             self.goal_encoder = PointConvEncoder(config.encoder_layers)
             width = self.current_encoder.out_channels + self.goal_encoder.out_channels
-            self.head = mlp_stack(width, config.head_hidden)
+            if config.geometry_features:
+                width += PAIR_GEOMETRY_PER_PAIR + PAIR_GEOMETRY_PER_ARM * config.num_arms
+            self.head = mlp_stack(width, config.head_hidden, norm=config.head_norm)
             last = config.head_hidden[-1] if config.head_hidden else width
             self.head_out = nn.Linear(last, 9 * config.num_arms)
         materialise_and_initialise(self, config.seed)
+        if config.standardize_head_input:
+            self.register_buffer("head_input_mean", torch.zeros(width))
+            self.register_buffer("head_input_std", torch.ones(width))
+        self.register_buffer("rotation_offset", torch.tensor(
+            IDENTITY_6D if config.rotation_residual else (0.0,) * 6), persistent=False)
+
+    def head_input(
+        self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor,
+        goal_geometries: Sequence[LayerGeometry] | None = None,
+    ) -> torch.Tensor:
+        """The head's ``(B, D)`` input before standardisation (encoders' vectors, then
+        :func:`pair_geometry` when ``geometry_features``); inputs as :meth:`forward`."""
+        parts = [self.current_encoder(current, manipulation.to(current.dtype)),
+                 self.goal_encoder(goal, geometries=goal_geometries)]
+        if self.config.geometry_features:
+            parts.append(pair_geometry(current, goal, manipulation.to(current.dtype)))
+        return torch.cat(parts, dim=-1)
+
+    def fit_head_input_statistics(
+        self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor, batch_size: int = 32
+    ) -> None:
+        """Sets the head-input standardisation from training samples (before training).
+
+        Each channel's mean and standard deviation over the samples, the deviation floored
+        at ``STD_FLOOR_FRACTION`` of the median channel's (and at 1e-6).
+
+        Args:
+            current, goal, manipulation: ``(S, N, 3)``, ``(S, N, 3)``, ``(S, N, A)``
+                samples in the network's frame, ``S >= 2``.
+            batch_size: Samples per forward pass.
+
+        Raises:
+            ConfigError: If the config does not standardise the head input.
+            NetInputError: If fewer than two samples are given.
+        """
+        if not self.config.standardize_head_input:
+            raise ConfigError("fit_head_input_statistics: the config has standardize_head_input=False")
+        if current.shape[0] < 2:
+            raise NetInputError(f"fit_head_input_statistics: expected >= 2 samples, got {current.shape[0]}")
+        with torch.no_grad():
+            inputs = torch.cat([
+                self.head_input(current[i:i + batch_size], goal[i:i + batch_size], manipulation[i:i + batch_size])
+                for i in range(0, current.shape[0], batch_size)]).double()
+            std = inputs.std(dim=0)
+            floor = max(float(std.median()) * STD_FLOOR_FRACTION, 1e-6)
+            self.head_input_mean.copy_(inputs.mean(dim=0))
+            self.head_input_std.copy_(std.clamp_min(floor))
 
     def forward(
         self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor,
@@ -295,13 +432,11 @@ class DeformerNet(nn.Module):
                 else type(manipulation).__name__
             )
             raise NetInputError(f"manipulation: expected shape {expected}, got {got}")
-        features = torch.cat(
-            [self.current_encoder(current, manipulation.to(current.dtype)),
-             self.goal_encoder(goal, geometries=goal_geometries)],
-            dim=-1,
-        )
+        features = self.head_input(current, goal, manipulation, goal_geometries)
+        if self.config.standardize_head_input:
+            features = (features - self.head_input_mean) / self.head_input_std
         raw = self.head_out(self.head(features)).view(-1, num_arms, 9)
-        rotation_6d = raw[..., 3:]
+        rotation_6d = raw[..., 3:] + self.rotation_offset
         return DeformerNetOutput(
             translation_mm=raw[..., :3] * self.config.translation_unit_mm,
             rotation_6d=rotation_6d,
@@ -340,9 +475,11 @@ def deformernet_loss(
 def calibrate_rotation_weight(translation_mm: torch.Tensor, rotation: torch.Tensor) -> float:
     """Rotation weight making the position term ~10x the rotation term at the start.
 
-    ``w = MSE(0, t) / (10 * mean angle(I, R))``: the position loss of predicting no motion
-    over ten times the rotation loss of predicting no rotation. Falls back to 1.0 when the
-    labels hold no rotation.
+    ``w = MSE(0, t) / (10 * max(mean angle(I, R), ROTATION_ANGLE_FLOOR_RAD))``: the position
+    loss of predicting no motion over ten times the rotation loss of predicting no rotation.
+    The floor (0.02 rad) keeps labels that hardly rotate (the retraction paths hold the
+    tool's orientation: 0.003 rad on average) from weighting the rotation term 10^4-10^5
+    mm^2/rad. Falls back to 1.0 when the labels hold no rotation.
 
     Args:
         translation_mm: ``(S, A, 3)`` translation labels, mm.
@@ -356,7 +493,7 @@ def calibrate_rotation_weight(translation_mm: torch.Tensor, rotation: torch.Tens
     rotation_term = float(geodesic_angle(identity, rotation.double()).mean())
     if rotation_term <= 1e-5 or position_term <= 0.0:  # 1e-6 rad is the angle floor
         return 1.0
-    return position_term / (10.0 * rotation_term)
+    return position_term / (10.0 * max(rotation_term, ROTATION_ANGLE_FLOOR_RAD))
 
 
 def validate_manipulation_points(points: object, num_arms: int, name: str) -> np.ndarray:

@@ -38,24 +38,26 @@ class GroupNorm1(nn.GroupNorm):
 
 
 class LinearNormReLU(nn.Module):
-    """``Linear -> GroupNorm(1, C) -> ReLU`` on channels-last ``(B, ..., C_in)`` tensors."""
+    """``Linear -> GroupNorm(1, C) -> ReLU`` on channels-last ``(B, ..., C_in)`` tensors
+    (``Linear -> ReLU`` with ``norm=False``)."""
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, norm: bool = True) -> None:
         super().__init__()
         self.linear = nn.Linear(in_channels, out_channels)
-        self.norm = GroupNorm1(out_channels)
+        self.norm = GroupNorm1(out_channels) if norm else nn.Identity()
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """Maps ``(B, ..., C_in)`` to ``(B, ..., C_out)``."""
         return F.relu(self.norm(self.linear(features)))
 
 
-def mlp_stack(in_channels: int, widths: Sequence[int]) -> nn.Sequential:
+def mlp_stack(in_channels: int, widths: Sequence[int], norm: bool = True) -> nn.Sequential:
     """A sequence of :class:`LinearNormReLU` blocks with the given output widths.
 
     Args:
         in_channels: Input channel count ``C_in``.
         widths: Output width of every block, e.g. ``(256, 256)``.
+        norm: Whether each block normalises (``GroupNorm(1, C)``) before its ReLU.
 
     Returns:
         ``nn.Sequential`` mapping ``(B, ..., C_in)`` to ``(B, ..., widths[-1])`` (identity
@@ -63,7 +65,7 @@ def mlp_stack(in_channels: int, widths: Sequence[int]) -> nn.Sequential:
     """
     blocks = []
     for width in widths:
-        blocks.append(LinearNormReLU(in_channels, width))
+        blocks.append(LinearNormReLU(in_channels, width, norm))
         in_channels = width
     return nn.Sequential(*blocks)
 

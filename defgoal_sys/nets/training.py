@@ -79,6 +79,10 @@ Batch = dict[str, torch.Tensor]
 History = list[dict[str, float]]
 # Offset between the init seed (config.seed) and the default batch-order seed.
 DATA_SEED_OFFSET = 1_000_003
+# The cosine schedule ends at this share of the initial learning rate.
+COSINE_FINAL_FRACTION = 0.01
+# Training samples the DeformerNet head-input statistics are measured on.
+HEAD_STATISTICS_SAMPLES = 512
 
 
 def as_float_tensor(value: object, name: str, shape_tail: tuple[int, ...], count: int | None) -> torch.Tensor:
@@ -339,6 +343,8 @@ class TrainingSpec:
         step_loss: ``(model, index (K,)) -> (loss, parts)`` for one minibatch.
         validate: ``model -> metrics`` (called in eval mode, no grad) or ``None``.
         extra: Extra plain data saved in every checkpoint (e.g. the rotation weight).
+        lr_schedule: ``"constant"``, or ``"cosine"``: the learning rate decays from
+            ``learning_rate`` to 1 % of it over the run's ``steps`` (half a cosine).
     """
 
     kind: str
@@ -350,6 +356,15 @@ class TrainingSpec:
     step_loss: Callable[[nn.Module, torch.Tensor], tuple[torch.Tensor, dict[str, float]]]
     validate: Callable[[nn.Module], dict[str, float]] | None
     extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+    lr_schedule: str = "constant"
+
+    def learning_rate_at(self, step: int, steps: int) -> float:
+        """The learning rate of step ``step`` (0-based) of a run of ``steps`` steps."""
+        if self.lr_schedule == "constant" or steps <= 1:
+            return self.learning_rate
+        progress = min(step / (steps - 1), 1.0)
+        final = COSINE_FINAL_FRACTION * self.learning_rate
+        return final + 0.5 * (self.learning_rate - final) * (1.0 + math.cos(math.pi * progress))
 
 
 @dataclasses.dataclass
@@ -432,8 +447,10 @@ def _save(state: _LoopState, spec: TrainingSpec, path: str | os.PathLike[str]) -
     save_checkpoint(path, state.model, state.model.config, extra=extra)
 
 
-def _train_step(state: _LoopState, spec: TrainingSpec) -> dict[str, float]:
+def _train_step(state: _LoopState, spec: TrainingSpec, steps: int) -> dict[str, float]:
     state.model.train()
+    for group in state.optimizer.param_groups:
+        group["lr"] = spec.learning_rate_at(state.step, steps)
     index = sample_indices(spec.num_samples, spec.batch_size, state.generator)
     state.optimizer.zero_grad(set_to_none=True)
     loss, parts = spec.step_loss(state.model, index)
@@ -474,7 +491,7 @@ def run_training(model: nn.Module, spec: TrainingSpec, options: LoopOptions) -> 
     )
     try:
         while state.step < options.steps:
-            window.append(_train_step(state, spec))
+            window.append(_train_step(state, spec, options.steps))
             bar.update(1)
             entry: dict[str, float] = {}
             if state.step % options.log_every == 0 or state.step == options.steps:
@@ -660,12 +677,14 @@ def train_deformernet(
     checkpoint_path: str | os.PathLike[str] | None = None,
     checkpoint_every: int | None = None,
     progress: bool = True,
+    extra: Mapping[str, Any] | None = None,
 ) -> tuple[DeformerNet, History]:
     """Trains DeformerNet (arguments as :func:`train_defgoalnet`; data layout in the module
     docstring). The rotation weight is ``config.rotation_weight`` or, when ``None``,
     calibrated on the training labels (:func:`calibrate_rotation_weight`) and stored in the
     checkpoint's ``extra["rotation_weight"]``. Validation reports ``val_position_rmse_mm``
-    and ``val_rotation_error_rad``.
+    and ``val_rotation_error_rad``. ``extra``: more plain data for every checkpoint's
+    ``extra`` (e.g. ``label_mean_translation_m``).
     """
     if not isinstance(config, DeformerNetConfig):
         raise ConfigError(f"config: expected DeformerNetConfig, got {type(config).__name__}")
@@ -695,8 +714,15 @@ def train_deformernet(
         grad_clip_norm=config.grad_clip_norm,
         step_loss=step_loss,
         validate=None if val is None else validate,
-        extra={"rotation_weight": float(weight), "translation_unit": "mm"},
+        extra={"rotation_weight": float(weight), "translation_unit": "mm", **dict(extra or {})},
+        lr_schedule=config.lr_schedule,
     )
+    model = DeformerNet(config)
+    if config.standardize_head_input and resume_from is None:
+        chosen = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))
+        chosen = chosen[:HEAD_STATISTICS_SAMPLES]
+        with reference_inference(model):
+            model.fit_head_input_statistics(train.current[chosen], train.goal[chosen], train.flags[chosen])
     options = _options(
         config.seed,
         steps,
@@ -708,7 +734,7 @@ def train_deformernet(
         checkpoint_every,
         progress,
     )
-    return run_training(DeformerNet(config), spec, options)
+    return run_training(model, spec, options)
 
 
 def train_dense_predictor(

@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from defgoal_sys.constants import BATCH_TRANSLATION
+from defgoal_sys.constants import BATCH_CURRENT, BATCH_GOAL
 from defgoal_sys.nets.deformernet import (
     DeformerNet,
     DeformerNetConfig,
@@ -16,6 +16,7 @@ from defgoal_sys.nets.deformernet import (
     manipulation_channels,
 )
 from defgoal_sys.nets.errors import NetInputError
+from defgoal_sys.nets.servo_baselines import servo_baseline_errors
 from defgoal_sys.nets.synthetic import make_servo_dataset
 from defgoal_sys.nets.training import train_deformernet
 from defgoal_sys.ops.errors import PointCloudError
@@ -88,19 +89,39 @@ def test_rotation_weight_calibration_sets_a_ten_to_one_ratio():
     weight = calibrate_rotation_weight(translation_mm, rotation)
     assert weight == pytest.approx(100.0 / (10 * 0.2), rel=1e-4)
     assert calibrate_rotation_weight(translation_mm, torch.eye(3).expand(10, 1, 3, 3)) == 1.0
+    # Labels that hardly rotate (0.003 rad) are weighted as if they rotated by the 0.02 rad floor.
+    tiny = torch.from_numpy(Rotation.from_rotvec([[0.0, 0.0, 0.003]] * 10).as_matrix()).float()[:, None]
+    assert calibrate_rotation_weight(translation_mm, tiny) == pytest.approx(100.0 / (10 * 0.02), rel=1e-4)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_training_fits_a_tiny_servo_set_far_below_the_no_motion_baseline(seed):
-    config = DeformerNetConfig.for_num_points(32, manipulation_neighbours=8, seed=seed)
-    train = make_servo_dataset(8, 32, seed=seed)
-    model, history = train_deformernet(train, config, steps=120, val_data=train, log_every=40, progress=False)
-    first, last = history[0], history[-1]
-    assert last["train_loss"] < 0.3 * first["train_loss"], history
-    no_motion_rmse_mm = float(np.sqrt(np.mean(np.square(train[BATCH_TRANSLATION] * 1000.0))))
-    # Measured: ~0.3 mm after 120 steps against ~11 mm for predicting no motion.
-    assert last["val_position_rmse_mm"] < 0.2 * no_motion_rmse_mm, (history, no_motion_rmse_mm)
-    assert last["val_rotation_error_rad"] < 0.5 * first["val_rotation_error_rad"], history
+def _held_out_servo_run(blind: bool) -> tuple[dict, dict]:
+    """Trains on 128 synthetic rigid moves and validates on 32 others (never trained on);
+    ``blind`` replaces every goal by its current cloud. Returns (last history entry,
+    baselines fitted on the same 128)."""
+    config = DeformerNetConfig.for_num_points(32, manipulation_neighbours=8, seed=0, batch_size=16)
+    train = make_servo_dataset(128, 32, seed=0)
+    val = make_servo_dataset(32, 32, seed=100)
+    baselines = servo_baseline_errors(train, val)
+    if blind:
+        train = {**train, BATCH_GOAL: train[BATCH_CURRENT]}
+        val = {**val, BATCH_GOAL: val[BATCH_CURRENT]}
+    _, history = train_deformernet(train, config, steps=300, val_data=val, log_every=100, progress=False)
+    return history[-1], baselines
+
+
+def test_training_beats_the_mean_label_on_held_out_servo_samples():
+    """Measured: 7.5 mm against 11.8 mm for the mean label (7.4 mm for the centroid linear
+    map; these rigid moves turn up to 22 deg about the grasp, which 300 steps do not learn:
+    rotation error 0.39 rad, the identity's)."""
+    last, baselines = _held_out_servo_run(blind=False)
+    assert last["val_position_rmse_mm"] < 0.75 * baselines["val_mean_label_rmse_mm"], (last, baselines)
+
+
+def test_a_goal_blind_network_fails_the_held_out_check():
+    """The same run with every goal replaced by the current cloud stays at the mean label's
+    error (measured 11.79 mm against 11.79 mm): the check above can fail."""
+    last, baselines = _held_out_servo_run(blind=True)
+    assert last["val_position_rmse_mm"] > 0.95 * baselines["val_mean_label_rmse_mm"], (last, baselines)
 
 
 def test_servo_pipeline_units_frames_and_checks():
