@@ -60,12 +60,14 @@ from defgoal_sys.constants import (
     SERVO_CLOUD_SIZE,
 )
 from defgoal_sys.data.dataset import DemoDataset
-from defgoal_sys.data.servo_pairs import grasp_training_arrays, servo_training_arrays
+from defgoal_sys.data.servo_pairs import forward_mean_translation_m, grasp_training_arrays, servo_training_arrays
 from defgoal_sys.data.split import check_train_seeds, subset_seeds
 from defgoal_sys.nets.checkpoint import load_checkpoint, save_checkpoint
+from defgoal_sys.nets.config import compact_encoder_layers, scaled_encoder_layers
 from defgoal_sys.nets.defgoalnet import DefGoalNetConfig
 from defgoal_sys.nets.deformernet import DeformerNetConfig
 from defgoal_sys.nets.dense_predictor import DensePredictorConfig
+from defgoal_sys.nets.servo_baselines import servo_baseline_errors
 from defgoal_sys.nets.training import train_defgoalnet, train_deformernet, train_dense_predictor
 
 _LOG = logging.getLogger("defgoal_sys.train")
@@ -109,6 +111,7 @@ def default_goal_steps(demos: int) -> int:
 
 
 DEFAULT_SERVO_STEPS = 300
+SERVO_ENCODERS = ("compact", "paper")
 DEFAULT_GRASP_STEPS = 150
 
 
@@ -202,6 +205,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _widths(text: str) -> tuple[int, int, int]:
+    try:
+        widths = tuple(int(part) for part in text.split(","))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated ints, got {text!r}") from error
+    if len(widths) != 3 or min(widths) < 1:
+        raise argparse.ArgumentTypeError(f"expected three positive comma-separated ints, got {text!r}")
+    return widths
+
+
 def _add_common(parser: argparse.ArgumentParser, num_points: int) -> None:
     """Options every command shares."""
     parser.add_argument("--data", type=Path, required=True, help="dataset directory")
@@ -248,6 +261,15 @@ def build_parser() -> argparse.ArgumentParser:
     servo.add_argument("--max-pairs-per-record", type=_positive_int, default=40)
     servo.add_argument("--rotation-weight", type=_positive_float, default=None,
                        help="loss = MSE(position, mm^2) + w * angle (rad); default: calibrated on the labels")
+    servo.add_argument("--pair-directions", choices=("both", "forward"), default="both",
+                       help="pairs i < j only (forward), or also i > j (the path walked back)")
+    servo.add_argument("--identity-pairs", type=_non_negative_int, default=4,
+                       help="pairs (i, i) per record: goal = current, label zero (default 4)")
+    servo.add_argument("--encoder", choices=SERVO_ENCODERS, default="compact",
+                       help="compact: narrow PointConv layers (N/2, N/8 centroids, k 16, widths "
+                            "--encoder-widths), trainable on a CPU; paper: the paper's layers scaled to N")
+    servo.add_argument("--encoder-widths", type=_widths, default=(32, 64, 128),
+                       help="compact encoder: the three layers' widths, e.g. 32,64,128")
     goal.add_argument("--train-seeds-from", type=Path, default=None,
                       help="JSON of an earlier run (<out stem>.json): train on exactly its train_seeds")
     grasp = commands.add_parser("grasp", help="train the dense grasp predictor")
@@ -436,12 +458,12 @@ def _common_identity(args: argparse.Namespace, config: Any) -> dict[str, Any]:
 
 
 def _train_call(function: Callable[..., Any], train: dict, val: dict | None, config: Any,
-                schedule: dict[str, int], progress: bool) -> Callable[[str | None, str, int], Any]:
+                schedule: dict[str, int], progress: bool, **options: Any) -> Callable[[str | None, str, int], Any]:
     def run(resume_from: str | None, checkpoint_path: str, steps: int) -> Any:
         return function(
             train, config, steps=steps, val_data=val, log_every=schedule["log_every"],
             val_every=schedule["val_every"], resume_from=resume_from, checkpoint_path=checkpoint_path,
-            checkpoint_every=schedule["checkpoint_every"], progress=progress,
+            checkpoint_every=schedule["checkpoint_every"], progress=progress, **options,
         )
 
     return run
@@ -558,13 +580,16 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
     dataset = open_dataset(args.data)
     train_records, val_records = _record_selection(args, dataset)
     neighbours = scaled_neighbours(args.num_points)
-    pairs = {"num_points": args.num_points, "max_pairs_per_record": args.max_pairs_per_record, "pair_seed": args.seed}
+    pairs = {"num_points": args.num_points, "max_pairs_per_record": args.max_pairs_per_record, "pair_seed": args.seed,
+             "both_directions": args.pair_directions == "both", "identity_pairs": args.identity_pairs}
     train = servo_training_arrays(dataset, train_records, **pairs)
     val = servo_training_arrays(dataset, val_records, **pairs) if val_records else None
     # The arm count comes from the data: (P, A, 3) manipulation points (wrapping: A = 2).
-    config = DeformerNetConfig.for_num_points(
-        args.num_points, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
-        manipulation_neighbours=neighbours, rotation_weight=args.rotation_weight,
+    layers = (compact_encoder_layers(args.num_points, args.encoder_widths) if args.encoder == "compact"
+              else scaled_encoder_layers(args.num_points))
+    config = DeformerNetConfig(
+        num_points=args.num_points, encoder_layers=layers, batch_size=args.batch_size, learning_rate=args.lr,
+        seed=args.seed, manipulation_neighbours=neighbours, rotation_weight=args.rotation_weight,
         num_arms=_data_num_arms(train, val, "servo"),
     )
     if val is not None and len(val[BATCH_SEEDS]) > 8 * MAX_VALIDATION:
@@ -576,9 +601,18 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
               0 if val is None else len(val[BATCH_SEEDS]), schedule["steps"])
     identity = _common_identity(args, config)
     identity.update(records=args.records, train_records=train_records, val_records=val_records, **pairs)
-    run = _train_call(train_deformernet, train, val, config, schedule, not args.no_progress)
+    # The constant-push baseline: the mean tool motion of the forward pairs i < j (with
+    # pairs walked back the mean of all labels is near zero).
+    forward_mean = forward_mean_translation_m(dataset, train_records, max_pairs_per_record=args.max_pairs_per_record,
+                                              pair_seed=args.seed).tolist()
+    run = _train_call(train_deformernet, train, val, config, schedule, not args.no_progress,
+                      extra={"label_mean_translation_m": forward_mean})
     info = {"available_records": len(dataset.seeds), "train_samples": int(len(train[BATCH_SEEDS])),
-            "val_samples": 0 if val is None else int(len(val[BATCH_SEEDS]))}
+            "val_samples": 0 if val is None else int(len(val[BATCH_SEEDS])),
+            "label_mean_translation_m": forward_mean}
+    if val is not None:
+        info["baselines"] = servo_baseline_errors(train, val)
+        _LOG.info("servo baselines on the validation pairs: %s", info["baselines"])
     return PreparedRun("deformernet", config, identity, run, info), schedule
 
 

@@ -4,7 +4,8 @@
 ``servo_retraction``, written by ``defgoal_sys.tasks.retraction:run_servo_demonstration``)
 holds ``T`` waypoint clouds; cloud ``i`` was taken with the tool tip at the world pose
 ``X_WT[i] = extras["recorded_tool_poses_W"][i]`` (``(T, 4, 4)``). Every ordered pair
-``i < j`` is one sample:
+``i < j`` is one sample (optionally also ``i > j``, the path walked back, and ``i = j``,
+goal reached: :func:`pair_indices`):
 
 * current cloud = waypoint cloud ``i``, goal cloud = waypoint cloud ``j`` (both resampled
   to ``num_points`` with the runtime rule, :func:`defgoal_sys.nets.processor.downsample_indices`);
@@ -124,25 +125,36 @@ def tool_poses_of(record: DemoRecord) -> np.ndarray:
     return result
 
 
-def pair_indices(num_waypoints: int, max_pairs: int | None = None, seed: int = 0) -> np.ndarray:
-    """The ``(i, j)``, ``i < j`` waypoint pairs used as samples.
+def pair_indices(num_waypoints: int, max_pairs: int | None = None, seed: int = 0, *,
+                 both_directions: bool = False, identity_pairs: int = 0) -> np.ndarray:
+    """The ``(i, j)`` waypoint pairs used as samples.
 
     Args:
         num_waypoints: ``T >= 0``.
-        max_pairs: Keep at most this many pairs, drawn uniformly without replacement with
-            ``numpy.random.default_rng(seed)``; ``None`` keeps all ``T (T - 1) / 2``.
-        seed: Seed of the draw.
+        max_pairs: Keep at most this many ``i != j`` pairs, drawn uniformly without
+            replacement with ``numpy.random.default_rng(seed)``; ``None`` keeps them all.
+        seed: Seed of the draws.
+        both_directions: Also the pairs ``i > j`` (the path walked back: the servo must
+            learn to return after going past a goal); else only ``i < j``.
+        identity_pairs: Also this many pairs ``(i, i)`` (goal = current, label zero: the
+            servo must learn to stop), drawn without replacement (at most ``T``).
 
     Returns:
         ``(P, 2)`` int64 array, rows sorted lexicographically.
     """
     count = _check_count(num_waypoints, "num_waypoints", 0)
+    _check_count(identity_pairs, "identity_pairs", 0)
     first, second = np.triu_indices(count, k=1)
+    if both_directions:
+        first, second = np.concatenate([first, second]), np.concatenate([second, first])
     pairs = np.stack([first, second], axis=1).astype(np.int64)
+    rng = np.random.default_rng(seed)
     if max_pairs is not None and len(pairs) > _check_count(max_pairs, "max_pairs", 1):
-        chosen = np.sort(np.random.default_rng(seed).choice(len(pairs), size=max_pairs, replace=False))
-        pairs = pairs[chosen]
-    return pairs
+        pairs = pairs[rng.choice(len(pairs), size=max_pairs, replace=False)]
+    if identity_pairs:
+        same = rng.choice(count, size=min(identity_pairs, count), replace=False)
+        pairs = np.concatenate([pairs, np.stack([same, same], axis=1).astype(np.int64)])
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
 def _resampled(cloud: np.ndarray, num_points: int) -> np.ndarray:
@@ -156,6 +168,8 @@ def servo_pairs_from_record(
     num_points: int = SERVO_CLOUD_SIZE,
     max_pairs: int | None = None,
     pair_seed: int = 0,
+    both_directions: bool = False,
+    identity_pairs: int = 0,
 ) -> dict[str, np.ndarray]:
     """DeformerNet samples of one servo record (see the module docstring).
 
@@ -164,6 +178,7 @@ def servo_pairs_from_record(
         num_points: Points per cloud ``N``.
         max_pairs: Cap on the pairs taken from this record (random subset), or ``None``.
         pair_seed: Seed of the pair draw (combined with the record's seed).
+        both_directions, identity_pairs: As :func:`pair_indices`.
 
     Returns:
         ``BATCH_CURRENT``/``BATCH_GOAL`` ``(P, N, 3)`` float32 m,
@@ -180,7 +195,8 @@ def servo_pairs_from_record(
     if poses.ndim == 3:
         poses = poses[:, None]  # (T, A = 1, 4, 4)
     num_arms = poses.shape[1]
-    pairs = pair_indices(record.num_waypoints, max_pairs, seed=_pair_seed(pair_seed, record.seed))
+    pairs = pair_indices(record.num_waypoints, max_pairs, seed=_pair_seed(pair_seed, record.seed),
+                         both_directions=both_directions, identity_pairs=identity_pairs)
     clouds = [_resampled(cloud, num_points) for cloud in record.waypoint_clouds]
     first, second = pairs[:, 0], pairs[:, 1]
     positions = poses[:, :, :3, 3]
@@ -231,6 +247,8 @@ def servo_training_arrays(
     num_points: int = SERVO_CLOUD_SIZE,
     max_pairs_per_record: int | None = None,
     pair_seed: int = 0,
+    both_directions: bool = False,
+    identity_pairs: int = 0,
 ) -> dict[str, np.ndarray]:
     """DeformerNet training arrays of several servo records (concatenated in seed order).
 
@@ -240,6 +258,7 @@ def servo_training_arrays(
         num_points: Points per cloud ``N`` (1024 shipped).
         max_pairs_per_record: Cap on the pairs per record, or ``None`` for all pairs.
         pair_seed: Seed of the per-record pair draws.
+        both_directions, identity_pairs: Per record, as :func:`pair_indices`.
 
     Returns:
         The keys of :func:`servo_pairs_from_record` with ``S`` = total pairs;
@@ -256,10 +275,32 @@ def servo_training_arrays(
             _LOG.warning("servo record %d has %d waypoint clouds: no pairs", seed, record.num_waypoints)
         parts.append(
             servo_pairs_from_record(
-                record, num_points=num_points, max_pairs=max_pairs_per_record, pair_seed=pair_seed
+                record, num_points=num_points, max_pairs=max_pairs_per_record, pair_seed=pair_seed,
+                both_directions=both_directions, identity_pairs=identity_pairs,
             )
         )
     return _concatenate(parts, f"servo records in {dataset.path}")
+
+
+def forward_mean_translation_m(
+    dataset: DemoDataset, seeds: Iterable[int] | None = None, *, max_pairs_per_record: int | None = None,
+    pair_seed: int = 0,
+) -> np.ndarray:
+    """Mean tool translation ``(A, 3)`` (metres, world) of the forward pairs ``i < j`` of
+    the records: the action a servo collapsed to one constant gives when trained on them
+    (the constant-push baseline). Reads only the tool poses."""
+    total, count = None, 0
+    for seed in _chosen_seeds(dataset, seeds):
+        record = dataset.get(seed)
+        poses = tool_poses_of(record)
+        positions = (poses[:, None] if poses.ndim == 3 else poses)[:, :, :3, 3].astype(np.float64)
+        pairs = pair_indices(record.num_waypoints, max_pairs_per_record, seed=_pair_seed(pair_seed, record.seed))
+        moves = positions[pairs[:, 1]] - positions[pairs[:, 0]]
+        total = moves.sum(axis=0) if total is None else total + moves.sum(axis=0)
+        count += len(pairs)
+    if not count:
+        raise ServoPairsError(f"servo records in {dataset.path}: expected at least one pair, got 0")
+    return total / count
 
 
 def grasp_training_arrays(
