@@ -491,23 +491,41 @@ def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarr
     return goal, points.reshape(num_arms, 3)
 
 
-def report_final_to_goal(result: EpisodeResult, final_cloud_W: np.ndarray, goal_W: np.ndarray) -> None:
-    """Adds ``final_to_goal_chamfer_m2`` (m^2) and ``final_to_goal_mean_nn_mm`` (mm, the
-    symmetric mean nearest-neighbour distance) to ``result.extra``: the final camera cloud
-    against the goal, both ``(N, 3)`` world metres. Both keys are always set; NaN (null in
-    the JSON) when the final cloud is empty (diverged, or hidden from the camera)."""
-    if not len(final_cloud_W):
-        result.extra["final_to_goal_chamfer_m2"] = float("nan")
-        result.extra["final_to_goal_mean_nn_mm"] = float("nan")
+def _report_distance(result: EpisodeResult, name: str, cloud_W: np.ndarray, target_W: np.ndarray) -> None:
+    """Adds ``<name>_chamfer_m2`` (m^2) and ``<name>_mean_nn_mm`` (mm, the symmetric mean
+    nearest-neighbour distance) of ``cloud_W`` against ``target_W`` (both ``(N, 3)`` world
+    metres) to ``result.extra``; NaN (null in the JSON) when ``cloud_W`` is empty."""
+    if not len(cloud_W):
+        result.extra[f"{name}_chamfer_m2"] = float("nan")
+        result.extra[f"{name}_mean_nn_mm"] = float("nan")
         return
     import torch
 
     from defgoal_sys.ops.chamfer import chamfer_distance
 
-    final_to_goal = chamfer_distance(torch.from_numpy(np.asarray(final_cloud_W, np.float32))[None],
-                                     torch.from_numpy(np.asarray(goal_W, np.float32))[None])
-    result.extra["final_to_goal_chamfer_m2"] = float(final_to_goal.sum_sq_m2[0])
-    result.extra["final_to_goal_mean_nn_mm"] = 1e3 * float(final_to_goal.mean_nn_m[0])
+    distance = chamfer_distance(torch.from_numpy(np.array(cloud_W, np.float32))[None],
+                                torch.from_numpy(np.array(target_W, np.float32))[None])
+    result.extra[f"{name}_chamfer_m2"] = float(distance.sum_sq_m2[0])
+    result.extra[f"{name}_mean_nn_mm"] = 1e3 * float(distance.mean_nn_m[0])
+
+
+def report_final_to_goal(result: EpisodeResult, final_cloud_W: np.ndarray, goal_W: np.ndarray) -> None:
+    """Adds ``final_to_goal_chamfer_m2`` (m^2) and ``final_to_goal_mean_nn_mm`` (mm, the
+    symmetric mean nearest-neighbour distance) to ``result.extra``: the final camera cloud
+    against the goal, both ``(N, 3)`` world metres. Both keys are always set; NaN (null in
+    the JSON) when the final cloud is empty (diverged, or hidden from the camera)."""
+    _report_distance(result, "final_to_goal", final_cloud_W, goal_W)
+
+
+def report_reference(result: EpisodeResult, goal_W: np.ndarray, final_cloud_W: np.ndarray,
+                     reference_goal_W: np.ndarray) -> None:
+    """Adds the distances to the configuration's demonstrated goal ``reference_goal_W``
+    (``(K, 3)`` world metres) to ``result.extra``: ``goal_chamfer_m2`` / ``goal_mean_nn_mm``
+    (the goal the loop was given against it) and ``final_to_reference_chamfer_m2`` /
+    ``final_to_reference_mean_nn_mm`` (the final camera cloud against it; NaN, null in the
+    JSON, when the final cloud is empty). Units as :func:`report_final_to_goal`."""
+    _report_distance(result, "goal", goal_W, reference_goal_W)
+    _report_distance(result, "final_to_reference", final_cloud_W, reference_goal_W)
 
 
 def _goal_source(goal_source: str | None, oracle_goal_W: np.ndarray | None) -> str:
@@ -587,8 +605,6 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     Returns:
         ``(result, artifacts, params)``.
     """
-    from defgoal_sys.ops.chamfer import chamfer_distance
-
     start = time.perf_counter()
     params = sample_task_params(scenario, seed)
     result, artifacts, _, goal, p_grasp = _run_learned(
@@ -600,27 +616,20 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     result.extra["p_grasp_W"] = [float(v) for v in p_grasp]
     report_final_to_goal(result, artifacts.final_object_cloud, goal)
     if reference_goal_W is not None:
-        import torch
+        report_reference(result, goal, artifacts.final_object_cloud, reference_goal_W)
+        if scenario.task == "hand_retraction" and len(artifacts.final_object_cloud):
+            from defgoal_sys.tasks.hand_retraction import GOAL_REACHED_MEAN_NN_M
 
-        reference = torch.from_numpy(np.array(reference_goal_W, np.float32))[None]
-        goal_error = chamfer_distance(torch.from_numpy(goal)[None], reference)
-        result.extra["goal_chamfer_m2"] = float(goal_error.sum_sq_m2[0])
-        result.extra["goal_mean_nn_mm"] = 1e3 * float(goal_error.mean_nn_m[0])
-        if len(artifacts.final_object_cloud):
-            reached = chamfer_distance(torch.from_numpy(artifacts.final_object_cloud)[None], reference)
-            result.extra["final_to_reference_chamfer_m2"] = float(reached.sum_sq_m2[0])
-            result.extra["final_to_reference_mean_nn_mm"] = 1e3 * float(reached.mean_nn_m[0])
-            if scenario.task == "hand_retraction":
-                from defgoal_sys.tasks.hand_retraction import GOAL_REACHED_MEAN_NN_M
-
-                result.extra["goal_reached"] = bool(reached.mean_nn_m[0] < GOAL_REACHED_MEAN_NN_M)
+            result.extra["goal_reached"] = bool(
+                result.extra["final_to_reference_mean_nn_mm"] < 1e3 * GOAL_REACHED_MEAN_NN_M)
     artifacts.goal_cloud_W = goal
     return result, artifacts, params
 
 
 def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
                          policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
-                         goal_source: str | None = None, meshcat: Meshcat | None = None,
+                         goal_source: str | None = None, reference_goal_W: np.ndarray | None = None,
+                         meshcat: Meshcat | None = None,
                          progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
     """The bimanual learned loop of the wrapping task: sense (both PSMs parked), predict
     the goal (DefGoalNet), pick both manipulation points (2-arm dense predictor), then
@@ -629,7 +638,8 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     ``result.success_percentage`` (and ``extra["coverage_percentage"]``) is the final
     coverage percentage; ``extra`` also holds ``goal_source``, ``arm_names``,
     ``p_grasp_W`` (arm name -> (3,) m) and the final cloud's distance to the goal
-    (``final_to_goal_*``).
+    (``final_to_goal_*``), with ``reference_goal_W`` also the distances to it
+    (``goal_*``, ``final_to_reference_*``, :func:`report_reference`).
 
     Args:
         scenario: The wrapping scenario.
@@ -642,6 +652,8 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
             ``--goal PATH``), (K, 3) world metres.
         goal_source: The reported ``goal_source`` (default: ``oracle`` when
             ``oracle_goal_W`` is given, else ``predicted``).
+        reference_goal_W: The demonstrated goal of this configuration, if known, (K, 3)
+            world metres.
         meshcat: Optional live visualisation.
         progress: Optional ``f(step, max_steps)``.
 
@@ -670,5 +682,7 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)
     result.extra["p_grasp_W"] = {name: [float(v) for v in point] for name, point in zip(arm_names, p_grasp)}
     report_final_to_goal(result, artifacts.final_object_cloud, goal)
+    if reference_goal_W is not None:
+        report_reference(result, goal, artifacts.final_object_cloud, reference_goal_W)
     artifacts.goal_cloud_W = goal
     return result, artifacts, params
