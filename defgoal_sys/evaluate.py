@@ -1,12 +1,16 @@
-"""``python -m defgoal_sys.evaluate {goal,retraction} ...``: evaluations on held-out data.
+"""``python -m defgoal_sys.evaluate {goal,retraction,wrapping} ...``: evaluations on held-out data.
 
 * ``goal``: DefGoalNet's goal error (Chamfer, both forms, and EMD) per training-set size,
   beside the mean-goal and nearest-neighbour-demo baselines.
 * ``retraction``: the closed loop (DefGoalNet + dense predictor + DeformerNet) on the 100
-  held-out configurations; success percentage per goal model, oracle and demonstrator
-  (``--task hand_retraction``: the hand task, plus the distance to the demonstrated goal).
-* ``wrapping``: the bimanual closed loop on the held-out wrapping configurations; coverage
-  per goal model, oracle and demonstrator (= ``retraction --task wrapping``).
+  held-out configurations; per variant (goal models, oracle, mean_goal, nearest_demo,
+  wrong_context, constant_push, demonstrator) the success percentage and the final cloud's
+  distance to the demonstrated shape (mm), ordered by it (``--task hand_retraction``: the
+  hand task).
+* ``wrapping``: the bimanual closed loop on the held-out wrapping configurations; the same
+  with coverage (= ``retraction --task wrapping``).
+
+``python -m defgoal_sys.evaluate COMMAND --help`` lists each command's options.
 """
 
 import sys
@@ -17,8 +21,13 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = {"goal": "defgoal_sys.evaluation.goal", "retraction": "defgoal_sys.evaluation.closed_loop",
                 "wrapping": "defgoal_sys.evaluation.closed_loop"}
+    usage = f"usage: python -m defgoal_sys.evaluate {{{','.join(commands)}}} [options]"
+    if argv[:1] in (["-h"], ["--help"]):
+        summary = __doc__.split(":", 1)[1].strip()
+        print(f"{usage}\n\n{summary[0].upper()}{summary[1:]}")
+        return 0
     if not argv or argv[0] not in commands:
-        print(f"usage: python -m defgoal_sys.evaluate {{{','.join(commands)}}} [options]", file=sys.stderr)
+        print(usage, file=sys.stderr)
         return 2
     import importlib
 

@@ -249,8 +249,13 @@ def test_evaluate_wrapping_reports_coverage_and_resumes(trained: dict) -> None:
     assert all(row["seed"] == TEST_SEED for row in rows)
     assert rows[0]["coverage_percentage"] == rows[0]["success_percentage"]
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary) == {"defgoalnet_2_0", "oracle", "scripted"}
+    assert set(summary) == {"defgoalnet_2_0", "oracle", "scripted", "ordering"}
     assert summary["scripted"]["median_coverage_pct"] > 90.0 and "median_success_pct" not in summary["oracle"]
+    # The headline distance to the demonstrated shape is measured for the simulated variants.
+    assert rows[1]["goal_mean_nn_mm"] == pytest.approx(0.0, abs=1e-6) and rows[1]["final_to_reference_mean_nn_mm"] > 0
+    assert summary["oracle"]["median_final_to_reference_mean_nn_mm"] == rows[1]["final_to_reference_mean_nn_mm"]
+    assert [entry["variant"] for entry in summary["ordering"]["variants"]][-1] == "scripted"
+    assert (out / "final_to_reference_violin.png").stat().st_size > 0
     assert (out / "coverage_violin.png").stat().st_size > 0 and METRICS["wrapping"][2].startswith("coverage")
     # Resuming runs nothing new.
     assert evaluate_main(arguments) == 0
