@@ -24,6 +24,7 @@ from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
 from defgoal_sys.client import ClientError
+from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.diagram import (
     InitializeTaskContext,
     MakeRetractionDiagram,
@@ -561,6 +562,9 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagr
             from defgoal_sys.systems.keep_out import CylinderKeepOut
 
             keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=scenario.servo.keep_out_clearance_m)
+        if scenario.servo.refine and (num_arms or 1) == 1:
+            servo = JacobianRefinedServo(servo, switch_distance_m=scenario.servo.refine_switch_distance_m,
+                                         gain=scenario.servo.refine_gain)
         task = make_diagram(workdir / "episode", p_grasp, LearnedPolicyBuilder(
             goal_predictor=goal_predictor, servo=servo, servo_config=scenario.servo, fixed_goal_W=goal,
             keep_out=keep_out))
@@ -570,6 +574,8 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagr
             control_period_s=scenario.servo.control_period_s, settle_time_s=scenario.servo.settle_time_s,
             status_fn=servo_status_fn(task), progress=progress)
     artifacts.initial_object_cloud, artifacts.context_cloud = object_cloud, context_cloud
+    if isinstance(servo, JacobianRefinedServo):
+        result.extra["refined_steps"] = servo.refined_steps
     result.build_time_s = build_time
     result.wall_time_s = time.perf_counter() - start
     return result, artifacts, task, goal, p_grasp

@@ -273,6 +273,12 @@ class ServoConfig:
     # (the wrapping tube; systems/keep_out.py), its fitted radius plus keep_out_clearance_m.
     keep_out: bool = False
     keep_out_clearance_m: float = 0.003
+    # Single arm: after DeformerNet's large motion, steer the cloud centroid onto the goal's
+    # with an online Jacobian (defgoal_sys/control/jacobian_refinement.py) once the goal
+    # mean-NN distance is below refine_switch_distance_m; refine_gain of the error per step.
+    refine: bool = False
+    refine_switch_distance_m: float = 0.018
+    refine_gain: float = 0.7
 
 
 @dataclasses.dataclass
@@ -531,6 +537,10 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.settle_time_s", servo.settle_time_s, ">= 0")
     if not (math.isfinite(servo.keep_out_clearance_m) and servo.keep_out_clearance_m >= 0):
         _fail("servo.keep_out_clearance_m", servo.keep_out_clearance_m, "a distance >= 0")
+    if not (math.isfinite(servo.refine_switch_distance_m) and servo.refine_switch_distance_m > 0):
+        _fail("servo.refine_switch_distance_m", servo.refine_switch_distance_m, "a distance > 0")
+    if not (math.isfinite(servo.refine_gain) and 0 < servo.refine_gain <= 1):
+        _fail("servo.refine_gain", servo.refine_gain, "a share in (0, 1]")
     if servo.keep_out and scenario.task != "wrapping":
         _fail("servo.keep_out", servo.keep_out, "false outside the wrapping task (it fits the tube)")
     return scenario

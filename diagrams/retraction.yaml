@@ -70,10 +70,13 @@ demonstrator:
 servo:                        # learned closed loop (DeformerNet), replans every period
   control_period_s: 0.1
   max_step_m: 0.01            # bound on the commanded tool-tip translation per period
-  small_step_m: 0.006         # stop when every predicted |translation| component is below
+  small_step_m: 0.0015        # stop when every predicted |translation| component is below
   shape_tolerance_m: 0.002    # stop when the goal mean-NN distance is below
   max_steps: 60
   min_steps: 3
-  stall_steps: 8              # stop when the goal distance has not improved by
-  stall_tolerance_m: 0.001    #   1 mm in 8 steps
+  stall_steps: 12             # stop when the goal distance has not improved by
+  stall_tolerance_m: 0.001    #   1 mm in 12 steps
   settle_time_s: 0.3
+  refine: true                # centroid servo with an online Jacobian once the goal is within
+  refine_switch_distance_m: 0.018   # 18 mm mean NN (rules chosen on validation seeds 5000-5005:
+  refine_gain: 0.7            #   bench/servo_stopping.py, docs/servo.md)

@@ -1,0 +1,113 @@
+"""Closed-loop servo precision on validation scenes, for choosing the stopping rules.
+
+    .venv/bin/python bench/servo_stopping.py [--task retraction|hand_retraction] [--seeds 5000 5001 ...]
+        [--grid small_step_m=0.006,0.002 stall_steps=8,4 ...] [--set key=value ...]
+        [--servo constant] [--cache DIR]
+
+Validation scenes are training-range seeds (default 5000-5007), never the held-out test
+configurations. For each seed the scripted demonstrator runs once (its final camera
+cloud is the oracle goal; cached as ``DIR/<task>_<seed>.npy`` with ``--cache``), then the
+learned loop (shipped checkpoints) servos to it once per setting of the grid of
+``servo.*`` overrides. Prints one JSON line per episode (setting, seed, success %,
+``final_to_goal_mean_nn_mm``, steps, termination reason) and one summary line per
+setting (median and quartiles of the final mean NN distance to the goal, mm).
+``--servo constant`` replaces DeformerNet by the training labels' mean action
+(stored in the checkpoint by ``train servo``), the control baseline.
+"""
+
+import argparse
+import itertools
+import json
+import logging
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
+from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
+from defgoal_sys.nets.checkpoint import load_checkpoint
+from defgoal_sys.nets.constant_action import ConstantActionPolicy
+from defgoal_sys.scenario import load_scenario, parse_overrides
+from defgoal_sys.services.models import load_pipelines
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "models" / "checkpoints"
+LOGGER = logging.getLogger("bench.servo_stopping")
+
+
+def _grid(items: list[str]) -> list[dict[str, float]]:
+    """``key=v1,v2`` items -> the list of every combination (``servo.`` prefixed)."""
+    axes = []
+    for item in items:
+        key, _, values = item.partition("=")
+        axes.append([(f"servo.{key}", yaml.safe_load(v)) for v in values.split(",")])
+    return [dict(combo) for combo in itertools.product(*axes)] if axes else [{}]
+
+
+def _oracle(scenario, seed: int, cache: Path | None) -> np.ndarray:
+    path = None if cache is None else cache / f"{scenario.task}_{seed}.npy"
+    if path is not None and path.is_file():
+        return np.load(path, allow_pickle=False)
+    goal = run_scripted_retraction(scenario, seed)[1].final_object_cloud
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, goal, allow_pickle=False)
+    return goal
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the grid and prints JSON lines."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=("retraction", "hand_retraction"), default="retraction")
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(range(5000, 5008)))
+    parser.add_argument("--grid", nargs="*", default=[], metavar="KEY=V1,V2")
+    parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE")
+    parser.add_argument("--servo", choices=("learned", "constant"), default="learned")
+    parser.add_argument("--refine", action="store_true",
+                        help="wrap the servo in the centroid-Jacobian refinement stage")
+    parser.add_argument("--switch-distance", type=float, default=0.012,
+                        help="--refine: goal mean-NN distance (m) below which it refines")
+    parser.add_argument("--gain", type=float, default=0.7, help="--refine: share of the centroid error per step")
+    parser.add_argument("--cache", type=Path, default=None, help="folder for the demonstrators' goals")
+    parser.add_argument("--checkpoints", type=Path, default=CHECKPOINTS, help="checkpoint folder")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    base = parse_overrides(args.overrides or [])
+    pipelines = load_pipelines(args.task, args.checkpoints)
+    servo = pipelines["action"]
+    if args.servo == "constant":
+        _, _, extra = load_checkpoint(args.checkpoints / f"{args.task}_deformernet.pt", "deformernet")
+        servo = ConstantActionPolicy.from_checkpoint_extra(extra)
+        if servo is None:
+            parser.error(f"{args.task}_deformernet.pt stores no label mean action (retrain it with train servo)")
+    scenario = load_scenario(task=args.task, overrides=base)
+    goals = {seed: _oracle(scenario, seed, args.cache) for seed in args.seeds}
+    for setting in _grid(args.grid):
+        distances = []
+        scenario = load_scenario(task=args.task, overrides={**base, **setting})
+        for seed in args.seeds:
+            policy = (JacobianRefinedServo(servo, switch_distance_m=args.switch_distance, gain=args.gain)
+                      if args.refine else servo)
+            result, _, _ = run_learned_retraction(
+                scenario, seed, goal_predictor=pipelines["goal"], servo=policy,
+                grasp_selector=pipelines["grasp_point"], oracle_goal_W=goals[seed], reference_goal_W=goals[seed])
+            row = json.loads(result.to_json())
+            line = {"what": "episode", "servo": args.servo, "refine": args.refine, "setting": setting, "seed": seed,
+                    "refined_steps": getattr(policy, "refined_steps", 0),
+                    "success_percentage": row["success_percentage"], "diverged": row["diverged"],
+                    "final_to_goal_mean_nn_mm": row.get("final_to_goal_mean_nn_mm"),
+                    "steps": row.get("steps"), "reason": row.get("reason"), "wall_time_s": row["wall_time_s"]}
+            print(json.dumps(line), flush=True)
+            if line["final_to_goal_mean_nn_mm"] is not None and not row["diverged"]:
+                distances.append(line["final_to_goal_mean_nn_mm"])
+        quartiles = statistics.quantiles(distances, n=4) if len(distances) > 1 else [float("nan")] * 3
+        print(json.dumps({"what": "summary", "servo": args.servo, "refine": args.refine, "setting": setting, "episodes": len(args.seeds),
+                          "finished": len(distances), "median_final_to_goal_mean_nn_mm": quartiles[1],
+                          "q25_mm": quartiles[0], "q75_mm": quartiles[2]}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

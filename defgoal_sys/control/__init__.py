@@ -1,0 +1,1 @@
+"""Servo policies built around the learned ones (refinement stages)."""
