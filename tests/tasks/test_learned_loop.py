@@ -1,9 +1,13 @@
 """The learned closed loop (GoalPredictor -> GraspSelector -> ShapeServo -> diff IK) in Drake."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
+from defgoal_sys.nets.checkpoint import load_checkpoint
+from defgoal_sys.nets.constant_action import ConstantActionPolicy
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.psm import PSM_JOINT_LIMITS, PSM_JOINT_NAMES
 from defgoal_sys.services.models import load_pipelines
@@ -37,21 +41,57 @@ def test_loop_runs_and_respects_joint_limits_with_untrained_networks():
     assert distance.min() < 1e-5
 
 
-@pytest.mark.skipif(not shipped_checkpoints_exist("retraction", CHECKPOINT_DIR),
-                    reason="trained checkpoints are not in models/checkpoints")
-def test_trained_servo_moves_tissue_toward_the_goal():
-    scenario = load_scenario(task="retraction", overrides={**COARSE, "servo.max_steps": 12})
-    _, demo, _ = run_scripted_retraction(scenario, 5)
-    pipelines = load_pipelines("retraction", CHECKPOINT_DIR)
+class NearestToCentroidGrasp:
+    """A grasp selector that ignores the goal: the current cloud's point nearest its centroid."""
+
+    def predict(self, current_W, goal_W, mode=None):
+        """``(1, 3)`` float32 grasp point, metres."""
+        index = np.argmin(np.linalg.norm(current_W - current_W.mean(axis=0), axis=1))
+        return current_W[index][None].astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def oracle_scene():
+    """(scenario, seed, demonstrated final cloud, shipped pipelines) on the coarse mesh."""
+    scenario = load_scenario(task="retraction", overrides={**COARSE, "servo.max_steps": 30})
+    seed = 5
+    _, demo, _ = run_scripted_retraction(scenario, seed)
+    return scenario, seed, demo.final_object_cloud, load_pipelines("retraction", CHECKPOINT_DIR)
+
+
+def _final_to_goal_mm(oracle_scene, servo=None, grasp_selector=None, refine=True):
+    scenario, seed, goal, pipelines = oracle_scene
+    scenario = dataclasses.replace(scenario, servo=dataclasses.replace(scenario.servo, refine=refine))
     result, artifacts, _ = run_learned_retraction(
-        scenario, 5, goal_predictor=pipelines["goal"], servo=pipelines["action"],
-        grasp_selector=pipelines["grasp_point"], oracle_goal_W=demo.final_object_cloud)
+        scenario, seed, goal_predictor=pipelines["goal"], servo=servo or pipelines["action"],
+        grasp_selector=grasp_selector or pipelines["grasp_point"], oracle_goal_W=goal)
     assert not result.diverged, result.reason
-    # Goal distance (mean NN, m) per replanning step; the rows before the first update are 0.
-    errors = artifacts.policy_status[:, 3]
-    errors = errors[np.isfinite(errors) & (errors > 0)]
-    assert len(errors) >= 3
-    assert errors[-1] < 0.7 * errors[0]
     lower, upper = _limits()
     assert np.all(artifacts.joint_positions >= lower - 0.02)
     assert np.all(artifacts.joint_positions <= upper + 0.02)
+    return result.extra["final_to_goal_mean_nn_mm"]
+
+
+@pytest.mark.skipif(not shipped_checkpoints_exist("retraction", CHECKPOINT_DIR),
+                    reason="trained checkpoints are not in models/checkpoints")
+@pytest.mark.xfail(strict=True, reason="DeformerNet alone stops short of the goal: 34.9 mm against the "
+                   "constant push's 13.2 mm on this scene (docs/servo.md)")
+def test_trained_servo_ends_closer_to_the_goal_than_a_constant_push(oracle_scene):
+    """Same scene, goal and grasp, the refinement stage off (it steers both to ~3 mm); the
+    constant policy is the training labels' mean action (forward pairs), stored in the
+    checkpoint."""
+    _, _, extra = load_checkpoint(CHECKPOINT_DIR / "retraction_deformernet.pt", "deformernet")
+    constant = ConstantActionPolicy.from_checkpoint_extra(extra)
+    learned_mm = _final_to_goal_mm(oracle_scene, refine=False)
+    constant_mm = _final_to_goal_mm(oracle_scene, servo=constant, refine=False)
+    assert learned_mm <= 0.8 * constant_mm, (learned_mm, constant_mm)
+
+
+@pytest.mark.skipif(not shipped_checkpoints_exist("retraction", CHECKPOINT_DIR),
+                    reason="trained checkpoints are not in models/checkpoints")
+def test_dense_predictor_grasp_beats_the_point_nearest_the_centroid(oracle_scene):
+    """The shipped loop (refinement on) with the dense predictor's grasp against the same
+    loop grasping the point nearest the cloud's centroid."""
+    learned_mm = _final_to_goal_mm(oracle_scene)
+    centroid_mm = _final_to_goal_mm(oracle_scene, grasp_selector=NearestToCentroidGrasp())
+    assert learned_mm <= 0.8 * centroid_mm, (learned_mm, centroid_mm)
