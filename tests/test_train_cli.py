@@ -193,7 +193,8 @@ def test_servo_trains_deformernet(datasets: dict[str, Path], tmp_path: Path) -> 
     summary = json.loads(RunPaths.from_out(out).summary.read_text())
     assert len(summary["val_records"]) == 1 and len(summary["train_records"]) == 4
     assert not set(summary["val_records"]) & set(summary["train_records"])
-    assert summary["train_samples"] == 4 * 6 and summary["val_samples"] == 6  # 4 waypoints -> 6 pairs each
+    # 4 waypoints -> 6 pairs each way and 4 goal-reached pairs per record.
+    assert summary["train_samples"] == 4 * 16 and summary["val_samples"] == 16
     assert set(summary["final_validation"]) == {"val_position_rmse_mm", "val_rotation_error_rad"}
     _, config, extra = load_checkpoint(out, "deformernet")
     assert extra["translation_unit"] == "mm" and extra["rotation_weight"] > 0

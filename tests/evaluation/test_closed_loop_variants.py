@@ -28,6 +28,7 @@ from defgoal_sys.evaluation.closed_loop import (
     ordering,
     wrong_context_seed,
 )
+from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.constant_action import LABEL_MEAN_TRANSLATION_KEY, ConstantActionPolicy
 from tests.train_eval_data import write_goal_dataset, write_servo_dataset
 
@@ -102,9 +103,13 @@ def test_wrong_context_servos_to_another_configurations_goal(evaluated: dict) ->
 
 
 def test_constant_push_returns_the_labels_mean_action(evaluated: dict) -> None:
+    # The shipped servo checkpoint stores its training labels' mean action (forward pairs).
+    _, _, extra = load_checkpoint(CHECKPOINT_DIR / "retraction_deformernet.pt", "deformernet")
+    stored = np.asarray(extra[LABEL_MEAN_TRANSLATION_KEY], np.float64)
+    assert np.allclose(evaluated["rows"]["constant_push"]["constant_action"]["delta_p_W_m"], stored, atol=1e-7)
+    # Without a stored one, the policy takes the mean of a servo dataset's labels.
     arrays = servo_training_arrays(DemoDataset(evaluated["servo"]), num_points=8)
     mean = arrays[BATCH_TRANSLATION].astype(np.float64).mean(axis=0)
-    assert np.allclose(evaluated["rows"]["constant_push"]["constant_action"]["delta_p_W_m"], mean, atol=1e-7)
 
     policy = ConstantActionPolicy.from_servo_arrays(arrays)
     rng = np.random.default_rng(0)
@@ -117,8 +122,8 @@ def test_constant_push_returns_the_labels_mean_action(evaluated: dict) -> None:
     u, _, vt = np.linalg.svd(arrays[BATCH_ROTATION].astype(np.float64).mean(axis=0)[0])
     assert np.allclose(rotation, u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt, atol=1e-6)
     # A training that stored the mean wins over the data.
-    stored = ConstantActionPolicy.from_checkpoint_extra({LABEL_MEAN_TRANSLATION_KEY: [[0.0, 0.0, 0.004]]})
-    assert np.array_equal(stored.predict(None, None, None)[0], [[0.0, 0.0, 0.004]])
+    stored_policy = ConstantActionPolicy.from_checkpoint_extra({LABEL_MEAN_TRANSLATION_KEY: [[0.0, 0.0, 0.004]]})
+    assert np.array_equal(stored_policy.predict(None, None, None)[0], [[0.0, 0.0, 0.004]])
     assert ConstantActionPolicy.from_checkpoint_extra({}) is None
 
 

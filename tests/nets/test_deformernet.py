@@ -194,7 +194,7 @@ def test_servo_pipeline_goal_cache_matches_recomputing_and_follows_goal_edits():
         expected = uncached.predict(moved, goal, manip)
         np.testing.assert_allclose(again[0], expected[0], rtol=0, atol=1e-8)  # metres
         np.testing.assert_allclose(again[1], expected[1], rtol=0, atol=1e-6)  # ~1e-6 rad
-        assert not np.allclose(again[0], first[0], rtol=0, atol=1e-6)
+        assert not np.allclose(again[0], first[0], rtol=0, atol=1e-8)  # an untrained net: ~1e-7 m
     assert len(computed) == 1
     goal[:75] += np.float32(0.02)  # edited in place: the cache must not serve the old goal
     edited = cached.predict(current, goal, manip)
