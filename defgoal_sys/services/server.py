@@ -38,6 +38,7 @@ from defgoal_sys.services.keys import SERVICES, check_task_and_service, liveline
 _LOG = logging.getLogger(__name__)
 
 QUEUE_CAPACITY = 64  # queries waiting per service before Zenoh applies back-pressure
+REJECTION_LOG_LINES_PER_S = 10  # log lines about rejected requests per service and second
 # Exceptions a model may raise on bad numerics or input it dislikes; they become
 # "model_error" replies. torch errors are RuntimeError subclasses.
 MODEL_EXCEPTIONS: tuple[type[BaseException], ...] = (
@@ -183,6 +184,72 @@ class ServiceStats:
     errors: collections.Counter = dataclasses.field(default_factory=collections.Counter)
 
 
+class RateLimitedLog:
+    """At most ``per_second`` log lines per one-second window; the lines past that are
+    counted, and the count is logged (one line) when the next window opens or on
+    :meth:`flush`. Thread-safe.
+
+    Args:
+        logger: Where the lines go.
+        per_second: Lines allowed per window.
+        clock: Monotonic seconds (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        logger: logging.Logger,
+        per_second: int = REJECTION_LOG_LINES_PER_S,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._logger = logger
+        self._per_second = per_second
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._window_start = clock()
+        self._in_window = 0
+        self._suppressed = 0
+
+    def log(self, level: int, message: str, *args: object) -> None:
+        """Logs one line unless this window's budget is spent (then counts it)."""
+        with self._lock:
+            now = self._clock()
+            if now - self._window_start >= 1.0:
+                self._flush_locked(level, now - self._window_start)
+                self._window_start, self._in_window = now, 0
+            if self._in_window >= self._per_second:
+                self._suppressed += 1
+                return
+            self._in_window += 1
+        self._logger.log(level, message, *args)
+
+    def flush(self, level: int = logging.INFO) -> None:
+        """Logs the count of suppressed lines, if any."""
+        with self._lock:
+            self._flush_locked(level, self._clock() - self._window_start)
+
+    def _flush_locked(self, level: int, span_s: float) -> None:
+        if self._suppressed:
+            self._logger.log(
+                level,
+                "%d further rejected-request lines suppressed in the last %.1f s "
+                "(at most %d per second are logged)",
+                self._suppressed,
+                span_s,
+                self._per_second,
+            )
+            self._suppressed = 0
+
+
+def _where(error: BaseException) -> str:
+    """``file:line`` of the innermost frame of ``error``'s traceback."""
+    frame = error.__traceback__
+    while frame is not None and frame.tb_next is not None:
+        frame = frame.tb_next
+    if frame is None:
+        return "?"
+    return f"{frame.tb_frame.f_code.co_filename.rsplit('/', 1)[-1]}:{frame.tb_lineno}"
+
+
 class _Endpoint:
     """The queryable, token and worker thread of one service."""
 
@@ -191,6 +258,7 @@ class _Endpoint:
         self.key = service_key(task, service)
         self.stats = ServiceStats()
         self._compute = compute
+        self._rejections = RateLimitedLog(_LOG)
         self._queryable = session.declare_queryable(
             f"{self.key}/**", zenoh.handlers.FifoChannel(QUEUE_CAPACITY), complete=True
         )
@@ -203,6 +271,7 @@ class _Endpoint:
         self._token.undeclare()
         self._queryable.undeclare()
         self._thread.join(join_timeout_s)
+        self._rejections.flush()
         if self._thread.is_alive():
             _LOG.warning(
                 "%s worker still busy after %.1f s; leaving it (daemon)", self.key, join_timeout_s
@@ -222,8 +291,20 @@ class _Endpoint:
         except zenoh.ZError as error:  # the querier vanished or the session is closing
             _LOG.warning("%s: could not send reply: %s", self.key, error)
         except Exception as error:  # noqa: BLE001 - last-resort guard: log, answer, keep serving
-            _LOG.exception("%s: unexpected fault while answering", self.key)
-            self._reply_error(query, "internal_error", f"{type(error).__name__}: {error}", None)
+            # One line (rate-limited like rejections); the traceback only at DEBUG level, so
+            # a request that trips a fault cannot fill the log.
+            self._rejections.log(
+                logging.ERROR,
+                "%s: unexpected fault while answering (%s at %s): %s",
+                self.key,
+                type(error).__name__,
+                _where(error),
+                wire.shorten(str(error)),
+            )
+            _LOG.debug("%s: traceback of the fault", self.key, exc_info=True)
+            self._reply_error(
+                query, "internal_error", f"{type(error).__name__}: {error}", None, log=False
+            )
 
     def _answer(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -260,17 +341,25 @@ class _Endpoint:
             return self._compute(request.arrays)
         except wire.WireError as error:
             raise wire.WireError(error.code, error.detail, request.request_id) from None
-        except MODEL_EXCEPTIONS as error:
-            _LOG.warning("%s: model raised %s: %s", self.key, type(error).__name__, error)
+        except MODEL_EXCEPTIONS as error:  # logged once, as the model_error rejection
             raise wire.WireError(
                 "model_error", f"model raised {type(error).__name__}: {error}", request.request_id
             ) from None
 
     def _reply_error(
-        self, query: zenoh.Query, code: str, message: str, request_id: str | None
+        self,
+        query: zenoh.Query,
+        code: str,
+        message: str,
+        request_id: str | None,
+        *,
+        log: bool = True,
     ) -> None:
         self.stats.errors[code] += 1
-        _LOG.info("%s: rejected request (%s): %s", self.key, code, message)
+        if log:
+            self._rejections.log(
+                logging.INFO, "%s: rejected request (%s): %s", self.key, code, wire.shorten(message)
+            )
         try:
             query.reply_err(
                 wire.error_payload(code, message, request_id), encoding=wire.ERROR_ENCODING

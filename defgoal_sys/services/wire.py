@@ -48,6 +48,10 @@ MAX_ARMS = 2  # rows of per-arm arrays: 1 (single arm) or 2 (bimanual)
 MAX_HEADER_BYTES = 16_384
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024  # 4 MiB; two 100k-point clouds take 2.4 MB
 MAX_REQUEST_ID_CHARS = 64
+MAX_HEADER_DEPTH = 8  # JSON nesting levels in the header; a valid header needs 3
+MAX_HEADER_NUMBER_CHARS = 20  # characters of one JSON number (any u64 fits in 20 digits)
+MAX_ABS_COORDINATE_M = 10.0  # bound on |x|, |y|, |z| of every request coordinate, metres
+MAX_MESSAGE_CHARS = 300  # error messages (replies and log lines) are cut to this length
 ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| entry and |det R - 1| for rotation arrays
 
 UNIT_METRE = "m"
@@ -81,6 +85,7 @@ ERROR_CODES = (
     "bad_count",  # point/arm count outside its allowed range
     "bad_units",  # unit.<array> missing or different from the documented unit
     "non_finite",  # NaN or inf in an array
+    "out_of_range",  # a request coordinate beyond MAX_ABS_COORDINATE_M metres
     "bad_rotation",  # a rotation array is not orthonormal with det +1
     "model_error",  # the model raised or returned something invalid
     "internal_error",  # an unexpected server fault (logged server-side)
@@ -117,6 +122,8 @@ class ArraySpec:
         rows_label: Symbol of the leading dimension in messages (``N``, ``M``, ``A``...).
         same_rows_as: Name of an earlier array whose leading dimension this one must equal.
         rotation: Whether each ``(3, 3)`` block must be a rotation matrix.
+        max_abs: Largest allowed absolute value of any entry (``out_of_range`` beyond it),
+            or ``None`` for no bound.
     """
 
     name: str
@@ -127,6 +134,7 @@ class ArraySpec:
     rows_label: str
     same_rows_as: str | None = None
     rotation: bool = False
+    max_abs: float | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.min_rows <= self.max_rows:
@@ -160,7 +168,9 @@ class MessageSpec:
 
 
 def _cloud(name: str, label: str) -> ArraySpec:
-    return ArraySpec(name, (3,), UNIT_METRE, MIN_POINTS, MAX_POINTS, label)
+    return ArraySpec(
+        name, (3,), UNIT_METRE, MIN_POINTS, MAX_POINTS, label, max_abs=MAX_ABS_COORDINATE_M
+    )
 
 
 def _per_arm(name: str, trailing: tuple[int, ...], unit: str, **kwargs: object) -> ArraySpec:
@@ -171,7 +181,11 @@ REQUEST_SPECS: dict[str, MessageSpec] = {
     SERVICE_GOAL: MessageSpec("goal_request", (_cloud("current_W", "N"), _cloud("context_W", "M"))),
     SERVICE_ACTION: MessageSpec(
         "action_request",
-        (_cloud("current_W", "N"), _cloud("goal_W", "K"), _per_arm("p_manip_W", (3,), UNIT_METRE)),
+        (
+            _cloud("current_W", "N"),
+            _cloud("goal_W", "K"),
+            _per_arm("p_manip_W", (3,), UNIT_METRE, max_abs=MAX_ABS_COORDINATE_M),
+        ),
     ),
     SERVICE_GRASP_POINT: MessageSpec(
         "grasp_point_request", (_cloud("current_W", "N"), _cloud("goal_W", "K"))
@@ -309,8 +323,21 @@ def error_payload(code: str, message: str, request_id: str | None = None) -> byt
     Returns:
         The JSON bytes.
     """
-    body = {"error": code, "message": message, "schema": SCHEMA, "request_id": request_id}
+    body = {
+        "error": code,
+        "message": shorten(message),
+        "schema": SCHEMA,
+        "request_id": request_id,
+    }
     return json.dumps(body).encode("utf-8")
+
+
+def shorten(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """``text`` cut to ``limit`` characters (with a marker saying how much was cut), so an
+    attacker-sized value quoted in a message cannot make replies or log lines large."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text) - limit} more characters)"
 
 
 # --------------------------------------------------------------------------- decoding
@@ -374,6 +401,13 @@ def decode_message(
     arrays = {}
     for array_spec in spec.arrays:
         shape, (begin, _end) = entries[array_spec.name]
+        if len(shape) != 1 + len(array_spec.trailing_shape):  # before numpy sees the rank
+            raise WireError(
+                "bad_shape",
+                f"{array_spec.name}: expected shape {array_spec.shape_text}, got rank "
+                f"{len(shape)}",
+                request_id,
+            )
         flat = np.frombuffer(
             payload, dtype=_LE_F32, count=math.prod(shape), offset=data_start + begin
         )
@@ -422,14 +456,72 @@ def _parse_header(payload: bytes) -> tuple[dict, int]:
             f"header length says {header_len} bytes but only {len(payload) - 8} follow",
         )
     try:
-        header = json.loads(payload[8 : 8 + header_len].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        text = payload[8 : 8 + header_len].decode("utf-8")
+    except UnicodeDecodeError as error:
         raise WireError(
             "malformed", f"expected a UTF-8 JSON header, got undecodable bytes ({error})"
+        ) from None
+    _check_header_depth(text)
+    try:
+        header = json.loads(
+            text,
+            parse_int=_bounded_int,
+            parse_float=_bounded_float,
+            parse_constant=_refuse_constant,
+        )
+    except json.JSONDecodeError as error:
+        raise WireError(
+            "malformed", f"expected a UTF-8 JSON header, got undecodable bytes ({error})"
+        ) from None
+    except RecursionError:  # not reachable past _check_header_depth; kept as a backstop
+        raise WireError(
+            "malformed", f"expected header nesting depth <= {MAX_HEADER_DEPTH}, got deeper"
         ) from None
     if not isinstance(header, dict):
         raise WireError("malformed", f"expected a JSON object header, got {type(header).__name__}")
     return header, 8 + header_len
+
+
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_JSON_BRACKETS = re.compile(r"[\[\]{}]+")
+
+
+def _check_header_depth(text: str) -> None:
+    """Refuses (``malformed``) a header nested deeper than :data:`MAX_HEADER_DEPTH`, before
+    the recursive JSON parser sees it. Brackets inside JSON strings do not count."""
+    if text.count("[") + text.count("{") <= MAX_HEADER_DEPTH:
+        return  # cannot be deeper than the number of openers (every valid header)
+    brackets = "".join(_JSON_BRACKETS.findall(_JSON_STRING.sub('""', text))).encode("ascii")
+    codes = np.frombuffer(brackets, dtype=np.uint8)
+    steps = np.where((codes == ord("[")) | (codes == ord("{")), 1, -1)
+    deepest = int(np.cumsum(steps).max()) if steps.size else 0
+    if deepest > MAX_HEADER_DEPTH:
+        raise WireError(
+            "malformed",
+            f"expected header JSON nesting depth <= {MAX_HEADER_DEPTH}, got {deepest}",
+        )
+
+
+def _check_number_size(text: str) -> str:
+    if len(text) > MAX_HEADER_NUMBER_CHARS:
+        raise WireError(
+            "malformed",
+            f"expected header numbers of at most {MAX_HEADER_NUMBER_CHARS} characters, got "
+            f"one of {len(text)}",
+        )
+    return text
+
+
+def _bounded_int(text: str) -> int:
+    return int(_check_number_size(text))
+
+
+def _bounded_float(text: str) -> float:
+    return float(_check_number_size(text))
+
+
+def _refuse_constant(name: str) -> float:
+    raise WireError("malformed", f"expected standard JSON in the header, got {name}")
 
 
 def _parse_metadata(header: Mapping[str, object]) -> dict[str, str]:
@@ -628,7 +720,7 @@ def validate_arrays(
 
     Raises:
         WireError: ``missing_array``, ``unknown_array``, ``bad_dtype``, ``bad_shape``,
-            ``bad_count``, ``non_finite`` or ``bad_rotation``.
+            ``bad_count``, ``non_finite``, ``out_of_range`` or ``bad_rotation``.
     """
     if not isinstance(arrays, Mapping):
         raise WireError(
@@ -646,6 +738,16 @@ def validate_arrays(
                 f"{array_spec.name}: expected finite values, got {bad} NaN/inf entries",
                 request_id,
             )
+        if array_spec.max_abs is not None and array.size:
+            largest = float(np.abs(array).max())
+            if largest > array_spec.max_abs:
+                beyond = int(np.count_nonzero(np.abs(array) > array_spec.max_abs))
+                raise WireError(
+                    "out_of_range",
+                    f"{array_spec.name}: expected |coordinates| <= {array_spec.max_abs:g} "
+                    f"{array_spec.unit}, got {beyond} entries beyond (largest {largest:.3g})",
+                    request_id,
+                )
         if array_spec.rotation:
             _check_rotations(array_spec.name, array, request_id)
         result[array_spec.name] = np.ascontiguousarray(array)

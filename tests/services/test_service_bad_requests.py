@@ -5,6 +5,7 @@ succeeds. Model failures and time-outs are reported, never crash the service."""
 from __future__ import annotations
 
 import json
+import logging
 import struct
 
 import numpy as np
@@ -38,6 +39,12 @@ def _save(arrays: dict[str, np.ndarray], **metadata: str) -> bytes:
     return safetensors_save(arrays, metadata={**GOAL_META, **metadata})
 
 
+def _raw(header: str, data: bytes = b"") -> bytes:
+    """A message with a hand-written header (bypassing every encoder's checks)."""
+    encoded = header.encode("utf-8")
+    return struct.pack("<Q", len(encoded)) + encoded + data
+
+
 def _goal_cases() -> list[tuple[str, str, bytes | None, str | None, str, str]]:
     """(id, key, payload, encoding, expected code, text the message must contain)."""
     good = _small()
@@ -46,8 +53,28 @@ def _goal_cases() -> list[tuple[str, str, bytes | None, str | None, str, str]]:
     nan["current_W"][3, 1] = np.nan
     inf = {**good, "context_W": good["context_W"].copy()}
     inf["context_W"][0, 2] = -np.inf
+    far = {**good, "current_W": good["current_W"].copy()}
+    far["current_W"][5, 0] = np.float32(3e38)
     enc = wire.ENCODING
     return [
+        (
+            "deep_nesting",
+            GOAL_KEY,
+            _raw('{"__metadata__":' + "[" * 8000 + "]" * 8000 + "}"),
+            enc,
+            "malformed",
+            "nesting depth <= 8, got 8001",
+        ),
+        (
+            "huge_integer",
+            GOAL_KEY,
+            _raw('{"current_W":{"dtype":"F32","shape":[' + "7" * 5000 + ',3],"data_offsets":[0,12]}}'),
+            enc,
+            "malformed",
+            "at most 20 characters, got one of 5000",
+        ),
+        ("nan_constant", GOAL_KEY, _raw('{"x":NaN}'), enc, "malformed", "got NaN"),
+        ("far_away", GOAL_KEY, _save(far), enc, "out_of_range", "current_W: expected |coordinates| <= 10 m"),
         (
             "extra_chunk",
             GOAL_KEY + "/extra",
@@ -337,3 +364,27 @@ def _ask_with_timeout(
     session: zenoh.Session, payload: bytes, timeout_s: float
 ) -> list[zenoh.Reply]:
     return list(session.get(GOAL_KEY, payload=payload, encoding=wire.ENCODING, timeout=timeout_s))
+
+
+def test_bad_requests_log_one_rate_limited_line_each_and_no_traceback(
+    service_session: zenoh.Session,
+    client_session: zenoh.Session,
+    pipelines: dict,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    bad = [payload for _id, _key, payload, _enc, _code, _needle in CASES[:3]]
+    caplog.set_level(logging.INFO, logger="defgoal_sys.services.server")
+    with ServiceServer(service_session, TASK, {"goal": pipelines["goal"]}) as server:
+        GoalClient(client_session, TASK, timeout=10.0).wait_until_available(timeout=10.0)
+        for index in range(30):
+            replies = _ask(client_session, GOAL_KEY, bad[index % len(bad)], wire.ENCODING)
+            assert _error_body(replies[0])["error"] == "malformed"
+        assert server.stats["goal"].errors["malformed"] == 30
+    records = [r for r in caplog.records if r.name == "defgoal_sys.services.server"]
+    assert not [r for r in records if r.exc_info], "a bad request logged a traceback"
+    assert "Traceback" not in caplog.text
+    lines = [r for r in records if "rejected request" in r.getMessage()]
+    assert 1 <= len(lines) <= 10 + 10  # 10 per one-second window; the loop may span two
+    assert all(len(r.getMessage()) < 600 for r in lines)
+    summary = [r.getMessage() for r in records if "suppressed" in r.getMessage()]
+    assert summary and sum(int(text.split()[0]) for text in summary) == 30 - len(lines)

@@ -290,3 +290,71 @@ def test_error_payload_is_json() -> None:
     }
     with pytest.raises(ValueError, match="WireError code"):
         wire.WireError("no_such_code", "x")
+
+
+def _raw_message(header: str) -> bytes:
+    encoded = header.encode("utf-8")
+    return struct.pack("<Q", len(encoded)) + encoded
+
+
+@pytest.mark.parametrize(
+    ("header", "needle"),
+    [
+        ('{"__metadata__":' + "[" * 8000 + "]" * 8000 + "}", "nesting depth <= 8, got 8001"),
+        ('{"a":[[[[[[[[]]]]]]]]}', "nesting depth <= 8, got 9"),
+        ('{"a":' + "1" * 5000 + "}", "at most 20 characters, got one of 5000"),
+        ('{"a":1.' + "5" * 40 + "}", "at most 20 characters"),
+        ('{"a":Infinity}', "got Infinity"),
+        ('{"a":-Infinity}', "got -Infinity"),
+    ],
+    ids=["deep", "depth9", "long_int", "long_float", "inf", "minus_inf"],
+)
+def test_header_depth_and_number_size_are_bounded(header: str, needle: str) -> None:
+    with pytest.raises(wire.WireError, match=re.escape(needle)) as caught:
+        wire.decode_request("goal", _raw_message(header))
+    assert caught.value.code == "malformed"
+
+
+def test_brackets_inside_strings_do_not_count_as_nesting() -> None:
+    payload = safetensors_save(
+        goal_arrays(), metadata={**GOAL_META, "x-note": "[[[[{{{{[[[[{{{{\\\"[[["}
+    )
+    assert wire.decode_request("goal", payload).metadata["x-note"].startswith("[[[[")
+
+
+def test_rank_beyond_numpy_limit_is_bad_shape() -> None:
+    header = json.dumps(
+        {
+            "__metadata__": GOAL_META,
+            "current_W": {"dtype": "F32", "shape": [1] * 70, "data_offsets": [0, 4]},
+            "context_W": {"dtype": "F32", "shape": [1, 3], "data_offsets": [4, 16]},
+        }
+    )
+    with pytest.raises(wire.WireError, match="expected shape \\(N, 3\\), got rank 70") as caught:
+        wire.decode_request("goal", _raw_message(header) + bytes(16))
+    assert caught.value.code == "bad_shape"
+
+
+def test_coordinates_beyond_10_m_are_out_of_range_both_ways() -> None:
+    arrays = goal_arrays()
+    arrays["context_W"][2, 1] = np.float32(-3e38)
+    with pytest.raises(wire.WireError, match="context_W: expected \\|coordinates\\| <= 10 m"):
+        wire.encode_request("goal", arrays)
+    payload = safetensors_save(arrays, metadata=GOAL_META)
+    with pytest.raises(wire.WireError) as caught:
+        wire.decode_request("goal", payload)
+    assert caught.value.code == "out_of_range" and "largest 3e+38" in str(caught.value)
+    arrays["context_W"][2, 1] = np.float32(wire.MAX_ABS_COORDINATE_M)  # the bound itself is fine
+    wire.decode_request("goal", safetensors_save(arrays, metadata=GOAL_META))
+    action = {
+        "current_W": arrays["current_W"],
+        "goal_W": arrays["current_W"],
+        "p_manip_W": np.array([[0.0, 11.0, 0.0]], np.float32),
+    }
+    with pytest.raises(wire.WireError, match="p_manip_W: expected \\|coordinates\\| <= 10 m"):
+        wire.encode_request("action", action)
+
+
+def test_long_messages_are_shortened_in_error_replies() -> None:
+    body = json.loads(wire.error_payload("bad_metadata", "x" * 5000))
+    assert len(body["message"]) < 400 and body["message"].endswith("(4700 more characters)")
