@@ -42,8 +42,10 @@ _LOG = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "defgoal_sys.nets.checkpoint"
 SCHEMA_VERSION = 2
-# Version 1 (no weights digest) is still read; anything else is refused.
+# Version 1 (no weights digest) is read only when the caller passes allow_unverified=True
+# (its weights cannot be checked); anything else is refused.
 READABLE_SCHEMA_VERSIONS = (1, 2)
+UNVERIFIED_SCHEMA_VERSIONS = (1,)
 _REQUIRED_KEYS = ("format", "schema_version", "kind", "config", "state_dict", "extra")
 
 # kind -> (module, model class, config class); resolved lazily to avoid import cycles.
@@ -199,12 +201,17 @@ def _current_umask() -> int:
     return mask
 
 
-def read_checkpoint(path: str | os.PathLike[str], expected_kind: str) -> dict[str, Any]:
+def read_checkpoint(
+    path: str | os.PathLike[str], expected_kind: str, *, allow_unverified: bool = False
+) -> dict[str, Any]:
     """Reads and validates a checkpoint's payload without building the model.
 
     Args:
         path: Checkpoint file.
         expected_kind: ``"defgoalnet"``, ``"deformernet"`` or ``"dense_predictor"``.
+        allow_unverified: Accept a schema-version-1 file, which has no weights digest (so
+            tampered or corrupted weights go unnoticed), with a warning. By default such a
+            file is refused.
 
     Returns:
         The payload dict (see the module docstring).
@@ -212,7 +219,8 @@ def read_checkpoint(path: str | os.PathLike[str], expected_kind: str) -> dict[st
     Raises:
         CheckpointError: If the file is missing, unreadable, corrupt (including a weights
             digest mismatch), truncated, not a torch file, holds non-weights-only objects,
-            lacks keys, or has the wrong format, schema version or kind.
+            lacks keys, or has the wrong format, schema version or kind, or is an unverifiable
+            schema-version-1 file without ``allow_unverified``.
     """
     if expected_kind not in MODEL_KINDS:
         raise CheckpointError(f"expected_kind: expected one of {sorted(MODEL_KINDS)}, got {expected_kind!r}")
@@ -247,8 +255,19 @@ def read_checkpoint(path: str | os.PathLike[str], expected_kind: str) -> dict[st
     bad = [name for name, value in payload["state_dict"].items() if not isinstance(value, torch.Tensor)]
     if bad:
         raise CheckpointError(f"{path}: expected tensors in state_dict, got other values at {bad[:5]}")
-    if payload["schema_version"] == 1:
-        _LOG.warning("%s: schema version 1 checkpoint has no weights digest; not verified", path)
+    if payload["schema_version"] in UNVERIFIED_SCHEMA_VERSIONS:
+        if not allow_unverified:
+            raise CheckpointError(
+                f"{path}: expected a checkpoint with a weights digest (schema version "
+                f"{SCHEMA_VERSION}), got schema version {payload['schema_version']}, whose weights "
+                "cannot be verified (re-save it, or allow it explicitly: allow_unverified=True, "
+                "services: --allow-unverified)"
+            )
+        _LOG.warning(
+            "%s: schema version %s checkpoint has no weights digest; loaded UNVERIFIED as allowed",
+            path,
+            payload["schema_version"],
+        )
     elif payload["weights_sha256"] != weights_digest(payload["state_dict"]):
         raise CheckpointError(
             f"{path}: expected weights matching their stored SHA-256, got a mismatch (corrupt file)"
@@ -257,13 +276,14 @@ def read_checkpoint(path: str | os.PathLike[str], expected_kind: str) -> dict[st
 
 
 def load_checkpoint(
-    path: str | os.PathLike[str], expected_kind: str
+    path: str | os.PathLike[str], expected_kind: str, *, allow_unverified: bool = False
 ) -> tuple[nn.Module, object, dict[str, Any]]:
     """Loads a checkpoint and rebuilds its model.
 
     Args:
         path: Checkpoint file written by :func:`save_checkpoint`.
         expected_kind: ``"defgoalnet"``, ``"deformernet"`` or ``"dense_predictor"``.
+        allow_unverified: See :func:`read_checkpoint` (schema-version-1 files).
 
     Returns:
         ``(model, config, extra)``: the model in eval mode with the saved weights, its
@@ -274,7 +294,7 @@ def load_checkpoint(
             config, or weights that do not fit the config's model (missing, unexpected or
             mis-shaped tensors).
     """
-    payload = read_checkpoint(path, expected_kind)
+    payload = read_checkpoint(path, expected_kind, allow_unverified=allow_unverified)
     model_class, config_class = _classes(expected_kind)
     try:
         config = config_class.from_dict(payload["config"])

@@ -61,6 +61,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="use a checkpoint where present, a randomly initialised network where missing",
     )
+    parser.add_argument(
+        "--allow-unverified",
+        action="store_true",
+        help="load checkpoints without a weights digest (schema version 1), with a warning; "
+        "refused by default because their weights cannot be verified",
+    )
     parser.add_argument("--seed", type=int, default=0, help="initialisation seed for --untrained")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     parser.add_argument(
@@ -154,6 +160,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 allow_untrained=args.allow_untrained,
                 untrained=args.untrained,
                 seed=args.seed,
+                allow_unverified=args.allow_unverified,
             )
         except ModelLoadError as error:
             _LOG.error("%s", error)

@@ -2,7 +2,9 @@
 
 Checkpoints live at ``<checkpoint_dir>/<task>_defgoalnet.pt`` (goal),
 ``<task>_deformernet.pt`` (action) and ``<task>_dense_predictor.pt`` (grasp point) and are
-read with :func:`defgoal_sys.nets.checkpoint.load_checkpoint` (``weights_only=True``).
+read with :func:`defgoal_sys.nets.checkpoint.load_checkpoint` (``weights_only=True``); a
+file without a verifiable weights digest (schema version 1) is refused unless
+``allow_unverified=True`` (the CLI's ``--allow-unverified``).
 With ``allow_untrained=True`` a missing checkpoint is replaced by a real, randomly
 initialised network built from ``seed`` (bit-identical for equal seeds): tests and
 benchmarks use that; a served untrained model is logged as a warning.
@@ -26,6 +28,8 @@ CHECKPOINT_SUFFIXES = {
     SERVICE_ACTION: "deformernet",
     SERVICE_GRASP_POINT: "dense_predictor",
 }
+# Checkpoint kind (defgoal_sys.nets.checkpoint.MODEL_KINDS) of each service's model.
+CHECKPOINT_KINDS = dict(CHECKPOINT_SUFFIXES)
 # Arms per task: wrapping is bimanual, the retraction tasks use one arm.
 TASK_NUM_ARMS = {"retraction": 1, "wrapping": 2, "hand_retraction": 1}
 
@@ -61,6 +65,7 @@ def load_pipelines(
     allow_untrained: bool = False,
     untrained: bool = False,
     seed: int = 0,
+    allow_unverified: bool = False,
 ) -> dict[str, object]:
     """Builds the pipeline of each requested service.
 
@@ -72,6 +77,8 @@ def load_pipelines(
             checkpoint is missing, instead of failing.
         untrained: Always build randomly initialised networks (checkpoints ignored).
         seed: Initialisation seed of untrained networks (>= 0).
+        allow_unverified: Load schema-version-1 checkpoints (no weights digest, so a
+            tampered file goes unnoticed) with a warning instead of refusing them.
 
     Returns:
         Service name -> pipeline with the ``predict`` signature of that service.
@@ -99,7 +106,7 @@ def load_pipelines(
                 "%s/%s: serving an UNTRAINED network (seed %d) as requested", task, service, seed
             )
         elif path.is_file():
-            pipelines[service] = _from_checkpoint(service, path)
+            pipelines[service] = _from_checkpoint(service, path, allow_unverified)
             _LOG.info("%s/%s: loaded %s", task, service, path)
         elif allow_untrained:
             pipelines[service] = build_untrained(task, service, seed)
@@ -131,11 +138,18 @@ def _pipeline_classes() -> dict[str, type]:
     }
 
 
-def _from_checkpoint(service: str, path: Path) -> object:
+def _from_checkpoint(service: str, path: Path, allow_unverified: bool = False) -> object:
+    """The pipeline around the checkpoint's model (what ``<Pipeline>.from_checkpoint`` does,
+    with the ``allow_unverified`` choice passed to the loader)."""
+    from defgoal_sys.nets.checkpoint import load_checkpoint
+
     try:
-        return _pipeline_classes()[service].from_checkpoint(path)
+        model, _config, _extra = load_checkpoint(
+            path, CHECKPOINT_KINDS[service], allow_unverified=allow_unverified
+        )
     except ValueError as error:  # CheckpointError and ConfigError are ValueErrors
         raise ModelLoadError(f"{service}: invalid checkpoint {path}: {error}") from error
+    return _pipeline_classes()[service](model)
 
 
 def build_untrained(task: str, service: str, seed: int = 0) -> object:

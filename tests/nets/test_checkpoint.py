@@ -114,8 +114,12 @@ def test_wrong_schema_version_and_missing_keys(goal_checkpoint):
     _rewrite(path, schema_version=SCHEMA_VERSION, weights_sha256=None)
     with pytest.raises(CheckpointError, match=r"missing \['weights_sha256'\]"):
         load_checkpoint(path, "defgoalnet")
-    _rewrite(path, schema_version=1)  # version 1 had no digest: still readable
-    load_checkpoint(path, "defgoalnet")
+    _rewrite(path, schema_version=1)  # version 1 had no digest: only read when allowed
+    with pytest.raises(CheckpointError, match="schema version 1, whose weights cannot be verified"):
+        load_checkpoint(path, "defgoalnet")
+    with pytest.raises(CheckpointError, match="cannot be verified"):
+        read_checkpoint(path, "defgoalnet")
+    load_checkpoint(path, "defgoalnet", allow_unverified=True)
     _rewrite(path, schema_version=SCHEMA_VERSION, state_dict=None)
     with pytest.raises(CheckpointError, match=r"missing \['state_dict', 'weights_sha256'\]"):
         load_checkpoint(path, "defgoalnet")
