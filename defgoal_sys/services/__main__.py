@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -96,6 +97,31 @@ def _install_signal_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handle)
 
 
+def _print_event(line: dict[str, object]) -> bool:
+    """Prints one JSON event line to stdout; ``False`` if stdout is gone.
+
+    A reader that closed its end of the pipe (or a closed stdout) must not crash the service
+    or print a traceback: the line is dropped with a warning, and stdout is pointed at
+    ``/dev/null`` so that later prints and the interpreter's final flush stay silent.
+    """
+    try:
+        print(json.dumps(line), flush=True)
+        return True
+    except (BrokenPipeError, ValueError, OSError) as error:  # ValueError: stdout closed
+        _LOG.warning("could not print the %s line (stdout closed: %s)", line.get("event"), error)
+        _silence_stdout()
+        return False
+
+
+def _silence_stdout() -> None:
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):  # no usable stdout descriptor at all: replace the object
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - lives until the process exits
+
+
 def _announce(server: ServiceServer, config_summary: dict[str, object]) -> None:
     line = {
         "event": "ready",
@@ -109,7 +135,7 @@ def _announce(server: ServiceServer, config_summary: dict[str, object]) -> None:
         _LOG.info(
             "%s: key %s, listening on %s", service, key, ", ".join(config_summary["listen"]) or "-"
         )
-    print(json.dumps(line), flush=True)
+    _print_event(line)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -126,6 +152,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    # A closed stderr must not turn every log call into a printed "Logging error" traceback.
+    logging.raiseExceptions = False
     try:
         services = select_services(
             args.services, action_with_grasp_point=not args.without_grasp_point
@@ -171,7 +199,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result = {
         service: {"ok": value.ok, "errors": dict(value.errors)} for service, value in stats.items()
     }
-    print(json.dumps({"event": "stopped", "task": args.task, "stats": result}), flush=True)
+    _print_event({"event": "stopped", "task": args.task, "stats": result})
     return 0
 
 

@@ -208,3 +208,60 @@ def test_missing_checkpoint_exits_2(port: int, tmp_path: Path) -> None:
         f"expected a checkpoint at {empty / 'retraction_deformernet.pt'}"
         in (tmp_path / "missing.log").read_text()
     )
+
+
+def test_closed_stdout_gives_no_traceback(port: int, tmp_path: Path) -> None:
+    service = ServiceProcess(_goal_args(port), tmp_path / "closed_stdout.log")
+    try:
+        service.wait_ready()
+        service.process.stdout.close()  # the reader goes away: the "stopped" line has no pipe
+        service.process.send_signal(signal.SIGTERM)
+        status = service.process.wait(timeout=30)
+    finally:
+        service.stop()
+    log = (tmp_path / "closed_stdout.log").read_text()
+    assert status == 0, log
+    assert "could not print the stopped line (stdout closed" in log
+    assert "Traceback" not in log and "Exception ignored" not in log
+
+
+def test_closed_stderr_and_stdout_before_ready_give_clean_exit(port: int) -> None:
+    process = subprocess.Popen(
+        [sys.executable, "-m", "defgoal_sys.services", *_goal_args(port)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        process.stderr.close()  # every log line now meets a broken pipe
+        assert _read_json_line(process, START_TIMEOUT_S)["event"] == "ready"
+        process.send_signal(signal.SIGTERM)
+        assert _read_json_line(process, 30.0)["event"] == "stopped"
+        assert process.wait(timeout=30) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=30)
+    # Both closed before the ready line: the service still starts, serves and exits 0.
+    process = subprocess.Popen(
+        [sys.executable, "-m", "defgoal_sys.services", *_goal_args(port)],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        process.stdout.close()
+        process.stderr.close()
+        with GoalClient(
+            build_config("client", connect=[f"tcp/127.0.0.1:{port}"]), TASK, timeout=30.0
+        ) as client:
+            client.wait_until_available(timeout=START_TIMEOUT_S)
+            current = np.zeros((10, 3), np.float32)
+            assert client.predict(current, current).shape == (512, 3)
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=30) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=30)
