@@ -1,7 +1,8 @@
 """Clients of the defgoal Zenoh services (goal, action, grasp point).
 
 Construct a client once and call ``predict`` from any thread (a Drake LeafSystem's calc
-callback included); each call is one Zenoh query with its own request id::
+callback included); each call is one Zenoh query with its own request id, the session's
+Zenoh id as ``client_id`` and the call's timeout as ``timeout_ms``::
 
     with GoalClient(None, "retraction") as goal_client:      # opens services/zenoh_client.json5
         goal_W = goal_client.predict(current_W, context_W)    # (512, 3) float32, metres
@@ -11,7 +12,9 @@ Errors are all :class:`ClientError` subclasses:
 * :class:`ServiceUnavailableError`: no queryable answered (service not running, not
   reachable, or just died);
 * :class:`ServiceTimeoutError`: a service exists but no answer came within ``timeout``;
-* :class:`ServiceError`: the service answered with an error reply (``code``, ``message``);
+* :class:`ServiceError`: the service answered with an error reply (``code``, ``message``),
+  e.g. ``busy`` (its queue is full: try again later) or ``expired`` (it could not have
+  answered within the call's timeout, so it did not compute);
 * :class:`ProtocolError`: the reply itself violates the wire format.
 
 Bad inputs are rejected before anything is sent, with
@@ -42,7 +45,8 @@ from defgoal_sys.services.keys import (
     LIVELINESS_QUERY,
     check_task_and_service,
     liveliness_key,
-    parse_liveliness_key,
+    liveliness_query,
+    parse_liveliness_instance,
     service_key,
 )
 
@@ -89,10 +93,14 @@ class LiveService:
     Attributes:
         task: Task name, e.g. ``"retraction"``.
         service: ``"goal"``, ``"action"`` or ``"grasp_point"``.
+        instance: Zenoh session id of the serving process (``""`` if its token does not
+            say). Informational: two entries compare equal when task and service do, so
+            ``LiveService("retraction", "goal")`` matches any instance.
     """
 
     task: str
     service: str
+    instance: str = dataclasses.field(default="", compare=False)
 
     @property
     def key_expr(self) -> str:
@@ -118,17 +126,19 @@ def list_services(session: zenoh.Session, timeout: float = DEFAULT_TIMEOUT_S) ->
         timeout: Seconds to wait for liveliness replies.
 
     Returns:
-        Sorted, de-duplicated list (several instances of one service appear once).
+        One entry per running instance, sorted by task, service and instance: a service
+        served by two processes appears twice (with their ``instance`` ids), which is a
+        misconfiguration (each query is answered by both; see ``--allow-duplicate``).
     """
     timeout = _check_timeout(timeout)
-    found: set[LiveService] = set()
+    found: set[tuple[str, str, str]] = set()
     for reply in session.liveliness().get(LIVELINESS_QUERY, timeout=timeout):
         if reply.ok is None:
             continue
-        parsed = parse_liveliness_key(str(reply.ok.key_expr))
+        parsed = parse_liveliness_instance(str(reply.ok.key_expr))
         if parsed is not None:
-            found.add(LiveService(*parsed))
-    return sorted(found)
+            found.add(parsed)
+    return [LiveService(*entry) for entry in sorted(found)]
 
 
 def open_client_session(
@@ -173,6 +183,9 @@ class _ServiceClient:
                 "session_or_config: expected zenoh.Session, zenoh.Config, a json5 path or None, "
                 f"got {type(session_or_config).__name__}"
             )
+        # The service queues requests per client id and serves the ids in turn: one id per
+        # session (its Zenoh id), so all clients on one session share one fair share.
+        self.client_id = str(self._session.info.zid())
         self._request_ids = itertools.count()
         self._id_lock = threading.Lock()
         self._id_prefix = f"{self.service[:1]}{os.getpid():x}{id(self) & 0xFFFF:04x}"
@@ -200,7 +213,7 @@ class _ServiceClient:
 
     def is_available(self, timeout: float = DEFAULT_TIMEOUT_S) -> bool:
         """Whether this service's liveliness token is visible now."""
-        token = liveliness_key(self.task, self.service)
+        token = liveliness_query(self.task, self.service)
         replies = self._session.liveliness().get(token, timeout=_check_timeout(timeout))
         return any(reply.ok is not None for reply in replies)
 
@@ -255,7 +268,13 @@ class _ServiceClient:
         """Sends one request and returns the validated reply (see class docs for errors)."""
         timeout = self.default_timeout if timeout is None else _check_timeout(timeout)
         request_id = self._next_request_id()
-        payload = wire.encode_request(self.service, arrays, request_id)
+        payload = wire.encode_request(
+            self.service,
+            arrays,
+            request_id,
+            client_id=self.client_id,
+            timeout_ms=min(wire.MAX_TIMEOUT_MS, max(1, round(timeout * 1e3))),
+        )
         try:
             replies = self._session.get(
                 self.key, payload=payload, encoding=wire.ENCODING, timeout=timeout

@@ -6,8 +6,8 @@ Examples::
     python -m defgoal_sys.services goal action --task retraction --untrained  # + grasp_point
     python -m defgoal_sys.services action --task wrapping --listen tcp/127.0.0.1:7448
 
-Prints one JSON line ``{"event": "ready", ...}`` (endpoints and key expressions served)
-once every queryable and liveliness token is declared, and one ``{"event": "stopped", ...}``
+Prints one JSON line ``{"event": "ready", ...}`` (bound endpoints, exposure warnings, key
+expressions served) once every queryable and liveliness token is declared, and one ``{"event": "stopped", ...}``
 line with per-service counters after a clean shutdown on SIGINT or SIGTERM.
 """
 
@@ -25,10 +25,22 @@ from collections.abc import Sequence
 import zenoh
 
 from defgoal_sys.constants import TASKS
-from defgoal_sys.services.config import build_config, describe_config, parse_override
+from defgoal_sys.services.config import (
+    bound_endpoints,
+    build_config,
+    check_tls,
+    describe_config,
+    exposure_warnings,
+    parse_override,
+)
 from defgoal_sys.services.keys import SERVICES
 from defgoal_sys.services.models import DEFAULT_CHECKPOINT_DIR, ModelLoadError, load_pipelines
-from defgoal_sys.services.server import ServiceServer, select_services, serve_until
+from defgoal_sys.services.server import (
+    DuplicateServiceError,
+    ServiceServer,
+    select_services,
+    serve_until,
+)
 
 _LOG = logging.getLogger("defgoal_sys.services")
 
@@ -67,6 +79,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="load checkpoints without a weights digest (schema version 1), with a warning; "
         "refused by default because their weights cannot be verified",
+    )
+    parser.add_argument(
+        "--allow-duplicate",
+        action="store_true",
+        help="start even if another instance already serves the same task and service "
+        "(both would answer every request); warns instead of exiting with status 4",
     )
     parser.add_argument("--seed", type=int, default=0, help="initialisation seed for --untrained")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -122,19 +140,20 @@ def _silence_stdout() -> None:
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - lives until the process exits
 
 
-def _announce(server: ServiceServer, config_summary: dict[str, object]) -> None:
+def _announce(server: ServiceServer, config_summary: dict[str, object], bound: list[str]) -> None:
     line = {
         "event": "ready",
         "task": server.task,
-        "listen": config_summary["listen"],
+        "listen": bound,
+        "listen_configured": config_summary["listen"],
         "connect": config_summary["connect"],
+        "exposure": exposure_warnings(config_summary, bound),
+        "instance": server.instance,
         "keys": server.keys,
         "liveliness": server.liveliness_keys,
     }
     for service, key in server.keys.items():
-        _LOG.info(
-            "%s: key %s, listening on %s", service, key, ", ".join(config_summary["listen"]) or "-"
-        )
+        _LOG.info("%s: key %s, listening on %s", service, key, ", ".join(bound) or "-")
     _print_event(line)
 
 
@@ -146,7 +165,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     Returns:
         Process exit status: 0 after a clean shutdown, 2 on bad arguments, configuration or
-        checkpoints, 3 if the Zenoh session cannot be opened (e.g. port in use).
+        checkpoints, 3 if the Zenoh session cannot be opened (e.g. port in use), 4 if
+        another instance already serves one of the services (see ``--allow-duplicate``).
     """
     args = build_parser().parse_args(argv)
     logging.basicConfig(
@@ -165,6 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             connect=args.connect,
             overrides=dict(parse_override(text) for text in args.cfg),
         )
+        check_tls(config)
     except ValueError as error:  # ZenohConfigError is a ValueError
         _LOG.error("%s", error)
         return 2
@@ -177,6 +198,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         _LOG.error("cannot open Zenoh session (listen %s): %s", summary["listen"], error)
         return 3
     with session:
+        bound = bound_endpoints(summary["listen"])
+        for warning in exposure_warnings(summary, bound):
+            _LOG.warning("EXPOSED: %s", warning)
         import torch  # deferred: slow to import, and not needed to fail on bad arguments
 
         torch.set_num_threads(max(1, args.threads))
@@ -193,9 +217,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         except ModelLoadError as error:
             _LOG.error("%s", error)
             return 2
-        stats = serve_until(
-            session, args.task, models, stop, on_ready=lambda server: _announce(server, summary)
-        )
+        try:
+            stats = serve_until(
+                session,
+                args.task,
+                models,
+                stop,
+                on_ready=lambda server: _announce(server, summary, bound),
+                allow_duplicate=args.allow_duplicate,
+            )
+        except DuplicateServiceError as error:
+            _LOG.error("%s", error)
+            return 4
     result = {
         service: {"ok": value.ok, "errors": dict(value.errors)} for service, value in stats.items()
     }

@@ -52,6 +52,7 @@ MAX_HEADER_DEPTH = 8  # JSON nesting levels in the header; a valid header needs 
 MAX_HEADER_NUMBER_CHARS = 20  # characters of one JSON number (any u64 fits in 20 digits)
 MAX_ABS_COORDINATE_M = 10.0  # bound on |x|, |y|, |z| of every request coordinate, metres
 MAX_MESSAGE_CHARS = 300  # error messages (replies and log lines) are cut to this length
+MAX_TIMEOUT_MS = 3_600_000  # largest timeout_ms a request may carry (one hour)
 ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| entry and |det R - 1| for rotation arrays
 
 UNIT_METRE = "m"
@@ -65,6 +66,8 @@ _META_SCHEMA = "schema"
 _META_KIND = "kind"
 _META_REQUEST_ID = "request_id"
 _META_MODEL_TIME = "model_time_ns"
+_META_CLIENT_ID = "client_id"
+_META_TIMEOUT_MS = "timeout_ms"
 _META_UNIT_PREFIX = "unit."
 _META_EXTENSION_PREFIX = "x-"
 
@@ -87,6 +90,8 @@ ERROR_CODES = (
     "non_finite",  # NaN or inf in an array
     "out_of_range",  # a request coordinate beyond MAX_ABS_COORDINATE_M metres
     "bad_rotation",  # a rotation array is not orthonormal with det +1
+    "busy",  # the service's request queue is full (or the service is stopping)
+    "expired",  # the request's timeout_ms ran out before its computation could finish
     "model_error",  # the model raised or returned something invalid
     "internal_error",  # an unexpected server fault (logged server-side)
 )
@@ -267,7 +272,12 @@ def encode_message(
 
 
 def encode_request(
-    service: str, arrays: Mapping[str, object], request_id: str | None = None
+    service: str,
+    arrays: Mapping[str, object],
+    request_id: str | None = None,
+    *,
+    client_id: str | None = None,
+    timeout_ms: int | None = None,
 ) -> bytes:
     """Encodes a request for ``service`` (``goal``, ``action`` or ``grasp_point``).
 
@@ -275,6 +285,11 @@ def encode_request(
         service: Service name.
         arrays: Request arrays, see :data:`REQUEST_SPECS` (e.g. ``current_W (N, 3)``).
         request_id: Optional request id.
+        client_id: Optional id of the caller (same characters as ``request_id``); the
+            service queues requests per client id and serves the clients in turn.
+        timeout_ms: Optional milliseconds (1 to :data:`MAX_TIMEOUT_MS`) the caller will wait
+            from the moment the service receives the request; the service answers
+            ``expired`` instead of computing a result that would come too late.
 
     Returns:
         Message bytes.
@@ -283,7 +298,16 @@ def encode_request(
         WireError: If the arrays are invalid.
         ValueError: If ``service`` is unknown.
     """
-    return encode_message(_spec_for(REQUEST_SPECS, service), arrays, request_id=request_id)
+    extra = {}
+    if client_id is not None:
+        extra[_META_CLIENT_ID] = client_id
+    if timeout_ms is not None:
+        if isinstance(timeout_ms, bool) or not isinstance(timeout_ms, int):
+            raise WireError("bad_metadata", f"{_META_TIMEOUT_MS}: expected an int, got {timeout_ms!r}")
+        extra[_META_TIMEOUT_MS] = str(timeout_ms)
+    return encode_message(
+        _spec_for(REQUEST_SPECS, service), arrays, request_id=request_id, extra_metadata=extra
+    )
 
 
 def encode_reply(
@@ -564,13 +588,67 @@ def _check_metadata_entry(key: str, value: object, request_id: str | None) -> No
             raise WireError(
                 "bad_metadata", f"{key}: expected decimal digits, got {value!r}", request_id
             )
+    elif key == _META_CLIENT_ID:
+        if not _REQUEST_ID_PATTERN.match(value):
+            raise WireError(
+                "bad_metadata",
+                f"{key}: expected 1-{MAX_REQUEST_ID_CHARS} chars of [A-Za-z0-9._:-], got {value!r}",
+                request_id,
+            )
+    elif key == _META_TIMEOUT_MS:
+        if _timeout_ms(value) is None:
+            raise WireError(
+                "bad_metadata",
+                f"{key}: expected decimal milliseconds in [1, {MAX_TIMEOUT_MS}], got {value!r}",
+                request_id,
+            )
     elif not key.startswith(_META_EXTENSION_PREFIX):
         raise WireError(
             "bad_metadata",
             f"unknown metadata key {key!r}: expected schema, kind, request_id, unit.<array>, "
-            f"{_META_MODEL_TIME} or x-*",
+            f"{_META_CLIENT_ID}, {_META_TIMEOUT_MS}, {_META_MODEL_TIME} or x-*",
             request_id,
         )
+
+
+def _timeout_ms(value: object) -> int | None:
+    """``timeout_ms`` metadata as an int, or ``None`` unless 1-7 digits within range."""
+    if not isinstance(value, str) or not value.isdigit() or not value.isascii() or len(value) > 7:
+        return None
+    number = int(value)
+    return number if 1 <= number <= MAX_TIMEOUT_MS else None
+
+
+@dataclasses.dataclass(frozen=True)
+class Routing:
+    """What a service needs to queue a request, read from its header alone.
+
+    Attributes:
+        client_id: The ``client_id`` metadata, or ``None`` (absent or invalid).
+        timeout_ms: The ``timeout_ms`` metadata, or ``None`` (absent or invalid).
+    """
+
+    client_id: str | None = None
+    timeout_ms: int | None = None
+
+
+def peek_routing(payload: bytes) -> Routing:
+    """``client_id`` and ``timeout_ms`` of a request without validating the rest.
+
+    Cheap (the header only, at most :data:`MAX_HEADER_BYTES`) and never raises: a payload
+    that is not a readable message gives ``Routing()``; the full decode reports its fault.
+    """
+    try:
+        header, _start = _parse_header(payload)
+    except WireError:
+        return Routing()
+    metadata = header.get(_METADATA)
+    if not isinstance(metadata, dict):
+        return Routing()
+    client_id = metadata.get(_META_CLIENT_ID)
+    if not isinstance(client_id, str) or not _REQUEST_ID_PATTERN.match(client_id):
+        client_id = None
+    return Routing(client_id, _timeout_ms(metadata.get(_META_TIMEOUT_MS)))
 
 
 def _check_metadata(spec: MessageSpec, metadata: Mapping[str, str], request_id: str | None) -> None:

@@ -122,3 +122,57 @@ def test_client_session_opens_no_listener(port: int) -> None:
         links = client.info.links()
         assert links, "expected one link to the service"
         assert all(str(link.dst).endswith(f":{port}") for link in links)
+
+
+def test_exposure_warnings_name_every_way_beyond_loopback(tmp_path: Path) -> None:
+    from defgoal_sys.services.config import exposure_warnings
+
+    shipped = describe_config(build_config("service"))
+    assert exposure_warnings(shipped, shipped["listen"]) == []
+    for endpoint in ("tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/192.0.2.7:7447", "tls/[::]:0"):
+        summary = describe_config(build_config("service", listen=[endpoint]))
+        warnings = exposure_warnings(summary, summary["listen"])
+        assert len(warnings) == 1 and warnings[0].startswith(f"listening on {endpoint}"), warnings
+        assert "no authentication" in warnings[0]
+    for endpoint in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tcp/localhost:7447",
+                     "unixsock-stream/tmp/defgoal.sock"):
+        summary = describe_config(build_config("service", listen=[endpoint]))
+        assert exposure_warnings(summary, summary["listen"]) == [], endpoint
+    no_listen = tmp_path / "no_listen.json5"
+    no_listen.write_text('{ mode: "peer", scouting: { multicast: { enabled: false }, '
+                         'gossip: { enabled: false } } }')
+    summary = describe_config(build_config("service", config_file=no_listen))
+    assert summary["listen"] == ["tcp/[::]:0"] and summary["listen_configured"] is False
+    (warning,) = exposure_warnings(summary, summary["listen"])
+    assert "no listen endpoint configured: Zenoh's default" in warning
+    scouting = describe_config(
+        build_config("service", overrides={"scouting/multicast/enabled": "true"})
+    )
+    (warning,) = exposure_warnings(scouting, scouting["listen"])
+    assert warning.startswith("multicast scouting is on")
+
+
+def test_bound_endpoints_resolve_port_zero_to_the_real_port() -> None:
+    from defgoal_sys.services.config import bound_endpoints
+
+    with zenoh.open(build_config("service", listen=["tcp/127.0.0.1:0"])):
+        (bound,) = bound_endpoints(["tcp/127.0.0.1:0"])
+        port = int(bound.rsplit(":", 1)[1])
+        assert bound == f"tcp/127.0.0.1:{port}" and port > 0
+        assert _tcp_accepts("127.0.0.1", port)
+    assert bound_endpoints(["tcp/127.0.0.1:7447"], sockets=[]) == ["tcp/127.0.0.1:7447"]
+    pairs = [("[::]", 41000), ("0.0.0.0", 41001), ("127.0.0.1", 7447)]
+    assert bound_endpoints(["tcp/[::]:0", "tcp/0.0.0.0:0", "tcp/127.0.0.1:7447"], pairs) == [
+        "tcp/[::]:41000", "tcp/0.0.0.0:41001", "tcp/127.0.0.1:7447"
+    ]
+
+
+def test_tls_listener_without_key_is_refused_with_what_to_set(tmp_path: Path) -> None:
+    from defgoal_sys.services.config import check_tls
+
+    check_tls(build_config("service"))
+    with pytest.raises(ZenohConfigError, match="listen_private_key.*listen_certificate"):
+        check_tls(build_config("service", listen=["tls/127.0.0.1:7447"]))
+    with pytest.raises(ZenohConfigError, match="expected an existing file"):
+        check_tls(build_config("service", overrides={
+            "transport/link/tls/root_ca_certificate": f'"{tmp_path / "nope.pem"}"'}))

@@ -117,8 +117,9 @@ def test_kill_restart_and_clean_shutdown(
     processes.append(first)
     ready = first.wait_ready()
     assert ready["keys"] == {"goal": "defgoal/retraction/goal"}
-    assert ready["liveliness"] == {"goal": "defgoal/@live/retraction/goal"}
+    assert ready["liveliness"] == {"goal": f"defgoal/@live/retraction/goal/{ready['instance']}"}
     assert ready["listen"] == [f"tcp/127.0.0.1:{port}"]
+    assert ready["exposure"] == []
 
     with GoalClient(
         build_config("client", connect=[f"tcp/127.0.0.1:{port}"]), TASK, timeout=30.0
@@ -265,3 +266,71 @@ def test_closed_stderr_and_stdout_before_ready_give_clean_exit(port: int) -> Non
         if process.poll() is None:
             process.kill()
             process.wait(timeout=30)
+
+
+def test_default_listener_is_reported_with_its_bound_port_and_warned(tmp_path: Path) -> None:
+    config = tmp_path / "no_listen.json5"  # no listen entry: Zenoh's default tcp/[::]:0
+    config.write_text(
+        '{ mode: "peer", scouting: { multicast: { enabled: false }, gossip: { enabled: false } } }'
+    )
+    service = ServiceProcess(
+        ["goal", "--task", TASK, "--untrained", "--config", str(config)], tmp_path / "exposed.log"
+    )
+    try:
+        ready = service.wait_ready()
+        (bound,) = ready["listen"]
+        assert ready["listen_configured"] == ["tcp/[::]:0"]
+        port = int(bound.rsplit(":", 1)[1])
+        assert bound == f"tcp/[::]:{port}" and port > 0
+        (warning,) = ready["exposure"]
+        assert warning.startswith(f"listening on {bound} (no listen endpoint configured")
+        with GoalClient(
+            build_config("client", connect=[f"tcp/[::1]:{port}"]), TASK, timeout=30.0
+        ) as client:
+            client.wait_until_available(timeout=30.0)
+            assert client.predict(np.zeros((5, 3), np.float32), np.zeros((5, 3), np.float32)).shape == (512, 3)
+    finally:
+        service.stop(signal.SIGTERM)
+    assert f"EXPOSED: listening on {bound}" in (tmp_path / "exposed.log").read_text()
+
+
+def test_tls_listener_without_certificates_exits_2_saying_what_to_set(tmp_path: Path) -> None:
+    service = ServiceProcess(
+        ["goal", "--task", TASK, "--untrained", "--listen", "tls/127.0.0.1:0"], tmp_path / "tls.log"
+    )
+    assert service.process.wait(timeout=120) == 2
+    service.stop()
+    log = (tmp_path / "tls.log").read_text()
+    assert "transport/link/tls/listen_private_key" in log and "Traceback" not in log
+
+
+def test_second_instance_of_a_service_refuses_to_start_unless_allowed(
+    tmp_path: Path, processes: list[ServiceProcess], new_port: object
+) -> None:
+    first_port, second_port, third_port = new_port(), new_port(), new_port()
+    first = ServiceProcess(_goal_args(first_port), tmp_path / "first.log")
+    processes.append(first)
+    first_ready = first.wait_ready()
+    connect = ["--connect", f"tcp/127.0.0.1:{first_port}"]
+    second = ServiceProcess([*_goal_args(second_port), *connect], tmp_path / "second.log")
+    processes.append(second)
+    assert second.process.wait(timeout=120) == 4
+    log = (tmp_path / "second.log").read_text()
+    assert (
+        f"defgoal/retraction/goal is already served by instance(s) {first_ready['instance']}" in log
+    )
+    assert "--allow-duplicate" in log
+    third = ServiceProcess(
+        [*_goal_args(third_port), *connect, "--allow-duplicate"], tmp_path / "third.log"
+    )
+    processes.append(third)
+    third_ready = third.wait_ready()
+    assert "DUPLICATE (allowed)" in (tmp_path / "third.log").read_text()
+    endpoints = [f"tcp/127.0.0.1:{first_port}", f"tcp/127.0.0.1:{third_port}"]
+    with zenoh.open(build_config("client", connect=endpoints)) as session:
+        deadline = time.monotonic() + 10.0
+        while len(list_services(session, timeout=0.5)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        live = list_services(session, timeout=0.5)
+    assert [(entry.task, entry.service) for entry in live] == [(TASK, "goal")] * 2
+    assert {entry.instance for entry in live} == {first_ready["instance"], third_ready["instance"]}
