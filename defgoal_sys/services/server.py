@@ -15,10 +15,10 @@ session. Per service it declares
 The queryable's callback (a Zenoh thread) only timestamps each query, reads ``client_id``
 and ``timeout_ms`` from its header and puts it in a bounded :class:`FairQueue`: one FIFO
 per client id, served round-robin, so one client's backlog cannot starve another; a full
-queue answers ``busy`` at once. One worker thread per service takes the requests in turn,
-answers ``expired`` (without computing) those whose ``timeout_ms`` would run out before a
-computation finished, and computes the rest one at a time (no concurrent use of a torch
-module). Every request gets exactly one reply: the result, or a ``reply_err`` with the
+queue answers ``busy`` at once. :data:`WORKERS` worker threads per service take the
+requests in turn, answer ``expired`` (without computing) those whose ``timeout_ms`` would
+run out before a computation finished, and compute the rest; one client has at most one
+request in computation, so a client's large requests cannot hold every worker. Every request gets exactly one reply: the result, or a ``reply_err`` with the
 JSON body of :func:`defgoal_sys.services.wire.error_payload`.
 """
 
@@ -60,6 +60,11 @@ QUEUE_CAPACITY = 64  # requests queued per service, all clients together
 QUEUE_PER_CLIENT = 32  # requests queued per service and client id
 QUEUE_MAX_BYTES = 64 * 1024 * 1024  # payload bytes queued per service
 ANONYMOUS = "-"  # queue of the requests that carry no client_id
+# Worker threads per service. Each client has at most one request in computation, so a
+# second worker serves other clients while one client's large request runs (torch
+# inference of an eval-mode module from two threads is safe; the pipelines keep no state
+# between calls).
+WORKERS = 2
 # A request with timeout_ms is computed only if now + DEADLINE_MARGIN * (recent computation
 # time) is within its deadline; otherwise it is answered "expired" without computing.
 DEADLINE_MARGIN = 1.25
@@ -323,6 +328,7 @@ class FairQueue:
         self._size = 0
         self._bytes = 0
         self._closed = False
+        self._active: set[str] = set()  # clients with a request being computed
         self._condition = threading.Condition()
 
     def __len__(self) -> int:
@@ -367,18 +373,31 @@ class FairQueue:
             return pushed_out
 
     def get(self) -> PendingRequest | None:
-        """The next request in round-robin order, waiting for one; ``None`` once closed."""
+        """The next request in round-robin order, waiting for one; ``None`` once closed.
+
+        A client whose previous request is still being computed (not yet :meth:`done`) is
+        skipped, so one client never holds more than one worker."""
         with self._condition:
-            while not self._queues and not self._closed:
+            while True:
+                client = next((name for name in self._queues if name not in self._active), None)
+                if client is not None:
+                    break
+                if self._closed:
+                    return None
                 self._condition.wait()
-            if not self._queues:
-                return None
-            client, queue = next(iter(self._queues.items()))
+            queue = self._queues[client]
             item = queue.popleft()
             if queue:
                 self._queues.move_to_end(client)
             self._forget(client, item)
+            self._active.add(client)
             return item
+
+    def done(self, item: PendingRequest) -> None:
+        """Marks ``item`` (from :meth:`get`) answered: its client may be served again."""
+        with self._condition:
+            self._active.discard(item.client)
+            self._condition.notify_all()
 
     def close(self) -> list[PendingRequest]:
         """Stops accepting requests and wakes the worker; returns what was still queued."""
@@ -408,6 +427,7 @@ class _Endpoint:
         compute: Compute,
         *,
         queue: FairQueue | None = None,
+        workers: int = WORKERS,
     ) -> None:
         self.service = service
         self.key = service_key(task, service)
@@ -418,8 +438,13 @@ class _Endpoint:
         self._rejections = RateLimitedLog(_LOG)
         self._queue = FairQueue() if queue is None else queue
         self._compute_s = 0.0  # moving average of one request's decode + model + encode time
-        self._thread = threading.Thread(target=self._run, name=f"defgoal-{service}", daemon=True)
-        self._thread.start()
+        self._stats_lock = threading.Lock()
+        self._threads = [
+            threading.Thread(target=self._run, name=f"defgoal-{service}-{index}", daemon=True)
+            for index in range(workers)
+        ]
+        for thread in self._threads:
+            thread.start()
         # The callback only timestamps, peeks at the header and queues (or refuses) the
         # query, so Zenoh's threads never wait for a model.
         self._queryable = session.declare_queryable(
@@ -434,9 +459,11 @@ class _Endpoint:
         self._queryable.undeclare()
         for item in self._queue.close():
             self._refuse(item, "the service is stopping")
-        self._thread.join(join_timeout_s)
+        deadline = time.monotonic() + join_timeout_s
+        for thread in self._threads:
+            thread.join(max(0.0, deadline - time.monotonic()))
         self._rejections.flush()
-        if self._thread.is_alive():
+        if any(thread.is_alive() for thread in self._threads):
             _LOG.warning(
                 "%s worker still busy after %.1f s; leaving it (daemon)", self.key, join_timeout_s
             )
@@ -472,8 +499,11 @@ class _Endpoint:
 
     def _run(self) -> None:
         while (item := self._queue.get()) is not None:
-            with item.query:
-                self._answer_guarded(item)
+            try:
+                with item.query:
+                    self._answer_guarded(item)
+            finally:
+                self._queue.done(item)
 
     def _answer_guarded(self, item: PendingRequest) -> None:
         """Answers one query; no exception escapes, so the worker thread never dies."""
@@ -545,7 +575,8 @@ class _Endpoint:
             elapsed_s if not self._compute_s else 0.7 * self._compute_s + 0.3 * elapsed_s
         )
         query.reply(self.key, reply, encoding=wire.ENCODING)
-        self.stats.ok += 1
+        with self._stats_lock:
+            self.stats.ok += 1
         _LOG.debug(
             "%s: answered %s in %.2f ms (model)", self.key, request.request_id, model_time_ns / 1e6
         )
@@ -569,7 +600,8 @@ class _Endpoint:
         *,
         log: bool = True,
     ) -> None:
-        self.stats.errors[code] += 1
+        with self._stats_lock:
+            self.stats.errors[code] += 1
         if log:
             self._rejections.log(
                 logging.INFO, "%s: rejected request (%s): %s", self.key, code, wire.shorten(message)
@@ -621,6 +653,7 @@ class ServiceServer:
         queue_capacity: Requests queued per service (:class:`FairQueue`).
         queue_per_client: Requests queued per service and client id.
         queue_max_bytes: Payload bytes queued per service.
+        workers: Worker threads per service (a client's requests run one at a time).
 
     Raises:
         ValueError: On an unknown task or service, or no services at all.
@@ -638,6 +671,7 @@ class ServiceServer:
         queue_capacity: int = QUEUE_CAPACITY,
         queue_per_client: int = QUEUE_PER_CLIENT,
         queue_max_bytes: int = QUEUE_MAX_BYTES,
+        workers: int = WORKERS,
     ) -> None:
         if not models:
             raise ValueError(f"models: expected at least one of {SERVICES}, got none")
@@ -653,6 +687,7 @@ class ServiceServer:
         self._allow_duplicate = allow_duplicate
         self._duplicate_probe_s = duplicate_probe_s
         self._queue_bounds = (queue_capacity, queue_per_client, queue_max_bytes)
+        self._workers = workers
         self._endpoints: list[_Endpoint] = []
 
     @property
@@ -706,7 +741,12 @@ class ServiceServer:
             _LOG.warning("DUPLICATE (allowed): %s", str(error).split("; two instances")[0])
         for service, compute in self._computes.items():
             endpoint = _Endpoint(
-                self.session, self.task, service, compute, queue=FairQueue(*self._queue_bounds)
+                self.session,
+                self.task,
+                service,
+                compute,
+                queue=FairQueue(*self._queue_bounds),
+                workers=self._workers,
             )
             self._endpoints.append(endpoint)
             _LOG.info(

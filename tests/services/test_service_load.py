@@ -55,8 +55,18 @@ def test_fair_queue_round_robin_bounds_and_push_out() -> None:
     # Now a 2, b 2: a further b request is refused (no client is busier by two).
     refused = queue.put(items["b"][2])
     assert refused[0][0] is items["b"][2] and "the queue is full" in refused[0][1]
-    order = [queue.get() for _ in range(4)]
+    order = []
+    for _ in range(4):
+        order.append(queue.get())
+        queue.done(order[-1])
     assert order == [items["a"][0], items["b"][0], items["a"][1], items["b"][1]]
+    # A client with a request in computation is skipped: it never holds two workers.
+    for item in (_pending("a"), _pending("a"), _pending("b")):
+        queue.put(item)
+    first = queue.get()
+    assert first.client == "a" and queue.get().client == "b"
+    queue.done(first)
+    assert queue.get().client == "a"
     small = FairQueue(capacity=10, per_client=10, max_bytes=25)
     assert small.put(_pending("a")) == [] and small.put(_pending("a")) == []
     assert "bytes" in small.put(_pending("a"))[0][1]
