@@ -1,6 +1,7 @@
-"""Every kind of bad request, sent over a real loopback Zenoh session to the real services,
-gets an error reply whose JSON names the problem, and the next valid request still
-succeeds. Model failures and time-outs are reported, never crash the service."""
+"""Every kind of bad request, sent over a real loopback Zenoh session to each of the real
+services (goal, action, grasp_point), gets an error reply whose JSON names the problem, and
+the next valid request still succeeds. Model failures and unexpected faults are reported,
+never crash the service."""
 
 from __future__ import annotations
 
@@ -12,148 +13,108 @@ import pytest
 import zenoh
 from safetensors.numpy import save as safetensors_save
 
-from defgoal_sys.client import GoalClient, ServiceError, ServiceTimeoutError
+from defgoal_sys.client import ActionClient, GoalClient, GraspClient, ServiceError, ServiceTimeoutError
+from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT
 from defgoal_sys.services import wire
+from defgoal_sys.services.keys import SERVICES, service_key
 from defgoal_sys.services.server import ServiceServer
 
 TASK = "retraction"
-GOAL_KEY = "defgoal/retraction/goal"
-GOAL_META = {
-    "schema": "defgoal/v1",
-    "kind": "goal_request",
-    "unit.current_W": "m",
-    "unit.context_W": "m",
+GOAL_KEY = service_key(TASK, SERVICE_GOAL)
+# A request kind each service does not take (for ``bad_kind``).
+FOREIGN_KIND = {
+    SERVICE_GOAL: "grasp_point_request",
+    SERVICE_ACTION: "goal_request",
+    SERVICE_GRASP_POINT: "action_request",
 }
+# The client fixture (tests/services/conftest.py) of each service.
+CLIENT_FIXTURES = {
+    SERVICE_GOAL: "goal_client",
+    SERVICE_ACTION: "action_client",
+    SERVICE_GRASP_POINT: "grasp_client",
+}
+CLIENT_CLASSES = {SERVICE_GOAL: GoalClient, SERVICE_ACTION: ActionClient, SERVICE_GRASP_POINT: GraspClient}
+# Codes the request table below cannot produce: the model's failures (their own tests)
+# and ``bad_rotation``, which only a reply can carry (an action model's invalid rotation
+# is answered as ``model_error`` naming it).
+NOT_FROM_REQUESTS = {"model_error", "internal_error", "bad_rotation"}
 
 
-def _small() -> dict[str, np.ndarray]:
+def _small(service: str = SERVICE_GOAL) -> dict[str, np.ndarray]:
+    """A valid request of ``service``: 40-point current cloud, 30-point second cloud and,
+    for the action service, one manipulation point (the 1-arm retraction model)."""
     rng = np.random.default_rng(3)
-    return {
-        "current_W": rng.uniform(-0.05, 0.05, size=(40, 3)).astype(np.float32),
-        "context_W": rng.uniform(-0.05, 0.05, size=(30, 3)).astype(np.float32),
-    }
+    current = rng.uniform(-0.05, 0.05, size=(40, 3)).astype(np.float32)
+    other = rng.uniform(-0.05, 0.05, size=(30, 3)).astype(np.float32)
+    arrays = {}
+    for spec in wire.REQUEST_SPECS[service].arrays:
+        if spec.rows_label == "A":
+            arrays[spec.name] = current[:1].copy()
+        else:
+            arrays[spec.name] = current if spec.name == "current_W" else other
+    return arrays
 
 
-def _save(arrays: dict[str, np.ndarray], **metadata: str) -> bytes:
-    return safetensors_save(arrays, metadata={**GOAL_META, **metadata})
+def _metadata(service: str) -> dict[str, str]:
+    spec = wire.REQUEST_SPECS[service]
+    return {"schema": wire.SCHEMA, "kind": spec.kind, **{f"unit.{a.name}": a.unit for a in spec.arrays}}
 
 
-def _goal_cases() -> list[tuple[str, str, bytes | None, str | None, str, str]]:
+def _save(service: str, arrays: dict[str, np.ndarray], **metadata: str) -> bytes:
+    """``arrays`` in safetensors framing with ``service``'s request metadata, bypassing the
+    encoder's checks (so any defect reaches the server)."""
+    return safetensors_save(arrays, metadata={**_metadata(service), **metadata})
+
+
+def _cases(service: str) -> list[tuple[str, str, bytes | None, str | None, str, str]]:
     """(id, key, payload, encoding, expected code, text the message must contain)."""
-    good = _small()
-    valid = wire.encode_request("goal", good, request_id="ok-1")
-    nan = {**good, "current_W": good["current_W"].copy()}
-    nan["current_W"][3, 1] = np.nan
-    inf = {**good, "context_W": good["context_W"].copy()}
-    inf["context_W"][0, 2] = -np.inf
+    key = service_key(TASK, service)
+    good = _small(service)
+    first, second = wire.REQUEST_SPECS[service].arrays[:2]
+    last = wire.REQUEST_SPECS[service].arrays[-1].name
+    valid = wire.encode_request(service, good, request_id="ok-1")
+    nan = {**good, first.name: good[first.name].copy()}
+    nan[first.name][3, 1] = np.nan
+    inf = {**good, second.name: good[second.name].copy()}
+    inf[second.name][0, 2] = -np.inf
     enc = wire.ENCODING
-    return [
-        (
-            "extra_chunk",
-            GOAL_KEY + "/extra",
-            valid,
-            enc,
-            "bad_key",
-            "defgoal/retraction/goal/extra",
-        ),
-        (
-            "wildcard_tail",
-            "defgoal/retraction/goal/*",
-            valid,
-            enc,
-            "bad_key",
-            "'defgoal/retraction/goal/*'",
-        ),
-        ("no_payload", GOAL_KEY, None, None, "no_payload", "got none"),
-        ("empty_payload", GOAL_KEY, b"", enc, "no_payload", "got none"),
-        ("truncated", GOAL_KEY, valid[:-7], enc, "truncated", "data bytes"),
-        ("garbage", GOAL_KEY, bytes(range(256)) * 3, enc, "malformed", "header length"),
-        (
-            "float64",
-            GOAL_KEY,
-            _save({k: v.astype(np.float64) for k, v in good.items()}),
-            enc,
-            "bad_dtype",
-            "F64",
-        ),
-        (
-            "int64",
-            GOAL_KEY,
-            _save({**good, "context_W": good["context_W"].astype(np.int64)}),
-            enc,
-            "bad_dtype",
-            "I64",
-        ),
-        (
-            "shape",
-            GOAL_KEY,
-            _save({**good, "current_W": np.zeros((40, 2), np.float32)}),
-            enc,
-            "bad_shape",
-            "(N, 3)",
-        ),
-        (
-            "n_zero",
-            GOAL_KEY,
-            _save({**good, "current_W": np.zeros((0, 3), np.float32)}),
-            enc,
-            "bad_count",
-            "got 0",
-        ),
-        (
-            "m_too_big",
-            GOAL_KEY,
-            _save({**good, "context_W": np.zeros((100_001, 3), np.float32)}),
-            enc,
-            "bad_count",
-            "context_W: expected 1 <= M <= 100000 rows, got 100001",
-        ),
-        ("nan", GOAL_KEY, _save(nan), enc, "non_finite", "current_W"),
-        ("inf", GOAL_KEY, _save(inf), enc, "non_finite", "context_W"),
-        (
-            "missing",
-            GOAL_KEY,
-            _save({"current_W": good["current_W"]}),
-            enc,
-            "missing_array",
-            "context_W",
-        ),
-        (
-            "unknown",
-            GOAL_KEY,
-            _save({**good, "colour": np.zeros((40, 3), np.float32)}, **{"unit.colour": "1"}),
-            enc,
-            "unknown_array",
-            "colour",
-        ),
-        ("oversize", GOAL_KEY, b"\0" * (wire.MAX_PAYLOAD_BYTES + 16), enc, "oversize", "4194304"),
-        ("schema_v0", GOAL_KEY, _save(good, schema="defgoal/v0"), enc, "bad_schema", "defgoal/v0"),
-        (
-            "kind",
-            GOAL_KEY,
-            _save(good, kind="grasp_point_request"),
-            enc,
-            "bad_kind",
-            "grasp_point_request",
-        ),
-        (
-            "units",
-            GOAL_KEY,
-            _save(good, **{"unit.context_W": "mm"}),
-            enc,
-            "bad_units",
-            "unit.context_W",
-        ),
-        ("encoding", GOAL_KEY, valid, "application/json", "bad_encoding", "application/json"),
-        (
-            "request_id",
-            GOAL_KEY,
-            _save(good, request_id="no spaces allowed"),
-            enc,
-            "bad_metadata",
-            "request_id",
-        ),
+    cases = [
+        ("extra_chunk", key + "/extra", valid, enc, "bad_key", key + "/extra"),
+        ("wildcard_tail", key + "/*", valid, enc, "bad_key", f"'{key}/*'"),
+        ("no_payload", key, None, None, "no_payload", "got none"),
+        ("empty_payload", key, b"", enc, "no_payload", "got none"),
+        ("truncated", key, valid[:-7], enc, "truncated", "data bytes"),
+        ("garbage", key, bytes(range(256)) * 3, enc, "malformed", "header length"),
+        ("float64", key, _save(service, {k: v.astype(np.float64) for k, v in good.items()}), enc,
+         "bad_dtype", "F64"),
+        ("int64", key, _save(service, {**good, last: good[last].astype(np.int64)}), enc, "bad_dtype",
+         f"{last}: expected dtype 'F32'"),
+        ("shape", key, _save(service, {**good, first.name: np.zeros((40, 2), np.float32)}), enc,
+         "bad_shape", f"{first.name}: expected shape (N, 3)"),
+        ("n_zero", key, _save(service, {**good, first.name: np.zeros((0, 3), np.float32)}), enc,
+         "bad_count", "got 0"),
+        ("too_many_points", key, _save(service, {**good, second.name: np.zeros((100_001, 3), np.float32)}),
+         enc, "bad_count", f"{second.name}: expected 1 <= {second.rows_label} <= 100000 rows, got 100001"),
+        ("nan", key, _save(service, nan), enc, "non_finite", first.name),
+        ("inf", key, _save(service, inf), enc, "non_finite", second.name),
+        ("missing", key, _save(service, {first.name: good[first.name]}), enc, "missing_array",
+         f"missing {[name for name in good if name != first.name]}"),
+        ("unknown", key, _save(service, {**good, "colour": np.zeros((40, 3), np.float32)},
+                               **{"unit.colour": "1"}), enc, "unknown_array", "colour"),
+        ("oversize", key, b"\0" * (wire.MAX_PAYLOAD_BYTES + 16), enc, "oversize", "4194304"),
+        ("schema_v0", key, _save(service, good, schema="defgoal/v0"), enc, "bad_schema", "defgoal/v0"),
+        ("kind", key, _save(service, good, kind=FOREIGN_KIND[service]), enc, "bad_kind",
+         f"expected kind {wire.REQUEST_SPECS[service].kind!r}, got {FOREIGN_KIND[service]!r}"),
+        ("units", key, _save(service, good, **{f"unit.{second.name}": "mm"}), enc, "bad_units",
+         f"unit.{second.name}: expected 'm', got 'mm'"),
+        ("encoding", key, valid, "application/json", "bad_encoding", "application/json"),
+        ("request_id", key, _save(service, good, request_id="no spaces allowed"), enc, "bad_metadata",
+         "request_id"),
     ]
+    if service == SERVICE_ACTION:  # three manipulation points: more arms than any task has
+        cases.append(("three_arms", key, _save(service, {**good, "p_manip_W": np.zeros((3, 3), np.float32)}),
+                      enc, "bad_count", "p_manip_W: expected 1 <= A <= 2 rows, got 3"))
+    return cases
 
 
 def _ask(
@@ -171,37 +132,53 @@ def _error_body(reply: zenoh.Reply) -> dict:
     return json.loads(reply.err.payload.to_bytes().decode("utf-8"))
 
 
-CASES = _goal_cases()
+def _outputs(got: object) -> list[np.ndarray]:
+    """A client's or pipeline's answer as a list of float32 arrays (the wire carries
+    float32; the action and grasp pipelines compute in float64)."""
+    return [np.asarray(value).astype(np.float32) for value in (got if isinstance(got, tuple) else [got])]
+
+
+CASES = [(service, *case) for service in SERVICES for case in _cases(service)]
+
+
+def test_the_request_table_covers_every_error_code_on_every_service() -> None:
+    for service in SERVICES:
+        codes = {case[4] for case in _cases(service)}
+        assert codes | NOT_FROM_REQUESTS == set(wire.ERROR_CODES), service
+        assert not codes & NOT_FROM_REQUESTS
 
 
 @pytest.mark.parametrize(
-    ("key", "payload", "encoding", "code", "needle"),
-    [c[1:] for c in CASES],
-    ids=[c[0] for c in CASES],
+    ("service", "key", "payload", "encoding", "code", "needle"),
+    [(c[0], *c[2:]) for c in CASES],
+    ids=[f"{c[0]}-{c[1]}" for c in CASES],
 )
-def test_bad_goal_request_gets_error_then_service_still_works(
+def test_bad_request_gets_error_then_service_still_works(
+    request: pytest.FixtureRequest,
     client_session: zenoh.Session,
-    goal_client: GoalClient,
     server: ServiceServer,
     pipelines: dict,
+    service: str,
     key: str,
     payload: bytes | None,
     encoding: str | None,
     code: str,
     needle: str,
 ) -> None:
+    client = request.getfixturevalue(CLIENT_FIXTURES[service])
     replies = _ask(client_session, key, payload, encoding)
     assert len(replies) == 1, f"expected exactly one reply, got {len(replies)}"
     body = _error_body(replies[0])
     assert body["error"] == code, body
     assert needle in body["message"], body
     assert body["schema"] == "defgoal/v1"
-    assert server.stats["goal"].errors[code] == 1
-    good = _small()
-    assert np.array_equal(
-        goal_client.predict(**{"current": good["current_W"], "context": good["context_W"]}),
-        pipelines["goal"].predict(good["current_W"], good["context_W"]),
-    )
+    # The addressed service answered (and counted) it; the other two saw nothing.
+    for name, stats in server.stats.items():
+        assert dict(stats.errors) == ({code: 1} if name == service else {}), (name, stats)
+    good = _small(service)
+    served = _outputs(client.predict(*good.values()))
+    expected = _outputs(pipelines[service].predict(*good.values()))
+    assert len(served) == len(expected) and all(map(np.array_equal, served, expected))
 
 
 def test_wildcard_reaches_every_service_and_each_refuses(
@@ -218,9 +195,8 @@ def test_wildcard_reaches_every_service_and_each_refuses(
 
 def test_error_keeps_request_id(client_session: zenoh.Session, goal_client: GoalClient) -> None:
     good = _small()
-    payload = _save(
-        {**good, "current_W": good["current_W"].astype(np.float64)}, request_id="trace-7"
-    )
+    payload = _save(SERVICE_GOAL, {**good, "current_W": good["current_W"].astype(np.float64)},
+                    request_id="trace-7")
     body = _error_body(_ask(client_session, GOAL_KEY, payload, wire.ENCODING)[0])
     assert body["request_id"] == "trace-7"
     assert body["message"] == "current_W: expected dtype 'F32' (float32 little-endian), got 'F64'"
@@ -238,12 +214,6 @@ def test_action_arm_count_must_match_model(
     body = _error_body(_ask(client_session, "defgoal/retraction/action", payload, wire.ENCODING)[0])
     assert body["error"] == "bad_shape"
     assert "expected (1, 3)" in body["message"] and "(2, 3)" in body["message"]
-    # A goal request sent to the action key is the wrong kind.
-    goal_payload = wire.encode_request("goal", _small())
-    body = _error_body(
-        _ask(client_session, "defgoal/retraction/action", goal_payload, wire.ENCODING)[0]
-    )
-    assert body["error"] == "bad_kind" and "got 'goal_request'" in body["message"]
 
 
 def test_client_raises_service_error_with_code(
@@ -263,46 +233,73 @@ def test_client_raises_service_error_with_code(
         goal_client.predict(np.zeros(3, np.float32), good["context_W"])
 
 
-class _FailingGoalModel:
-    """A goal model whose inference fails the way a broken network would (the service's
+class _Unexpected(Exception):
+    """A fault outside the model exceptions the service expects (a bug, not bad numerics)."""
+
+
+_ROTATION_SCALED = 2.0 * np.eye(3, dtype=np.float32)[None]  # not a rotation: |det R - 1| = 7
+# Per service: what a scripted model returns call after call (an exception is raised), the
+# text each error reply must contain, and the final valid output. Exceptions the service
+# expects become ``model_error``, any other one ``internal_error``.
+MODEL_SCRIPTS = {
+    SERVICE_GOAL: (
+        [RuntimeError("CUDA out of memory (simulated)"), np.zeros((17, 3), np.float32),
+         np.zeros((512, 3), np.int32), _Unexpected("a bug")],
+        ["RuntimeError: CUDA out of memory (simulated)", "goal_W: expected 512 <= 512 <= 512 rows, got 17",
+         "goal_W: expected a float32/float64 numpy array from the model, got int32", "_Unexpected: a bug"],
+        np.full((512, 3), 0.25, np.float32),
+    ),
+    SERVICE_ACTION: (
+        [ValueError("bad pose (simulated)"), (np.zeros((1, 3), np.float32), _ROTATION_SCALED),
+         (np.zeros((1, 3), np.int32), np.eye(3, dtype=np.float32)[None]), _Unexpected("a bug")],
+        ["ValueError: bad pose (simulated)", "bad_rotation: delta_R_W: expected rotation matrices",
+         "delta_p_W: expected a float32/float64 numpy array from the model, got int32", "_Unexpected: a bug"],
+        (np.full((1, 3), 0.001), np.eye(3)[None]),
+    ),
+    SERVICE_GRASP_POINT: (
+        [IndexError("index 700 is out of bounds (simulated)"), np.zeros((3, 3)), np.zeros((1, 3), np.int32),
+         _Unexpected("a bug")],
+        ["IndexError: index 700 is out of bounds (simulated)", "p_grasp_W: expected 1 <= A <= 2 rows, got 3",
+         "p_grasp_W: expected a float32/float64 numpy array from the model, got int32", "_Unexpected: a bug"],
+        np.full((1, 3), 0.02),
+    ),
+}
+
+
+class _ScriptedModel:
+    """A model that fails the way a broken network would, then answers (the service's
     error path is under test here, not the network)."""
 
-    def __init__(self) -> None:
-        self.calls = 0
+    def __init__(self, outputs: list[object], final: object) -> None:
+        self.outputs = list(outputs)
+        self.final = final
 
-    def predict(self, current_W: np.ndarray, context_W: np.ndarray) -> np.ndarray:
-        self.calls += 1
-        if self.calls == 1:
-            raise RuntimeError("CUDA out of memory (simulated)")
-        if self.calls == 2:
-            return np.zeros((17, 3), np.float32)  # wrong number of goal points
-        if self.calls == 3:
-            return np.zeros((512, 3), np.int32)
-        return np.full((512, 3), 0.25, np.float32)
+    def predict(self, *inputs: np.ndarray) -> object:
+        output = self.outputs.pop(0) if self.outputs else self.final
+        if isinstance(output, BaseException):
+            raise output
+        return output
 
 
-def test_model_failures_become_model_error_replies(
-    service_session: zenoh.Session, client_session: zenoh.Session
+@pytest.mark.parametrize("service", SERVICES)
+def test_model_failures_become_error_replies_and_the_service_goes_on(
+    service_session: zenoh.Session, client_session: zenoh.Session, service: str
 ) -> None:
-    model = _FailingGoalModel()
-    with ServiceServer(service_session, TASK, {"goal": model}) as server:
-        client = GoalClient(client_session, TASK, timeout=5.0)
+    outputs, needles, final = MODEL_SCRIPTS[service]
+    with ServiceServer(service_session, TASK, {service: _ScriptedModel(outputs, final)}) as server:
+        client = CLIENT_CLASSES[service](client_session, TASK, timeout=5.0)
         client.wait_until_available(timeout=10.0)
-        good = _small()
-        messages = []
-        for _ in range(3):
+        good = _small(service)
+        codes = []
+        for needle in needles:
             with pytest.raises(ServiceError) as caught:
-                client.predict(good["current_W"], good["context_W"])
-            assert caught.value.code == "model_error"
-            messages.append(caught.value.message)
-        assert "RuntimeError: CUDA out of memory (simulated)" in messages[0]
-        assert "goal_W: expected 512 <= 512 <= 512 rows, got 17" in messages[1]
-        assert "int32" in messages[2]
-        assert np.array_equal(
-            client.predict(good["current_W"], good["context_W"]),
-            np.full((512, 3), 0.25, np.float32),
-        )
-        assert server.stats["goal"].errors["model_error"] == 3
+                client.predict(*good.values())
+            assert needle in caught.value.message, (caught.value.code, caught.value.message)
+            codes.append(caught.value.code)
+        assert codes == ["model_error"] * 3 + ["internal_error"]
+        served = _outputs(client.predict(*good.values()))
+        assert len(served) == len(_outputs(final)) and all(map(np.array_equal, served, _outputs(final)))
+        assert dict(server.stats[service].errors) == {"model_error": 3, "internal_error": 1}
 
 
 def test_timeout_is_reported_and_service_recovers(goal_client: GoalClient, pipelines: dict) -> None:
