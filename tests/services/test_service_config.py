@@ -5,6 +5,7 @@ the defaults is reachable on 127.0.0.1 but not on the machine's other addresses.
 from __future__ import annotations
 
 import json
+import re
 import socket
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ from defgoal_sys.services.config import (
     describe_config,
     parse_override,
 )
+from defgoal_sys.visualization import listening_addresses
 
 
 def _non_loopback_ipv4() -> str | None:
@@ -101,13 +103,27 @@ def test_bad_configuration_is_rejected(tmp_path: Path) -> None:
 
 
 def test_default_session_listens_on_loopback_only(port: int) -> None:
-    with zenoh.open(build_config("service", listen=[f"tcp/127.0.0.1:{port}"])):
-        time.sleep(0.05)
-        assert _tcp_accepts("127.0.0.1", port)
+    """The host comes from the shipped file (the test only moves its port off 7447, which
+    another service may hold); what is checked is what the session bound and reports."""
+    (shipped,) = describe_config(build_config("service"))["listen"]
+    endpoint = re.sub(r":\d+$", f":{port}", shipped)
+    assert endpoint != shipped and endpoint.endswith(f":{port}")
+    with zenoh.open(build_config("service", listen=[endpoint])) as service:
+        # The kernel's socket table: one listener on this port, bound to loopback only.
+        deadline = time.monotonic() + 5.0
+        while not listening_addresses(port) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert listening_addresses(port) == ["127.0.0.1"]
+        # The session's own report of the link a client opened: its local end is the listener.
+        with zenoh.open(build_config("client", connect=[f"tcp/127.0.0.1:{port}"])) as client:
+            while not service.info.links() and time.monotonic() < deadline + 5.0:
+                time.sleep(0.02)
+            assert [str(link.src) for link in service.info.links()] == [f"tcp/127.0.0.1:{port}"]
+            assert [link.zid for link in service.info.links()] == [client.info.zid()]
         other = _non_loopback_ipv4()
         if other is not None:
             assert not _tcp_accepts(other, port), f"service port reachable on {other}"
-    assert not _tcp_accepts("127.0.0.1", port)
+    assert listening_addresses(port) == [] and not _tcp_accepts("127.0.0.1", port)
 
 
 def test_client_session_opens_no_listener(port: int) -> None:
