@@ -32,10 +32,22 @@ def _cloud(batch: int, points: int, seed: int) -> torch.Tensor:
 
 def test_shipped_network_maps_512_point_clouds_to_a_512_point_goal():
     model = DefGoalNet(DefGoalNetConfig()).eval()
+    current, context = _cloud(2, 512, 0), _cloud(2, 512, 1)
     with torch.no_grad():
-        goal = model(_cloud(2, 512, 0), _cloud(2, 512, 1))
-    assert goal.shape == (2, 512, 3) and goal.dtype == torch.float32
+        goal = model(current, context)
+        alone = model(current[1:], context[1:])
+        swapped_context = model(current, context.flip(0))
+        swapped_current = model(current.flip(0), context)
+    assert goal.shape == (2, 512, 3) and goal.dtype == torch.float32 and torch.isfinite(goal).all()
     assert model.decoder_out.out_features == 3 * 512
+    # One sample's goal does not depend on the rest of the batch (GroupNorm per sample).
+    torch.testing.assert_close(alone[0], goal[1], rtol=0, atol=1e-5)
+    # Both towers reach the output: another context, or another current cloud, moves every
+    # sample's goal (measured: 0.07 and 0.09 in the normalised frame); the goal is a cloud
+    # of distinct points, not one point repeated (measured spread 0.4 per axis).
+    assert (swapped_context - goal).abs().amax(dim=(1, 2)).min() > 0.01
+    assert (swapped_current - goal).abs().amax(dim=(1, 2)).min() > 0.01
+    assert goal.std(dim=1).min() > 0.05
 
 
 @pytest.mark.parametrize(
@@ -90,14 +102,18 @@ def test_training_beats_the_mean_goal_baseline_on_held_out_samples():
 
 def test_training_is_deterministic_and_resumes_exactly(tmp_path):
     data = make_fold_dataset(6, 32, seed=2)
+    held_out = make_fold_dataset(3, 32, seed=4)  # validated on, never trained on
     config = DefGoalNetConfig.for_num_points(32, batch_size=4, seed=3)
-    straight, history = train_defgoalnet(data, config, steps=6, log_every=3, progress=False)
-    again, _ = train_defgoalnet(data, config, steps=6, log_every=3, progress=False)
+    run = {"log_every": 3, "progress": False, "val_data": held_out}
+    straight, history = train_defgoalnet(data, config, steps=6, **run)
+    again, _ = train_defgoalnet(data, config, steps=6, **run)
     checkpoint = tmp_path / "half.pt"
-    train_defgoalnet(data, config, steps=3, log_every=3, progress=False, checkpoint_path=checkpoint)
-    resumed, resumed_history = train_defgoalnet(
-        data, config, steps=6, log_every=3, progress=False, resume_from=checkpoint
-    )
+    train_defgoalnet(data, config, steps=3, checkpoint_path=checkpoint, **run)
+    resumed, resumed_history = train_defgoalnet(data, config, steps=6, resume_from=checkpoint, **run)
+    # The held-out validation is part of the history, and the resumed run reproduces it.
+    assert [entry["step"] for entry in history if "val_mean_nn_mm" in entry] == [3, 6]
+    assert history[-1]["val_mean_nn_mm"] == pytest.approx(
+        evaluate_goal_predictor(GoalPredictorPipeline(straight), held_out)["mean_nn_mm"], rel=1e-3)
     for name, value in straight.state_dict().items():
         assert torch.equal(value, again.state_dict()[name]), name
         assert torch.equal(value, resumed.state_dict()[name]), name

@@ -60,17 +60,33 @@ def test_arm_probabilities_and_selection_modes():
 
 
 @pytest.mark.parametrize(("num_arms", "classes"), [(1, 2), (2, 4)])
-def test_forward_shapes(num_arms, classes):
-    model = DensePredictor(DensePredictorConfig.for_num_points(64, num_arms=num_arms, grasp_neighbours=8))
+def test_forward_gives_per_point_logits_of_both_clouds(num_arms, classes):
+    model = DensePredictor(DensePredictorConfig.for_num_points(64, num_arms=num_arms, grasp_neighbours=8)).eval()
     cloud = torch.randn(3, 64, 3, generator=torch.Generator().manual_seed(0))
-    assert model(cloud, cloud).shape == (3, 64, classes)
+    lifted_goal = cloud + torch.tensor([0.0, 0.0, 0.5])
+    with torch.no_grad():
+        logits = model(cloud, cloud)
+        alone = model(cloud[2:], cloud[2:])
+        lifted = model(cloud, lifted_goal)
+    assert logits.shape == (3, 64, classes) and torch.isfinite(logits).all()
+    # One cloud's logits do not depend on the rest of the batch (GroupNorm per sample).
+    torch.testing.assert_close(alone[0], logits[2], rtol=0, atol=1e-6)
+    # Per point: the logits differ from point to point, and the goal reaches every sample
+    # (measured: ~0.13 spread over the points, 0.08-0.12 change for a goal 0.5 up).
+    assert logits.std(dim=1).min() > 0.01
+    assert (lifted - logits).abs().amax(dim=(1, 2)).min() > 0.01
 
 
-def test_shipped_size_forward():
+def test_shipped_size_forward_depends_on_the_goal():
     model = DensePredictor(DensePredictorConfig()).eval()
     cloud = torch.randn(1, 1024, 3, generator=torch.Generator().manual_seed(1))
+    goals = torch.cat([cloud, cloud + torch.tensor([0.0, 0.0, 0.5])])
     with torch.no_grad():
-        assert model(cloud, cloud).shape == (1, 1024, 2)
+        logits = model(cloud.expand(2, -1, -1).contiguous(), goals)
+    assert logits.shape == (2, 1024, 2) and torch.isfinite(logits).all()
+    # Measured: ~0.16 spread over the points, up to 0.2 change for the lifted goal.
+    assert logits.std(dim=1).min() > 0.01
+    assert (logits[1] - logits[0]).abs().max() > 0.01
 
 
 def test_learns_a_synthetic_grasp_label():
