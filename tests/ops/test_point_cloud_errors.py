@@ -164,12 +164,24 @@ def test_knn_gather_rejects_bad_arguments() -> None:
         assert fragment in str(info.value)
 
 
-def test_check_points_accepts_valid_clouds() -> None:
-    check_points(_good(), "points")
-    check_points(_good().float(), "points")
-    check_points(_good().half(), "points")
-    check_points(np.zeros((4, 3), np.float32), "points", expected_batched=False)
-    check_points(np.zeros((2, 4, 3), np.float64), "points", min_points=4, expected_batch_size=2)
+@pytest.mark.parametrize(
+    ("cloud", "kwargs", "just_outside"),
+    [
+        (_good(), {}, {"expected_batch_size": 3}),
+        (_good().float(), {"min_points": 6}, {"min_points": 7}),
+        (_good().half(), {}, {"expected_batched": False}),
+        (np.zeros((4, 3), np.float32), {"expected_batched": False}, {"expected_batched": True}),
+        (np.zeros((2, 4, 3), np.float64), {"min_points": 4, "expected_batch_size": 2}, {"min_points": 5}),
+    ],
+    ids=["float64", "float32_at_min_points", "float16", "numpy_unbatched", "numpy_at_both_limits"],
+)
+def test_check_points_accepts_valid_clouds_up_to_the_limits(cloud, kwargs: dict, just_outside: dict) -> None:
+    before = cloud.clone() if isinstance(cloud, torch.Tensor) else cloud.copy()
+    assert check_points(cloud, "points", **kwargs) is None
+    # Untouched (no cast, no copy written back), and the next setting over is refused.
+    assert type(cloud) is type(before) and cloud.dtype == before.dtype and (cloud == before).all()
+    with pytest.raises(PointCloudError, match="^points: expected"):
+        check_points(cloud, "points", **{**kwargs, **just_outside})
 
 
 def test_check_points_numpy_and_limits() -> None:
