@@ -18,7 +18,7 @@ import torch
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
 from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.evaluate import main as evaluate_main
-from defgoal_sys.evaluation.goal import METRICS, main
+from defgoal_sys.evaluation.goal import METRICS, comparison, main
 from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.processor import GoalPredictorPipeline
@@ -77,6 +77,41 @@ def test_summary_has_both_chamfer_forms_emd_and_baselines(evaluated: dict) -> No
         for values in methods.values():
             bound = (np.asarray(values["chamfer_mm"]) / 1000.0) ** 2
             assert (np.asarray(values["chamfer_m2"]) / 64 >= bound * (1 - 1e-9)).all()
+
+
+def test_verdicts_follow_the_per_sample_values(evaluated: dict) -> None:
+    """Six training steps leave DefGoalNet far behind the nearest demo on this data (median
+    ~14 mm against ~7 mm mean NN distance, lower on no test sample), ahead of the mean goal:
+    ``beats_both_baselines`` must say so."""
+    summary, values = evaluated["summary"], evaluated["per_sample"]["values"]
+    for key, entry in summary["checkpoints"].items():
+        for metric in METRICS:
+            model = np.asarray(values[key]["defgoalnet"][metric])
+            for baseline in ("mean_goal", "nn_demo"):
+                other = np.asarray(values[key][baseline][metric])
+                recorded = entry["comparison"][f"{metric}_vs_{baseline}"]
+                assert recorded["lower_median"] is bool(np.median(model) < np.median(other)), (key, metric, baseline)
+                assert recorded["win_rate"] == pytest.approx(float(np.mean(model < other)))
+            assert entry["comparison"][f"{metric}_vs_nn_demo"]["lower_median"] is False
+            assert entry["comparison"][f"{metric}_vs_mean_goal"]["lower_median"] is True
+        assert entry["comparison"]["beats_both_baselines"] is False, key
+    assert {demos: pooled["comparison"]["beats_both_baselines"] for demos, pooled in summary["by_demos"].items()} \
+        == {"6": False, "12": False}
+
+
+def test_beats_both_baselines_needs_a_lower_median_on_every_metric_against_each() -> None:
+    rng = np.random.default_rng(0)
+    baseline = {metric: rng.uniform(2.0, 3.0, 9) for metric in METRICS}
+    values = {"defgoalnet": {metric: 0.5 * errors for metric, errors in baseline.items()},
+              "mean_goal": baseline, "nn_demo": {metric: 1.5 * errors for metric, errors in baseline.items()}}
+    verdict = comparison(values)
+    assert verdict["beats_both_baselines"] is True and verdict["emd_mm_vs_mean_goal"]["win_rate"] == 1.0
+    # Worse than one baseline on one metric only: no longer beats both.
+    values["defgoalnet"]["emd_mm"] = 1.2 * baseline["emd_mm"]
+    verdict = comparison(values)
+    assert verdict["beats_both_baselines"] is False
+    assert verdict["emd_mm_vs_mean_goal"] == {"lower_median": False, "win_rate": 0.0}
+    assert verdict["emd_mm_vs_nn_demo"]["lower_median"] is True
 
 
 def test_values_match_independent_computation(setup: dict[str, Path], evaluated: dict) -> None:
