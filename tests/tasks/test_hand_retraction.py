@@ -10,9 +10,11 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 from defgoal_sys.constants import TASKS
 from defgoal_sys.episode import run_scripted_retraction
+from defgoal_sys.ops.reference import chamfer_distance_naive
 from defgoal_sys.scenario import ScenarioError, load_scenario
 from defgoal_sys.scene.hand import hand_direction_W, hand_keypoints_W
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
@@ -126,9 +128,10 @@ def test_bad_hand_scene_values_are_rejected():
 
 @pytest.mark.skipif(not shipped_checkpoints_exist("hand_retraction", CHECKPOINT_DIR),
                     reason="the hand task's DefGoalNet checkpoint is not in models/checkpoints")
-def test_sim_cli_runs_the_learned_hand_pipeline_and_reports_the_goal_distance():
+def test_sim_cli_runs_the_learned_hand_pipeline_and_reports_the_goal_distance(tmp_path):
+    clouds = tmp_path / "clouds"
     command = [sys.executable, "-m", "defgoal_sys.sim", "hand_retraction", "--seed", "2", "--json", "--no-progress",
-               "--set", "tissue.divisions=[6,5,1]", "--set", "servo.max_steps=4"]
+               "--set", "tissue.divisions=[6,5,1]", "--set", "servo.max_steps=4", "--save-clouds", str(clouds)]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=600, check=False)
     assert completed.returncode == 0, completed.stderr[-2000:]
     result = json.loads(completed.stdout.strip().splitlines()[-1])
@@ -136,7 +139,20 @@ def test_sim_cli_runs_the_learned_hand_pipeline_and_reports_the_goal_distance():
     assert result["steps"] <= 4
     for key in ("goal_chamfer_m2", "goal_mean_nn_mm", "final_to_reference_mean_nn_mm"):
         assert np.isfinite(result[key]) and result[key] > 0
-    assert result["goal_reached"] == (result["final_to_reference_mean_nn_mm"] < 1e3 * GOAL_REACHED_MEAN_NN_M)
+    # The distances, recomputed here: the demonstrated goal of the scene from a scripted run
+    # in this process, the CLI's saved goal and final clouds, a dense-matrix Chamfer.
+    reference = run_scripted_retraction(load_scenario(task="hand_retraction", overrides=COARSE), 2)[1]
+    reference_W = torch.from_numpy(reference.final_object_cloud)[None].double()
+
+    def mean_nn_mm(name: str) -> float:
+        saved = torch.from_numpy(np.load(clouds / f"{name}.npy"))[None].double()
+        return 1e3 * float(chamfer_distance_naive(saved, reference_W)[1][0])
+
+    final_mm = mean_nn_mm("final")
+    assert result["final_to_reference_mean_nn_mm"] == pytest.approx(final_mm, rel=1e-4)
+    assert result["goal_mean_nn_mm"] == pytest.approx(mean_nn_mm("goal"), rel=1e-4)
+    # Reached below 6 mm (the documented threshold).
+    assert GOAL_REACHED_MEAN_NN_M == 0.006 and result["goal_reached"] is (final_mm < 6.0)
 
 
 @pytest.mark.skipif(not shipped_checkpoints_exist("hand_retraction", CHECKPOINT_DIR),
