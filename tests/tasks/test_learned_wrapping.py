@@ -46,6 +46,7 @@ from defgoal_sys.tasks import retraction, wrapping
 from defgoal_sys.tasks.registry import resolve_demo_function
 from defgoal_sys.tasks.wrapping import make_wrapping_layout, sample_wrapping_params, wrapping_coverage
 from tests.data.collect_helpers import REPO_ROOT, cli_env
+from tests.tasks.wrapping_checks import flat_coverage, reference_coverage
 from tests.train_eval_data import servo_record, write_records
 
 COARSE = {"tissue.divisions": [4, 8, 1]}
@@ -165,7 +166,10 @@ def test_bimanual_loop_raises_coverage_within_psm_limits(trained: dict, scenario
         oracle_goal_W=demo.final_object_cloud)
     assert not result.diverged, result.reason
     assert result.extra["goal_source"] == "oracle" and result.extra["arm_names"] == ["left", "right"]
-    assert result.extra["coverage_percentage"] == result.success_percentage
+    # The reported coverage is the final mesh's, recomputed by the reference implementation.
+    final = reference_coverage(artifacts.final_vertices_W, layout, scenario)
+    assert result.success_percentage == pytest.approx(final, abs=0.2)
+    assert result.extra["coverage_percentage"] == pytest.approx(final, abs=0.2)
     # Coverage rises well above the flat layer's (about 44 %); the goal distance falls.
     assert result.success_percentage > initial + 15.0, (initial, result.to_json())
     errors = artifacts.policy_status[:, 3]
@@ -227,7 +231,12 @@ def test_sim_cli_runs_the_learned_wrapping_loop(trained: dict) -> None:
     assert ran.returncode == 0, ran.stderr[-3000:]
     line = json.loads(ran.stdout.strip().splitlines()[-1])
     assert line["task"] == "wrapping" and line["policy"] == "learned" and line["goal_source"] == "oracle"
-    assert line["coverage_percentage"] == line["success_percentage"] and not line["diverged"]
+    assert not line["diverged"]
+    # Three small steps cannot pull the layer off the tube's underside: at least the flat
+    # layer's coverage (computed here; measured 43.75 % before and after).
+    flat = flat_coverage(load_scenario(task="wrapping", overrides=COARSE), 3)
+    for key in ("coverage_percentage", "success_percentage"):
+        assert flat - 5.0 <= line[key] <= 100.0, (key, flat, line)
     assert line["steps"] <= 3 and set(line["p_grasp_W"]) == {"left", "right"}
 
 
@@ -249,7 +258,12 @@ def test_evaluate_wrapping_reports_coverage_and_resumes(trained: dict) -> None:
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert [row["variant"] for row in rows] == ["defgoalnet_2_0", "oracle", "scripted"]
     assert all(row["seed"] == TEST_SEED for row in rows)
-    assert rows[0]["coverage_percentage"] == rows[0]["success_percentage"]
+    # The scripted row is the recorded demonstration's coverage (read back from the test
+    # data here); two learned steps keep at least the flat layer's (measured 43.75 %).
+    assert rows[2]["success_percentage"] == DemoDataset(test).get(TEST_SEED).success_percentage >= 90.0
+    flat = flat_coverage(load_scenario(task="wrapping", overrides=COARSE), TEST_SEED)
+    for row in rows[:2]:
+        assert flat - 5.0 <= row["coverage_percentage"] <= 100.0, (flat, row)
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary) == {"defgoalnet_2_0", "oracle", "scripted", "ordering"}
     assert summary["scripted"]["median_coverage_pct"] > 90.0 and "median_success_pct" not in summary["oracle"]

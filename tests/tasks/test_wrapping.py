@@ -28,6 +28,7 @@ from defgoal_sys.tasks.wrapping import (
     wrapping_waypoints,
 )
 from tests.data.collect_helpers import REPO_ROOT, cli_env, summary_of
+from tests.tasks.wrapping_checks import flat_coverage, reference_coverage
 
 COARSE = {"tissue.divisions": [4, 8, 1]}
 
@@ -172,7 +173,10 @@ def test_scripted_steps_raise_coverage_and_the_jaws_hold_the_edges(coarse_scenar
     # The whole path on a fresh scene: wrapped, both edges still in the jaws.
     result, artifacts, _ = run_scripted_wrapping(coarse_scenario, 0)
     assert not result.diverged and result.reason == "path_end"
-    assert result.extra["coverage_percentage"] == result.success_percentage >= 90.0
+    # The reported coverage is the final mesh's, recomputed here by the reference implementation.
+    final = reference_coverage(artifacts.final_vertices_W, task.layout, coarse_scenario)
+    assert result.success_percentage == pytest.approx(final, abs=0.2) and final >= 90.0
+    assert result.extra["coverage_percentage"] == pytest.approx(final, abs=0.2)
     assert result.success_percentage > few.success_percentage
     assert set(artifacts.arm_tool_tip_trajectories_W) == {"left", "right"}
     for name, trajectory in artifacts.arm_tool_tip_trajectories_W.items():
@@ -206,7 +210,11 @@ def test_sim_cli_wrapping(tmp_path):
     assert ran.returncode == 0, ran.stderr[-3000:]
     line = json.loads(ran.stdout.strip().splitlines()[-1])
     assert line["task"] == "wrapping" and line["seed"] == 3 and line["policy"] == "scripted"
-    assert line["coverage_percentage"] == line["success_percentage"] and line["n_tetrahedra"] == 192
+    # The demonstrator wraps the layer: far above its flat coverage (computed here).
+    flat = flat_coverage(load_scenario(task="wrapping", overrides=COARSE), 3)
+    for key in ("coverage_percentage", "success_percentage"):
+        assert line[key] >= max(90.0, flat + 30.0), (key, flat, line)
+    assert line["n_tetrahedra"] == 192
     assert line["success_percentage_cloud"] is None and not line["diverged"]
 
 
