@@ -21,12 +21,14 @@ import pytest
 import torch
 
 from defgoal_sys.data.dataset import DEMOS_DIR, DatasetMeta, DemoDataset, write_meta
+from defgoal_sys.data.servo_pairs import grasp_training_arrays
 from defgoal_sys.data.split import subset_seeds
 from defgoal_sys.nets.checkpoint import load_checkpoint
+from defgoal_sys.nets.defgoalnet import DefGoalNet
 from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.dense_predictor import GraspPipeline
 from defgoal_sys.nets.processor import GoalPredictorPipeline
-from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, BATCH_SEEDS
+from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, BATCH_MANIPULATION_POINT, BATCH_SEEDS
 from defgoal_sys.nets.training import GoalDataset, goal_metrics, predict_goal_dataset
 from defgoal_sys.train import RunPaths, main, scaled_neighbours, validation_size, yaw_augmented
 from tests.train_eval_data import write_goal_dataset, write_servo_dataset
@@ -76,7 +78,15 @@ def test_goal_writes_checkpoint_config_and_log(datasets: dict[str, Path], tmp_pa
     assert config.num_points == 32 and extra["step"] == 8 and "optimizer" not in extra
     assert extra["identity"]["train_seeds"] == expected_seeds and extra["stored_weights_dtype"] == "float16"
     assert all(t.dtype == torch.float32 for t in model.state_dict().values())
-    record = DemoDataset(datasets["train"]).get(expected_seeds[0])
+    # Held out: on the validation demos (outside the training subset) the shipped weights
+    # give the recorded validation and beat the same network at its initialisation
+    # (measured 14.2 mm against 26.6 mm mean NN distance).
+    held_out = GoalDataset.from_arrays(DemoDataset(datasets["train"]).goal_training_arrays(summary["val_seeds"], 32), 32)
+    trained = goal_metrics(predict_goal_dataset(model, held_out), held_out.goal_world)["mean_nn_mm"]
+    initial = goal_metrics(predict_goal_dataset(DefGoalNet(config).eval(), held_out), held_out.goal_world)["mean_nn_mm"]
+    assert trained == pytest.approx(summary["final_validation"]["val_mean_nn_mm"], rel=0.02)  # float16 weights
+    assert trained < 0.75 * initial, (trained, initial)
+    record = DemoDataset(datasets["train"]).get(summary["val_seeds"][0])
     goal = GoalPredictorPipeline(model).predict(record.initial_object_cloud, record.context_cloud)
     assert goal.shape == (32, 3) and np.isfinite(goal).all()
     assert "defgoalnet step 8" in paths.log.read_text()
@@ -210,15 +220,26 @@ def test_servo_trains_deformernet(datasets: dict[str, Path], tmp_path: Path) -> 
 
 def test_grasp_trains_dense_predictor(datasets: dict[str, Path], tmp_path: Path) -> None:
     out = tmp_path / "retraction_dense_predictor.pt"
-    args = ["grasp", "--data", str(datasets["train"]), "--demos", "6", "--out", str(out), "--steps", "4", *TINY]
+    args = ["grasp", "--data", str(datasets["train"]), "--demos", "6", "--out", str(out), "--steps", "4",
+            "--weights-dtype", "float32", *TINY]
     assert main(args) == 0
     summary = json.loads(RunPaths.from_out(out).summary.read_text())
     assert summary["train_seeds"] == subset_seeds(list(range(20)), 6, 0)
+    assert summary["val_seeds"] and not set(summary["val_seeds"]) & set(summary["train_seeds"])
     assert set(summary["final_validation"]) == {"val_accuracy", "val_grasp_error_mm"}
     _, config, _ = load_checkpoint(out, "dense_predictor")
     assert config.num_points == 32 and config.grasp_neighbours == 2
-    record = DemoDataset(datasets["train"]).get(0)
-    point = GraspPipeline.from_checkpoint(out).predict(record.initial_object_cloud, record.final_object_cloud)
+    # Held out: the recorded validation is the shipped weights' grasp error on the
+    # validation demos, recomputed here. (Four steps on 32-point clouds do not learn the
+    # grasp: tests/nets/test_dense_predictor.py and tests/evaluation/test_shipped_models.py
+    # check that trained predictors beat their baselines on held-out data.)
+    pipeline = GraspPipeline.from_checkpoint(out)
+    held_out = grasp_training_arrays(DemoDataset(datasets["train"]), summary["val_seeds"], num_points=32)
+    errors_mm = [1e3 * np.linalg.norm(pipeline.predict(current, goal)[0] - grasp[0]) for current, goal, grasp in zip(
+        held_out[BATCH_CURRENT], held_out[BATCH_GOAL], held_out[BATCH_MANIPULATION_POINT], strict=True)]
+    assert np.mean(errors_mm) == pytest.approx(summary["final_validation"]["val_grasp_error_mm"], rel=1e-4)
+    record = DemoDataset(datasets["train"]).get(summary["val_seeds"][0])
+    point = pipeline.predict(record.initial_object_cloud, record.final_object_cloud)
     assert point.shape == (1, 3)
     assert np.linalg.norm(record.initial_object_cloud - point, axis=1).min() < 1e-6  # argmax: a cloud point
 
