@@ -249,6 +249,10 @@ class DemonstratorConfig:
     success_threshold_percentage: float = 99.0
     # Steps taken past the first success, so the flap ends securely beyond the plane.
     overshoot_steps: int = 6
+    # Random-action (servo training) paths: drift along the anchored edge and vertical ramp
+    # reach up to these, metres (tasks.retraction.random_servo_waypoints).
+    servo_drift_m: float = 0.015
+    servo_lift_m: float = 0.0
 
 
 @dataclasses.dataclass
@@ -520,6 +524,9 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("demonstrator.settle_time_s", demo.settle_time_s, ">= 0")
     if demo.overshoot_steps < 0:
         _fail("demonstrator.overshoot_steps", demo.overshoot_steps, "an integer >= 0")
+    for name in ("servo_drift_m", "servo_lift_m"):
+        if not 0 <= getattr(demo, name) <= 0.1:
+            _fail(f"demonstrator.{name}", getattr(demo, name), "a value in [0, 0.1] m")
     if not 0 < demo.success_threshold_percentage <= 100:
         _fail("demonstrator.success_threshold_percentage", demo.success_threshold_percentage, "(0, 100]")
     servo = scenario.servo

@@ -25,7 +25,11 @@ flag, and configs stored before the flags existed load with the first networks' 
   per-axis spread relative to the current cloud's, the flagged manipulation points' mean),
   in units of ``input_scale_m``;
 * ``rotation_residual``: the 6-D rotation output is added to the identity's, so a fresh
-  network predicts "no rotation" and the rotation term does not dominate the early loss.
+  network predicts "no rotation" and the rotation term does not dominate the early loss;
+* ``linear_skip``: the translation is a least-squares linear map of :func:`pair_geometry`
+  (fitted on the training pairs before training, :meth:`DeformerNet.fit_linear_skip`,
+  fixed afterwards) plus the head's output, so the head learns what the centroid map
+  misses and a goal moved along any axis moves the action with it.
 
 Action units and frames:
 
@@ -120,6 +124,8 @@ class DeformerNetConfig(ConfigDictMixin):
         standardize_head_input: Standardise the head input per channel with statistics
             fitted on training samples (:meth:`DeformerNet.fit_head_input_statistics`).
         rotation_residual: The 6-D rotation output is an offset from the identity's.
+        linear_skip: Add a fixed least-squares linear map of :func:`pair_geometry` to the
+            translation output (needs ``geometry_features``).
         lr_schedule: ``"constant"`` or ``"cosine"`` (decay from ``learning_rate`` to 1 % of
             it over the run's steps).
         head_norm: Whether the head's blocks normalise each sample's vector
@@ -144,6 +150,7 @@ class DeformerNetConfig(ConfigDictMixin):
     geometry_features: bool = True
     standardize_head_input: bool = True
     rotation_residual: bool = True
+    linear_skip: bool = True
     lr_schedule: str = "cosine"
     head_norm: bool = False
 
@@ -152,7 +159,7 @@ class DeformerNetConfig(ConfigDictMixin):
     # DeformerNet checkpoints): the architecture those checkpoints were trained with.
     _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {
         "geometry_features": False, "standardize_head_input": False, "rotation_residual": False,
-        "lr_schedule": "constant", "head_norm": True,
+        "lr_schedule": "constant", "head_norm": True, "linear_skip": False,
     }
 
     def __post_init__(self) -> None:
@@ -178,9 +185,11 @@ class DeformerNetConfig(ConfigDictMixin):
         check_int(self.seed, "seed", minimum=0)
         if self.grad_clip_norm is not None:
             check_float(self.grad_clip_norm, "grad_clip_norm", strictly_positive=True)
-        for name in ("geometry_features", "standardize_head_input", "rotation_residual", "head_norm"):
+        for name in ("geometry_features", "standardize_head_input", "rotation_residual", "head_norm", "linear_skip"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
+        if self.linear_skip and not self.geometry_features:
+            raise ConfigError("linear_skip: needs geometry_features=True (the map reads pair_geometry)")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"lr_schedule: expected one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
 
@@ -349,6 +358,10 @@ class DeformerNet(nn.Module):
         if config.standardize_head_input:
             self.register_buffer("head_input_mean", torch.zeros(width))
             self.register_buffer("head_input_std", torch.ones(width))
+        if config.linear_skip:
+            geometry_width = PAIR_GEOMETRY_PER_PAIR + PAIR_GEOMETRY_PER_ARM * config.num_arms
+            self.register_buffer("skip_weight_mm", torch.zeros(geometry_width, 3 * config.num_arms))
+            self.register_buffer("skip_bias_mm", torch.zeros(3 * config.num_arms))
         self.register_buffer("rotation_offset", torch.tensor(
             IDENTITY_6D if config.rotation_residual else (0.0,) * 6), persistent=False)
 
@@ -394,6 +407,41 @@ class DeformerNet(nn.Module):
             self.head_input_mean.copy_(inputs.mean(dim=0))
             self.head_input_std.copy_(std.clamp_min(floor))
 
+    def fit_linear_skip(
+        self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor,
+        translation_mm: torch.Tensor, ridge: float = 1e-6,
+    ) -> None:
+        """Fits the translation's linear map of :func:`pair_geometry` (before training).
+
+        Least squares with a bias and a small ridge term (``ridge`` times the trace of the
+        features' Gram matrix over its size), in float64.
+
+        Args:
+            current, goal, manipulation: ``(S, N, 3)``, ``(S, N, 3)``, ``(S, N, A)``
+                samples in the network's frame, ``S >= 2``.
+            translation_mm: ``(S, A, 3)`` target translations, mm.
+            ridge: Relative ridge weight.
+
+        Raises:
+            ConfigError: If the config has ``linear_skip=False``.
+            NetInputError: On fewer than two samples or mismatched shapes.
+        """
+        if not self.config.linear_skip:
+            raise ConfigError("fit_linear_skip: the config has linear_skip=False")
+        count, num_arms = current.shape[0], self.config.num_arms
+        if count < 2 or tuple(translation_mm.shape) != (count, num_arms, 3):
+            raise NetInputError(
+                f"fit_linear_skip: expected >= 2 samples and translation_mm of shape ({count}, {num_arms}, 3), "
+                f"got {tuple(translation_mm.shape)}")
+        with torch.no_grad():
+            features = pair_geometry(current, goal, manipulation.to(current.dtype)).double()
+            design = torch.cat([features, torch.ones(count, 1, dtype=torch.float64)], dim=1)
+            gram = design.T @ design
+            gram = gram + ridge * torch.trace(gram) / gram.shape[0] * torch.eye(gram.shape[0], dtype=torch.float64)
+            solution = torch.linalg.solve(gram, design.T @ translation_mm.reshape(count, -1).double())
+            self.skip_weight_mm.copy_(solution[:-1])
+            self.skip_bias_mm.copy_(solution[-1])
+
     def forward(
         self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor,
         goal_geometries: Sequence[LayerGeometry] | None = None,
@@ -437,8 +485,13 @@ class DeformerNet(nn.Module):
             features = (features - self.head_input_mean) / self.head_input_std
         raw = self.head_out(self.head(features)).view(-1, num_arms, 9)
         rotation_6d = raw[..., 3:] + self.rotation_offset
+        translation_mm = raw[..., :3] * self.config.translation_unit_mm
+        if self.config.linear_skip:
+            geometry = pair_geometry(current, goal, manipulation.to(current.dtype))
+            skip = geometry @ self.skip_weight_mm + self.skip_bias_mm
+            translation_mm = translation_mm + skip.view(-1, num_arms, 3)
         return DeformerNetOutput(
-            translation_mm=raw[..., :3] * self.config.translation_unit_mm,
+            translation_mm=translation_mm,
             rotation_6d=rotation_6d,
             rotation=gram_schmidt_6d_to_matrix(rotation_6d),
         )

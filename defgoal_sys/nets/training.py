@@ -723,6 +723,8 @@ def train_deformernet(
         chosen = chosen[:HEAD_STATISTICS_SAMPLES]
         with reference_inference(model):
             model.fit_head_input_statistics(train.current[chosen], train.goal[chosen], train.flags[chosen])
+    if config.linear_skip and resume_from is None:
+        model.fit_linear_skip(train.current, train.goal, train.flags, train.translation_mm)
     options = _options(
         config.seed,
         steps,

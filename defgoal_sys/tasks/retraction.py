@@ -354,13 +354,15 @@ def demonstration_record(scenario: Scenario, seed: int):
 
 
 def random_servo_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, rng: np.random.Generator, *,
-                           step_m: float, max_steps: int) -> np.ndarray:
+                           step_m: float, max_steps: int, drift_m: float = 0.015,
+                           lift_m: float = 0.0) -> np.ndarray:
     """A random tool path for DeformerNet's training data (FACTS.md section 2).
 
     The path sweeps the grasp about the anchored edge to a random angle (0-130 deg, so
     it covers partial and full retractions and overshoots), with a random radius
-    scale, a random drift along the edge and a random lateral wobble, so the recorded
-    shapes span the ones the servo must reach.
+    scale, a random drift along the edge, a random vertical wobble and (``lift_m > 0``)
+    a random vertical ramp, so the recorded shapes span the ones the servo must reach
+    and the tool moves along every world axis.
 
     Args:
         layout: The scene layout.
@@ -368,6 +370,9 @@ def random_servo_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, rng:
         rng: The episode's generator.
         step_m: Arc length between waypoints, metres.
         max_steps: Upper bound on the number of waypoints.
+        drift_m: The drift along the anchored edge reaches up to this, either way, metres.
+        lift_m: The vertical ramp reaches up to this, up or down, at the path's end, metres
+            (0: no ramp, and no random draw for it, so paths of earlier records repeat).
 
     Returns:
         (K, 3) waypoints, world frame.
@@ -377,10 +382,14 @@ def random_servo_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, rng:
                                 radius_scale=float(rng.uniform(0.8, 1.05)), max_steps=max_steps)
     s = np.linspace(0.0, 1.0, len(base))[:, None]
     axis = layout.hinge_axis_W / np.linalg.norm(layout.hinge_axis_W)
-    drift = float(rng.uniform(-0.015, 0.015)) * s * axis[None, :]
+    up = np.array([0.0, 0.0, 1.0])
+    drift = float(rng.uniform(-drift_m, drift_m)) * s * axis[None, :]
     wobble_amplitude = float(rng.uniform(0.0, 0.01))
-    wobble = wobble_amplitude * np.sin(np.pi * s * float(rng.uniform(1.0, 3.0))) * np.array([0.0, 0.0, 1.0])
-    return base + drift + wobble
+    wobble = wobble_amplitude * np.sin(np.pi * s * float(rng.uniform(1.0, 3.0))) * up
+    path = base + drift + wobble
+    if lift_m > 0.0:
+        path = path + float(rng.uniform(-lift_m, lift_m)) * s * up
+    return path
 
 
 def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
@@ -424,7 +433,8 @@ def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, over
     top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]
     p_grasp = farthest_point_from_plane(top, layout, band_m=float(rng.uniform(0.005, 0.02)))
     demo = scenario.demonstrator
-    waypoints = random_servo_waypoints(layout, p_grasp, rng, step_m=demo.step_m, max_steps=demo.max_steps)
+    waypoints = random_servo_waypoints(layout, p_grasp, rng, step_m=demo.step_m, max_steps=demo.max_steps,
+                                       drift_m=demo.servo_drift_m, lift_m=demo.servo_lift_m)
     _, result, artifacts, keep = run_random_action_episode(
         lambda workdir: MakeRetractionDiagram(scenario, params, mesh_dir=workdir, grasp_point_W=p_grasp,
                                               demonstrator_waypoints_W=waypoints),

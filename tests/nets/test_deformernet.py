@@ -14,8 +14,9 @@ from defgoal_sys.nets.deformernet import (
     geodesic_angle,
     gram_schmidt_6d_to_matrix,
     manipulation_channels,
+    pair_geometry,
 )
-from defgoal_sys.nets.errors import NetInputError
+from defgoal_sys.nets.errors import ConfigError, NetInputError
 from defgoal_sys.nets.servo_baselines import servo_baseline_errors
 from defgoal_sys.nets.synthetic import make_servo_dataset
 from defgoal_sys.nets.training import train_deformernet
@@ -81,6 +82,42 @@ def test_forward_shapes_and_checks(num_arms):
         model(current, current, torch.zeros(3, 64, 3))
     with pytest.raises(PointCloudError, match="goal: expected batch size B = 3"):
         model(current, current[:2], torch.zeros(3, 64, num_arms))
+
+
+@pytest.mark.parametrize("num_arms", [1, 2])
+def test_linear_skip_is_the_least_squares_map_of_the_pair_geometry(num_arms):
+    """Labels that are an exact linear function of the pair geometry are reproduced by the
+    fitted map alone (head output zeroed), and the fitted map moves the action with the goal."""
+    generator = torch.Generator().manual_seed(3)
+    config = DeformerNetConfig.for_num_points(64, num_arms=num_arms, manipulation_neighbours=8)
+    model = DeformerNet(config)
+    current = torch.randn(40, 64, 3, generator=generator)
+    goal = current + torch.randn(40, 1, 3, generator=generator) + 0.1 * torch.randn(40, 64, 3, generator=generator)
+    points = current[:, :num_arms] + 0.0
+    flags = manipulation_channels(current, points, 8)
+    geometry = pair_geometry(current, goal, flags)
+    mapping = torch.randn(geometry.shape[1], 3 * num_arms, generator=generator)
+    labels = (geometry @ mapping + 5.0).view(40, num_arms, 3)
+    model.fit_linear_skip(current, goal, flags, labels)
+    with torch.no_grad():
+        model.head_out.weight.zero_()
+        model.head_out.bias.zero_()
+        output = model(current, goal, flags)
+    torch.testing.assert_close(output.translation_mm, labels, atol=1e-3, rtol=1e-4)
+    with pytest.raises(NetInputError, match="translation_mm of shape"):
+        model.fit_linear_skip(current, goal, flags, labels[:, :, :2])
+
+
+def test_linear_skip_config_checks_and_legacy_default():
+    with pytest.raises(ConfigError, match="linear_skip: needs geometry_features"):
+        DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, geometry_features=False)
+    stored = DeformerNetConfig.for_num_points(64, manipulation_neighbours=8).to_dict()
+    del stored["linear_skip"]
+    assert DeformerNetConfig.from_dict(stored).linear_skip is False  # checkpoints from before the map
+    without = DeformerNet(DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, linear_skip=False))
+    with pytest.raises(ConfigError, match="linear_skip=False"):
+        without.fit_linear_skip(torch.zeros(2, 64, 3), torch.zeros(2, 64, 3), torch.zeros(2, 64, 1),
+                                torch.zeros(2, 1, 3))
 
 
 def test_rotation_weight_calibration_sets_a_ten_to_one_ratio():
