@@ -48,12 +48,10 @@ velocity limits: pass :func:`right_arm_velocity_limits` to
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import os
 import re
-import sys
 import xml.etree.ElementTree as ElementTree
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -70,6 +68,7 @@ from pydrake.multibody.tree import (
     RevoluteJoint,
 )
 
+from defgoal_sys.scene.asset_cli import AssetOutput, run_asset_writer
 from defgoal_sys.scene.mesh_io import atomic_write_text
 from defgoal_sys.scene.rotations import rpy_to_matrix
 from defgoal_sys.scene.urdf_text import format_number, format_vector, geometry_xml
@@ -673,10 +672,12 @@ def right_arm_velocity_limits(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``python -m defgoal_sys.scene.baxter [OUTPUT]`` regenerates the Baxter URDF."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    path = write_baxter_urdf(args[0] if args else BAXTER_URDF_PATH)
-    print(json.dumps({"written": str(path)}))
-    return 0
+    return run_asset_writer(
+        argv, prog="python -m defgoal_sys.scene.baxter",
+        description="Regenerate the Baxter URDF (both arms, laparoscopic tool) from its joint table.",
+        outputs=[AssetOutput("OUTPUT", "URDF file to write", BAXTER_URDF_PATH)],
+        write=lambda path: {"written": write_baxter_urdf(path)},
+    )
 
 
 if __name__ == "__main__":

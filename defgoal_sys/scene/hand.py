@@ -54,10 +54,8 @@ locks the joints, so a discrete (SAP) plant keeps the hand still under gravity.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
-import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -69,6 +67,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, ModelInstanceIndex, RevoluteJoint
 from pydrake.systems.framework import Context
 
+from defgoal_sys.scene.asset_cli import AssetOutput, run_asset_writer
 from defgoal_sys.scene.mesh_io import atomic_write_text
 from defgoal_sys.scene.rotations import rot_x, rot_y, rot_z, rpy_to_matrix
 from defgoal_sys.scene.urdf_text import format_number, format_vector, geometry_xml
@@ -907,13 +906,12 @@ def sample_hand_shape(rng: np.random.Generator) -> HandShape:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``python -m defgoal_sys.scene.hand OUT.urdf`` writes the default-shape URDF."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    if len(args) != 1:
-        print("usage: python -m defgoal_sys.scene.hand OUT.urdf", file=sys.stderr)
-        return 2
-    path = write_hand_urdf(args[0])
-    print(json.dumps({"written": str(path)}))
-    return 0
+    return run_asset_writer(
+        argv, prog="python -m defgoal_sys.scene.hand",
+        description="Write the URDF of the default-shape human hand.",
+        outputs=[AssetOutput("OUTPUT", "URDF file to write")],
+        write=lambda path: {"written": write_hand_urdf(path)},
+    )
 
 
 if __name__ == "__main__":

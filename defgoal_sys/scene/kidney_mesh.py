@@ -31,16 +31,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import logging
 import math
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from defgoal_sys.scene.asset_cli import AssetOutput, run_asset_writer
 from defgoal_sys.scene.mesh_io import (
     TetMesh,
     boundary_triangles,
@@ -360,13 +359,15 @@ def write_nominal_kidney_assets(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """CLI: ``python -m defgoal_sys.scene.kidney_mesh`` regenerates models/meshes/."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    if len(args) not in (0, 2):
-        raise SystemExit("usage: python -m defgoal_sys.scene.kidney_mesh [VTK_PATH OBJ_PATH]")
-    vtk_path, obj_path = write_nominal_kidney_assets(*args)
-    print(json.dumps({"vtk": str(vtk_path), "obj": str(obj_path)}))
-    return 0
+    """CLI: ``python -m defgoal_sys.scene.kidney_mesh [VTK_PATH [OBJ_PATH]]`` regenerates models/meshes/."""
+    return run_asset_writer(
+        argv, prog="python -m defgoal_sys.scene.kidney_mesh",
+        description="Regenerate the nominal kidney's tetrahedral (VTK) and surface (OBJ) meshes.",
+        outputs=[AssetOutput("VTK_PATH", "tetrahedral mesh to write", NOMINAL_KIDNEY_VTK_PATH),
+                 AssetOutput("OBJ_PATH", "surface mesh to write", NOMINAL_KIDNEY_OBJ_PATH)],
+        write=lambda vtk_path, obj_path: dict(zip(("vtk", "obj"),
+                                                  write_nominal_kidney_assets(vtk_path, obj_path))),
+    )
 
 
 if __name__ == "__main__":

@@ -39,12 +39,10 @@ never needs to touch anything.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import os
 import re
-import sys
 import xml.etree.ElementTree as ElementTree
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -61,6 +59,7 @@ from pydrake.multibody.tree import (
     RevoluteJoint,
 )
 
+from defgoal_sys.scene.asset_cli import AssetOutput, run_asset_writer
 from defgoal_sys.scene.mesh_io import atomic_write_text
 from defgoal_sys.scene.rotations import rot_x, rot_z, rpy_to_matrix
 from defgoal_sys.scene.urdf_text import format_number, format_vector, geometry_xml
@@ -567,10 +566,12 @@ def MakePsmIkPlant(  # pylint: disable=invalid-name  (Drake naming convention)
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``python -m defgoal_sys.scene.psm [OUTPUT]`` regenerates the PSM URDF."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    path = write_psm_urdf(args[0] if args else PSM_URDF_PATH)
-    print(json.dumps({"written": str(path)}))
-    return 0
+    return run_asset_writer(
+        argv, prog="python -m defgoal_sys.scene.psm",
+        description="Regenerate the dVRK PSM URDF from its modified-DH table.",
+        outputs=[AssetOutput("OUTPUT", "URDF file to write", PSM_URDF_PATH)],
+        write=lambda path: {"written": write_psm_urdf(path)},
+    )
 
 
 if __name__ == "__main__":
