@@ -182,7 +182,7 @@ class WrappingConfig:
     offset_y_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(-0.01, 0.01))
     # Gap between the tissue's top face and the cylinder's bottom at rest.
     cylinder_clearance_m: float = 5.0e-4
-    # Cylinder contact (compliant hydroelastic, FACTS.md section 5).
+    # Cylinder contact (compliant hydroelastic: Drake's deformable-rigid contact needs it).
     hydroelastic_modulus_pa: float = 1.0e7
     hunt_crossley_dissipation_s_m: float = 5.0
     friction: float = 0.3
@@ -253,7 +253,7 @@ class DemonstratorConfig:
 
 @dataclasses.dataclass
 class ServoConfig:
-    """The learned closed loop (DeformerNet shape servo), FACTS.md section 2."""
+    """The learned closed loop (DeformerNet shape servo, after the DeformerNet paper)."""
 
     control_period_s: float = 0.1
     max_step_m: float = 0.01

@@ -23,7 +23,7 @@ wrapping:
   offset_x_m: {min: -0.01, max: 0.01}
   offset_y_m: {min: -0.01, max: 0.01}
   cylinder_clearance_m: 5.0e-4                # tissue top face to the cylinder at rest
-  hydroelastic_modulus_pa: 1.0e7              # compliant hydroelastic cylinder (FACTS.md 5)
+  hydroelastic_modulus_pa: 1.0e7              # compliant hydroelastic cylinder (needed for contact)
   hunt_crossley_dissipation_s_m: 5.0
   friction: 0.3
   margin_m: 2.0e-4

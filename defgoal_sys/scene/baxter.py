@@ -1,7 +1,7 @@
 """Baxter (both arms, laparoscopic tool on the right hand): URDF generator and Drake helpers.
 
 The URDF (``models/baxter/baxter.urdf``, regenerate with ``python -m defgoal_sys.scene.baxter``)
-is built from the Baxter joint table in FACTS.md section 4. Every arm joint ``j`` of an arm
+is built from Baxter's published joint table. Every arm joint ``j`` of an arm
 maps its parent link frame to its child link frame by
 
     X_parent_child(q) = Trans(xyz_j) Rot(rpy_j) RotZ(q),
@@ -92,7 +92,7 @@ BAXTER_TOOL_TIP_FRAME_NAME = "tool_tip"
 BAXTER_RIGHT_HAND_FRAME_NAME = "right_hand"
 BAXTER_LEFT_HAND_FRAME_NAME = "left_hand"
 
-# Hand frame offset along z of the wrist link (m), FACTS.md section 4.
+# Hand frame offset along z of the wrist link (m), from Baxter's joint table.
 BAXTER_HAND_OFFSET_M = 0.11355
 # Laparoscopic tool on the right hand: shaft length from the hand frame to the tool tip (m)
 # and shaft radius (m).

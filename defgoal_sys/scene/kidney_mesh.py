@@ -51,7 +51,7 @@ from defgoal_sys.scene.tissue_mesh import grid_vertices, kuhn_grid_tets
 
 _LOGGER = logging.getLogger(__name__)
 
-# Adult human kidney ranges (FACTS.md section 3), metres.
+# Adult human kidney ranges (the DefGoalNet paper, Sec. V-B-1), metres.
 KIDNEY_LENGTH_RANGE_M = (0.10, 0.13)
 KIDNEY_WIDTH_RANGE_M = (0.05, 0.07)
 KIDNEY_THICKNESS_RANGE_M = (0.03, 0.04)

@@ -1,7 +1,7 @@
 """dVRK patient-side manipulator (PSM): URDF generator and Drake loading helpers.
 
 The URDF (``models/psm/psm.urdf``, regenerate with ``python -m defgoal_sys.scene.psm``) is
-built from the PSM's **modified-DH** table (FACTS.md section 4). Joint ``i`` maps DH frame
+built from the PSM's **modified-DH** table (the dVRK's published kinematics). Joint ``i`` maps DH frame
 ``i-1`` to DH frame ``i`` by
 
     T_{i-1,i} = RotX(alpha_i) TransX(a_i) RotZ(theta_i) TransZ(d_i),

@@ -1,4 +1,4 @@
-"""Tissue coverage of a cylinder: the tissue-wrapping success metric (FACTS.md section 3).
+"""Tissue coverage of a cylinder: the tissue-wrapping success metric (the DefGoalNet paper, Sec. V-B-2).
 
 Rays are cast outward (radially, perpendicular to the axis) from points spread evenly over
 the cylinder's surface, over the middle ``middle_fraction`` (70 %) of its length:

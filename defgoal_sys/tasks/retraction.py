@@ -355,7 +355,7 @@ def demonstration_record(scenario: Scenario, seed: int):
 
 def random_servo_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, rng: np.random.Generator, *,
                            step_m: float, max_steps: int) -> np.ndarray:
-    """A random tool path for DeformerNet's training data (FACTS.md section 2).
+    """A random tool path for DeformerNet's training data (random motions, as in the DeformerNet paper).
 
     The path sweeps the grasp about the anchored edge to a random angle (0-130 deg, so
     it covers partial and full retractions and overshoots), with a random radius

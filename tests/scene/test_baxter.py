@@ -30,7 +30,7 @@ from defgoal_sys.scene.baxter import (
     write_baxter_urdf,
 )
 
-# --- Independent reference kinematics (FACTS.md section 4), written for this test. --------
+# --- Independent reference kinematics (Baxter's published joint table), written for this test.
 # Per arm joint: (xyz (m), rpy (rad), lower, upper); child = Trans(xyz) Rot(rpy) RotZ(q).
 _H = math.pi / 2
 _ARM_TABLE = (

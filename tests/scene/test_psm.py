@@ -31,7 +31,7 @@ from defgoal_sys.scene.psm import (
     write_psm_urdf,
 )
 
-# --- Independent modified-DH reference (FACTS.md section 4), written for this test. -------
+# --- Independent modified-DH reference (the dVRK's published kinematics), written for this test.
 # (alpha, a, d, theta_offset, is_prismatic) per joint, base to tip.
 _DH_TABLE = (
     (math.pi / 2, 0.0, 0.0, math.pi / 2, False),
