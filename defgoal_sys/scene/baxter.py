@@ -1,7 +1,7 @@
 """Baxter (both arms, laparoscopic tool on the right hand): URDF generator and Drake helpers.
 
 The URDF (``models/baxter/baxter.urdf``, regenerate with ``python -m defgoal_sys.scene.baxter``)
-is built from the Baxter joint table in FACTS.md section 4. Every arm joint ``j`` of an arm
+is built from Baxter's published joint table. Every arm joint ``j`` of an arm
 maps its parent link frame to its child link frame by
 
     X_parent_child(q) = Trans(xyz_j) Rot(rpy_j) RotZ(q),
@@ -48,12 +48,10 @@ velocity limits: pass :func:`right_arm_velocity_limits` to
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import math
 import os
 import re
-import sys
 import xml.etree.ElementTree as ElementTree
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -70,6 +68,7 @@ from pydrake.multibody.tree import (
     RevoluteJoint,
 )
 
+from defgoal_sys.scene.asset_cli import AssetOutput, run_asset_writer
 from defgoal_sys.scene.mesh_io import atomic_write_text
 from defgoal_sys.scene.rotations import rpy_to_matrix
 from defgoal_sys.scene.urdf_text import format_number, format_vector, geometry_xml
@@ -93,7 +92,7 @@ BAXTER_TOOL_TIP_FRAME_NAME = "tool_tip"
 BAXTER_RIGHT_HAND_FRAME_NAME = "right_hand"
 BAXTER_LEFT_HAND_FRAME_NAME = "left_hand"
 
-# Hand frame offset along z of the wrist link (m), FACTS.md section 4.
+# Hand frame offset along z of the wrist link (m), from Baxter's joint table.
 BAXTER_HAND_OFFSET_M = 0.11355
 # Laparoscopic tool on the right hand: shaft length from the hand frame to the tool tip (m)
 # and shaft radius (m).
@@ -673,10 +672,12 @@ def right_arm_velocity_limits(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: ``python -m defgoal_sys.scene.baxter [OUTPUT]`` regenerates the Baxter URDF."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    path = write_baxter_urdf(args[0] if args else BAXTER_URDF_PATH)
-    print(json.dumps({"written": str(path)}))
-    return 0
+    return run_asset_writer(
+        argv, prog="python -m defgoal_sys.scene.baxter",
+        description="Regenerate the Baxter URDF (both arms, laparoscopic tool) from its joint table.",
+        outputs=[AssetOutput("OUTPUT", "URDF file to write", BAXTER_URDF_PATH)],
+        write=lambda path: {"written": write_baxter_urdf(path)},
+    )
 
 
 if __name__ == "__main__":
