@@ -408,6 +408,29 @@ class RecordingSummary:
 
 _ACTIVE_RECORDINGS: dict[int, "EpisodeRecording"] = {}
 
+# Appended to the recording's page: ``episode.html#t=1.5`` opens the replay paused at
+# 1.5 s of episode time, ``#t=end`` at its last frame; without a ``t`` it autoplays.
+# The page applies its embedded commands asynchronously, so this waits until the
+# animation has been loaded before seeking (``viewer`` is the page's MeshCat viewer).
+SEEK_SCRIPT = """
+<script id="defgoal-seek">
+(function () {
+  const match = /[#&]t=([0-9]+(?:\\.[0-9]*)?|end)/.exec(window.location.hash);
+  if (!match) { return; }
+  function seekWhenLoaded() {
+    const animator = viewer.animator;
+    if (!(animator.duration > 0)) { requestAnimationFrame(seekWhenLoaded); return; }
+    const time = match[1] === "end" ? animator.duration : Math.min(parseFloat(match[1]), animator.duration);
+    animator.pause();
+    animator.seek(time);
+    animator.display_progress(time);
+    document.body.dataset.seekedTo = String(time);
+  }
+  requestAnimationFrame(seekWhenLoaded);
+})();
+</script>
+"""
+
 
 class EpisodeRecording:
     """An episode being recorded into a Meshcat animation (see the module docstring).
@@ -484,6 +507,10 @@ class EpisodeRecording:
         animation.set_clamp_when_finished(True)
         meshcat.PublishRecording()
         page = meshcat.StaticHtml()
+        if "</body>" not in page:
+            raise VisualizationError("EpisodeRecording.finish: the Meshcat page has no </body> to add the seek script to")
+        head, _, tail = page.rpartition("</body>")
+        page = head + SEEK_SCRIPT + "</body>" + tail
         remote = external_resource_urls(page)
         if remote:
             raise RuntimeError(f"recording HTML: expected no network resources, got {remote[:5]}")

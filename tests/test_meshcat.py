@@ -64,12 +64,13 @@ def meshcat():
     return make_meshcat(0)
 
 
-def screenshot(url: str, path: Path, *, budget_ms: int) -> np.ndarray:
-    """Renders ``url`` in headless chromium; returns the (H, W, 3) image in [0, 1]."""
+def screenshot(url: str, path: Path, *, budget_ms: int, size: tuple[int, int] = (800, 600)) -> np.ndarray:
+    """Renders ``url`` in headless chromium at ``size`` (width, height) pixels; returns the
+    (H, W, 3) image in [0, 1]."""
     with tempfile.TemporaryDirectory(prefix="chromium_profile_") as profile:
         command = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                    "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
-                   f"--user-data-dir={profile}", f"--screenshot={path}", "--window-size=800,600",
+                   f"--user-data-dir={profile}", f"--screenshot={path}", f"--window-size={size[0]},{size[1]}",
                    f"--virtual-time-budget={budget_ms}", url]
         completed = subprocess.run(command, capture_output=True, text=True, timeout=180)
     assert completed.returncode == 0 and path.is_file(), completed.stderr[-2000:]
@@ -270,6 +271,8 @@ def test_recording_carries_the_tissue_deformation(recorded_episode):
     # The animation shows exactly frame k during its slot and hides Drake's (final-shape) tissue.
     animations = [msgpack.unpackb(command) for command in commands if b"set_animation" in command[:24]]
     assert len(animations) == 1
+    # It plays by itself, once, and holds its last frame.
+    assert animations[0]["options"]["play"] is True and animations[0]["options"]["clampWhenFinished"] is True
     visible = {}
     for entry in animations[0]["animations"]:
         tracks = [track for track in entry["clip"]["tracks"] if track["name"] == ".visible"]
@@ -285,15 +288,16 @@ def test_recording_carries_the_tissue_deformation(recorded_episode):
         assert shown == [index], (index, shown)
 
 
-@pytest.mark.slow  # two software-WebGL renders of the replay: ~10-30 s on a loaded 2-core machine
 @needs_chromium
 def test_recording_replays_offline_in_chromium(recorded_episode, tmp_path):
+    """The page opened at the replay's start (``#t=0``) and end (``#t=end``, the seek script
+    driving the embedded animation) draws the scene, and the tissue moved between them."""
     url = recorded_episode["summary"].path.as_uri()
-    start = screenshot(url, tmp_path / "start.png", budget_ms=200)
-    # The replay lasts the episode's sim time (2.75 s here) and then holds its last frame.
-    end = screenshot(url, tmp_path / "end.png", budget_ms=int(1000 * recorded_episode["result"].sim_time_s) + 800)
+    start = screenshot(url + "#t=0", tmp_path / "start.png", budget_ms=600, size=(480, 360))
+    end = screenshot(url + "#t=end", tmp_path / "end.png", budget_ms=600, size=(480, 360))
     for image in (start, end):
         assert image.std() > 0.05 and len(np.unique((image * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 200
+        assert tissue_mask(image).mean() > 0.005, "the tissue should be drawn"
     changed = np.abs(start - end).max(axis=2) > 0.15
     assert changed.mean() > 0.02, f"replay start and end should differ, {changed.mean():.2%} of pixels do"
 
