@@ -18,6 +18,16 @@ and holds ``"__metadata__"``: a string-to-string map with ``schema`` (``"defgoal
 ``request_id`` and, in replies, ``model_time_ns``. Keys starting with ``x-`` are free for
 extensions. Every violation raises :class:`WireError` whose ``code`` is one of
 :data:`ERROR_CODES` and whose message says what was expected and what was got.
+
+Decoding checks the header itself first (bounded JSON parsing, then metadata, array
+entries and offsets, each fault with its own code), then hands the payload to the
+safetensors library (``safetensors.deserialize``), which reads the arrays' bytes; a
+payload the library refuses is ``malformed``. Encoding writes the bytes itself, in the
+layout the library reads (``tests/services/test_service_wire.py`` checks both ways),
+because the library's writer cannot give what the format promises: it orders arrays by
+dtype and then name instead of the spec's order (``context_W`` before ``current_W``) and
+writes ``__metadata__`` in hash order, which changes from call to call, so the same
+request would not give the same bytes (``services/README.md``'s worked example).
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ import struct
 from collections.abc import Mapping
 
 import numpy as np
+from safetensors import SafetensorError, deserialize
 
 from defgoal_sys.constants import CLOUD_SIZE, SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT
 
@@ -395,8 +406,9 @@ def decode_message(
 
     Checks, in order: size limit, encoding, framing (header length, JSON), metadata
     (schema, kind, request id, units, unknown keys), array names (missing, unknown),
-    per-array dtype and shape, data offsets (truncation, gaps), counts, finiteness,
-    rotations.
+    per-array dtype and shape, data offsets (truncation, gaps), ranks, the safetensors
+    library's reading of the payload, then per array in wire order: shape and count,
+    finiteness, range, rotations.
 
     Args:
         spec: Expected message kind.
@@ -422,22 +434,25 @@ def decode_message(
     _check_units(spec, metadata, request_id)
     entries = {name: _parse_entry(name, header[name], request_id) for name in spec.names}
     _check_offsets(spec, entries, len(payload) - data_start, request_id)
-    arrays = {}
     for array_spec in spec.arrays:
-        shape, (begin, _end) = entries[array_spec.name]
-        if len(shape) != 1 + len(array_spec.trailing_shape):  # before numpy sees the rank
+        rank = len(entries[array_spec.name][0])
+        if rank != 1 + len(array_spec.trailing_shape):  # before numpy sees the rank
             raise WireError(
                 "bad_shape",
-                f"{array_spec.name}: expected shape {array_spec.shape_text}, got rank "
-                f"{len(shape)}",
+                f"{array_spec.name}: expected shape {array_spec.shape_text}, got rank {rank}",
                 request_id,
             )
-        flat = np.frombuffer(
-            payload, dtype=_LE_F32, count=math.prod(shape), offset=data_start + begin
-        )
-        arrays[array_spec.name] = flat.reshape(shape).astype(np.float32, copy=True)
-    checked = validate_arrays(spec, arrays, request_id=request_id)
-    return DecodedMessage(arrays=checked, request_id=request_id, metadata=metadata)
+    tensors = _read_tensors(payload, request_id)
+    arrays: dict[str, np.ndarray] = {}
+    for array_spec in spec.arrays:  # the checks of validate_arrays, in its order
+        shape = entries[array_spec.name][0]
+        # The shape is checked before numpy sees it: an empty array may declare any
+        # dimension up to 2^64 - 1, beyond what numpy can reshape to.
+        _check_shape(array_spec, shape, arrays, request_id)
+        array = _as_array(array_spec.name, tensors.get(array_spec.name), shape, request_id)
+        _check_values(array_spec, array, request_id)
+        arrays[array_spec.name] = array
+    return DecodedMessage(arrays=arrays, request_id=request_id, metadata=metadata)
 
 
 def decode_request(service: str, payload: bytes, encoding: str | None = None) -> DecodedMessage:
@@ -448,6 +463,64 @@ def decode_request(service: str, payload: bytes, encoding: str | None = None) ->
 def decode_reply(service: str, payload: bytes, encoding: str | None = None) -> DecodedMessage:
     """Decodes a reply from ``service``; see :func:`decode_message`."""
     return decode_message(_spec_for(REPLY_SPECS, service), payload, encoding)
+
+
+def _read_tensors(payload: bytes, request_id: str | None) -> dict[str, dict]:
+    """The message's arrays as the safetensors library reads them (its ``deserialize``).
+
+    Called once the header has passed every check above, so the library parses a header
+    of at most :data:`MAX_HEADER_BYTES` describing only the spec's arrays, tiling a data
+    region of at most :data:`MAX_PAYLOAD_BYTES`; it copies each array's bytes. A header
+    the library still refuses (one the checks above let through, such as a field given
+    twice in one array entry, ``-0`` as a dimension or a lone UTF-16 surrogate escape) is
+    ``malformed``: every message is a safetensors buffer that library reads.
+
+    Args:
+        payload: The message bytes.
+        request_id: Request id to attach to errors.
+
+    Returns:
+        Array name to ``{"dtype": str, "shape": list[int], "data": bytearray}``.
+
+    Raises:
+        WireError: ``malformed`` if the library refuses the message.
+    """
+    try:
+        tensors = deserialize(payload if isinstance(payload, bytes) else bytes(payload))
+    except SafetensorError as error:
+        raise WireError(
+            "malformed",
+            f"expected a message the safetensors library reads, got: {error}",
+            request_id,
+        ) from None
+    return dict(tensors)
+
+
+def _as_array(
+    name: str, tensor: Mapping[str, object] | None, shape: tuple[int, ...], request_id: str | None
+) -> np.ndarray:
+    """One array read by the library as a writable float32 array of the header's shape.
+
+    Raises:
+        WireError: ``malformed`` if the library read the array differently from the
+            header checks (absent, another dtype, shape or byte count).
+    """
+    if (
+        tensor is None
+        or tensor["dtype"] != _DTYPE_F32
+        or tuple(tensor["shape"]) != shape
+        or len(tensor["data"]) != 4 * math.prod(shape)
+    ):
+        got = None if tensor is None else (tensor["dtype"], tensor["shape"], len(tensor["data"]))
+        raise WireError(
+            "malformed",
+            f"{name}: expected the safetensors library to read F32 {list(shape)}, got {got}",
+            request_id,
+        )
+    # The library's bytearray is this array's own copy (writable); ``astype`` copies only
+    # on a big-endian host, where the wire's little-endian floats need swapping.
+    array = np.frombuffer(tensor["data"], dtype=_LE_F32).reshape(shape)
+    return array.astype(np.float32, copy=False)
 
 
 def _check_encoding(encoding: str | None) -> None:
@@ -808,28 +881,33 @@ def validate_arrays(
     result: dict[str, np.ndarray] = {}
     for array_spec in spec.arrays:
         array = _as_float32(array_spec.name, arrays[array_spec.name], request_id)
-        _check_shape(array_spec, array, result, request_id)
-        if not np.isfinite(array).all():
-            bad = int(np.count_nonzero(~np.isfinite(array)))
-            raise WireError(
-                "non_finite",
-                f"{array_spec.name}: expected finite values, got {bad} NaN/inf entries",
-                request_id,
-            )
-        if array_spec.max_abs is not None and array.size:
-            largest = float(np.abs(array).max())
-            if largest > array_spec.max_abs:
-                beyond = int(np.count_nonzero(np.abs(array) > array_spec.max_abs))
-                raise WireError(
-                    "out_of_range",
-                    f"{array_spec.name}: expected |coordinates| <= {array_spec.max_abs:g} "
-                    f"{array_spec.unit}, got {beyond} entries beyond (largest {largest:.3g})",
-                    request_id,
-                )
-        if array_spec.rotation:
-            _check_rotations(array_spec.name, array, request_id)
+        _check_shape(array_spec, array.shape, result, request_id)
+        _check_values(array_spec, array, request_id)
         result[array_spec.name] = np.ascontiguousarray(array)
     return result
+
+
+def _check_values(spec: ArraySpec, array: np.ndarray, request_id: str | None) -> None:
+    """Finiteness, ``max_abs`` and rotations of one array whose shape passed."""
+    if not np.isfinite(array).all():
+        bad = int(np.count_nonzero(~np.isfinite(array)))
+        raise WireError(
+            "non_finite",
+            f"{spec.name}: expected finite values, got {bad} NaN/inf entries",
+            request_id,
+        )
+    if spec.max_abs is not None and array.size:
+        largest = float(np.abs(array).max())
+        if largest > spec.max_abs:
+            beyond = int(np.count_nonzero(np.abs(array) > spec.max_abs))
+            raise WireError(
+                "out_of_range",
+                f"{spec.name}: expected |coordinates| <= {spec.max_abs:g} "
+                f"{spec.unit}, got {beyond} entries beyond (largest {largest:.3g})",
+                request_id,
+            )
+    if spec.rotation:
+        _check_rotations(spec.name, array, request_id)
 
 
 def _as_float32(name: str, value: object, request_id: str | None) -> np.ndarray:
@@ -844,15 +922,20 @@ def _as_float32(name: str, value: object, request_id: str | None) -> np.ndarray:
 
 
 def _check_shape(
-    spec: ArraySpec, array: np.ndarray, earlier: Mapping[str, np.ndarray], request_id: str | None
+    spec: ArraySpec,
+    shape: tuple[int, ...],
+    earlier: Mapping[str, np.ndarray],
+    request_id: str | None,
 ) -> None:
-    if array.ndim != 1 + len(spec.trailing_shape) or array.shape[1:] != spec.trailing_shape:
+    """Rank, trailing dimensions and row count of one array of ``shape``; ``earlier`` holds
+    the arrays before it in wire order (for ``same_rows_as``)."""
+    if len(shape) != 1 + len(spec.trailing_shape) or shape[1:] != spec.trailing_shape:
         raise WireError(
             "bad_shape",
-            f"{spec.name}: expected shape {spec.shape_text}, got {tuple(array.shape)}",
+            f"{spec.name}: expected shape {spec.shape_text}, got {shape}",
             request_id,
         )
-    rows = array.shape[0]
+    rows = shape[0]
     if not spec.min_rows <= rows <= spec.max_rows:
         raise WireError(
             "bad_count",

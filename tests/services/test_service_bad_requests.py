@@ -73,6 +73,19 @@ def _raw(header: str, data: bytes = b"") -> bytes:
     return struct.pack("<Q", len(encoded)) + encoded + data
 
 
+def _huge_empty_first(service: str, good: dict[str, np.ndarray]) -> bytes:
+    """``good`` with its first array replaced by an empty one of shape ``(2^63, 0)``: the
+    data offsets agree, but no numpy array can have that shape."""
+    header: dict[str, object] = {"__metadata__": _metadata(service)}
+    data = b""
+    for index, spec in enumerate(wire.REQUEST_SPECS[service].arrays):
+        raw = b"" if index == 0 else good[spec.name].tobytes()
+        shape = [2**63, 0] if index == 0 else list(good[spec.name].shape)
+        header[spec.name] = {"dtype": "F32", "shape": shape, "data_offsets": [len(data), len(data) + len(raw)]}
+        data += raw
+    return _raw(json.dumps(header), data)
+
+
 def _cases(service: str) -> list[tuple[str, str, bytes | None, str | None, str, str]]:
     """(id, key, payload, encoding, expected code, text the message must contain)."""
     key = service_key(TASK, service)
@@ -108,6 +121,8 @@ def _cases(service: str) -> list[tuple[str, str, bytes | None, str | None, str, 
          f"{last}: expected dtype 'F32'"),
         ("shape", key, _save(service, {**good, first.name: np.zeros((40, 2), np.float32)}), enc,
          "bad_shape", f"{first.name}: expected shape (N, 3)"),
+        ("huge_empty", key, _huge_empty_first(service, good), enc, "bad_shape",
+         f"{first.name}: expected shape (N, 3), got (9223372036854775808, 0)"),
         ("n_zero", key, _save(service, {**good, first.name: np.zeros((0, 3), np.float32)}), enc,
          "bad_count", "got 0"),
         ("too_many_points", key, _save(service, {**good, second.name: np.zeros((100_001, 3), np.float32)}),

@@ -358,3 +358,122 @@ def test_coordinates_beyond_10_m_are_out_of_range_both_ways() -> None:
 def test_long_messages_are_shortened_in_error_replies() -> None:
     body = json.loads(wire.error_payload("bad_metadata", "x" * 5000))
     assert len(body["message"]) < 400 and body["message"].endswith("(4700 more characters)")
+
+
+def _goal_message(current: dict, context: dict | None = None, data: bytes = bytes(12)) -> bytes:
+    """A goal request with hand-written entries for ``current_W`` (and ``context_W``)."""
+    header = {
+        "__metadata__": GOAL_META,
+        "current_W": current,
+        "context_W": context or {"dtype": "F32", "shape": [1, 3], "data_offsets": [0, 12]},
+    }
+    return _raw_message(json.dumps(header)) + data
+
+
+@pytest.mark.parametrize(
+    ("shape", "code", "needle"),
+    [
+        ([2**63, 0], "bad_shape", "got (9223372036854775808, 0)"),
+        ([2**64 - 1, 0], "bad_shape", "got (18446744073709551615, 0)"),
+        ([0, 2**63], "bad_shape", "got (0, 9223372036854775808)"),
+        ([99_999_999_999_999_999_999 // 10, 0], "bad_shape", "(9999999999999999999, 0)"),
+        ([99_999_999_999_999_999_999, 0], "malformed", "safetensors library"),  # > u64
+    ],
+    ids=["2^63_rows", "u64_max_rows", "2^63_columns", "19_digits", "beyond_u64"],
+)
+def test_empty_array_with_huge_dimension_is_refused(shape: list[int], code: str, needle: str) -> None:
+    # Zero elements, so the data offsets agree; numpy cannot even reshape to such a shape
+    # (it used to raise a plain ValueError, an internal_error reply).
+    payload = _goal_message({"dtype": "F32", "shape": shape, "data_offsets": [0, 0]})
+    with pytest.raises(wire.WireError, match=re.escape(needle)) as caught:
+        wire.decode_request("goal", payload)
+    assert caught.value.code == code
+
+
+@pytest.mark.parametrize(
+    ("payload", "code", "needle"),
+    [
+        (struct.pack("<Q", 2**64 - 1) + VALID[8:], "malformed", "header length in [2, 16384]"),
+        (struct.pack("<Q", wire.MAX_HEADER_BYTES + 1) + bytes(20_000), "malformed", "16385"),
+        (
+            _goal_message({"dtype": "F32", "shape": [2**30, 3], "data_offsets": [12, 12 + 12 * 2**30]}),
+            "truncated",
+            "12884901900 data bytes, only 12 present",
+        ),
+        (
+            _goal_message({"dtype": "F32", "shape": [2**61, 2], "data_offsets": [12, 2**64 - 1]}),
+            "malformed",
+            "needs 18446744073709551616 bytes",
+        ),
+        (
+            _goal_message({"dtype": "BF16", "shape": [1, 3], "data_offsets": [12, 18]}),
+            "bad_dtype",
+            "'BF16'",
+        ),
+    ],
+    ids=["u64_max_header", "header_over_limit", "huge_array", "huge_offsets", "bf16"],
+)
+def test_huge_declared_sizes_are_refused_before_reading(payload: bytes, code: str, needle: str) -> None:
+    with pytest.raises(wire.WireError, match=re.escape(needle)) as caught:
+        wire.decode_request("goal", payload)
+    assert caught.value.code == code
+
+
+@pytest.mark.parametrize(
+    ("entry", "data_bytes"),
+    [
+        ('{"dtype":"F32","dtype":"F32","shape":[1,3],"data_offsets":[12,24]}', 24),  # field twice
+        ('{"dtype":"F32","shape":[-0,3],"data_offsets":[12,12]}', 12),  # -0 is no JSON unsigned
+    ],
+    ids=["duplicate_field", "minus_zero"],
+)
+def test_headers_the_safetensors_library_refuses_are_malformed(entry: str, data_bytes: int) -> None:
+    # Both pass the header checks (Python's JSON parser keeps the last field, reads -0 as 0);
+    # the library refuses them, ahead of the array checks (0 rows would be bad_count).
+    meta = json.dumps(GOAL_META)
+    context = '{"dtype":"F32","shape":[1,3],"data_offsets":[0,12]}'
+    header = f'{{"__metadata__":{meta},"context_W":{context},"current_W":{entry}}}'
+    with pytest.raises(wire.WireError, match="safetensors library") as caught:
+        wire.decode_request("goal", _raw_message(header) + bytes(data_bytes))
+    assert caught.value.code == "malformed"
+
+
+def test_an_array_the_library_reads_differently_is_malformed(monkeypatch: pytest.MonkeyPatch) -> None:
+    real = wire.deserialize
+
+    def reshaped(payload: bytes) -> list:
+        return [(name, {**tensor, "shape": tensor["shape"][::-1]}) for name, tensor in real(payload)]
+
+    monkeypatch.setattr(wire, "deserialize", reshaped)
+    with pytest.raises(wire.WireError, match="expected the safetensors library to read F32") as caught:
+        wire.decode_request("goal", VALID)
+    assert caught.value.code == "malformed"
+
+
+def test_decoded_arrays_are_the_libraries_reading_and_own_their_memory() -> None:
+    decoded = wire.decode_request("goal", bytearray(VALID))
+    theirs = safetensors_load(VALID)
+    for name, array in decoded.arrays.items():
+        assert array.dtype == np.float32 and array.flags.c_contiguous and array.flags.writeable
+        assert array.tobytes() == theirs[name].tobytes()
+    decoded.arrays["current_W"][0, 0] = 5.0  # a copy: the payload stays as it was
+    assert wire.decode_request("goal", VALID).arrays["current_W"][0, 0] != 5.0
+
+
+def test_every_truncation_and_byte_corruption_gives_a_wire_error() -> None:
+    """No cut or single-byte change of a valid request escapes as another exception."""
+    outcomes: dict[str, int] = {}
+    corrupted = [VALID[:length] for length in range(len(VALID))]
+    for position in range(len(VALID)):
+        for flip in (0x01, 0x20, 0xFF):
+            changed = bytearray(VALID)
+            changed[position] ^= flip
+            corrupted.append(bytes(changed))
+    for payload in corrupted:
+        try:
+            wire.decode_request("goal", payload)
+            outcomes["ok"] = outcomes.get("ok", 0) + 1
+        except wire.WireError as error:
+            outcomes[error.code] = outcomes.get(error.code, 0) + 1
+    assert set(outcomes) <= set(wire.ERROR_CODES) | {"ok"}
+    assert outcomes["truncated"] >= len(VALID) // 2 and outcomes["malformed"] > 0
