@@ -89,15 +89,14 @@ from defgoal_sys.nets import matrix_products, native
 from defgoal_sys.nets.pointconv import (
     WEIGHT_NET_OUT,
     _inverse_kernel_density_chunked,
-    _pairwise_sq_distances_chunked,
     native_kernels,
-    pairwise_sq_distances,
     reference_inference,
-    smallest_indices,
 )
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.nets.synthetic import box_surface_points
 from defgoal_sys.nets.training import GoalDataset
+from defgoal_sys.ops.knn import smallest_k_indices
+from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 TARGET_MS = 10.0
 CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "checkpoints" / "retraction_defgoalnet.pt"
@@ -419,7 +418,7 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
             return torch.bmm(neighbour_weights.view(*index.shape, 16).transpose(1, 2), grouped)
 
         parts = {
-            "knn_select": (lambda: native.knn_select(rows, k), lambda: smallest_indices(rows[None], k)),
+            "knn_select": (lambda: native.knn_select(rows, k), lambda: smallest_k_indices(rows[None], k)),
             "neighbour_weights": (
                 lambda: native.neighbour_weights(relative, density, wn, dn, out_layer),
                 lambda: layer.weight_net(relative_channels_first[None]) * layer.density_net(density.view(1, 1, -1)),
@@ -431,7 +430,7 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
             ),
             "sq_distances": (
                 lambda: native.sq_distances((current_n[0] - current_n[0].mean(dim=0)).contiguous()),
-                lambda: _pairwise_sq_distances_chunked(current_n, current_n),
+                lambda: pairwise_sq_distances(current_n, current_n, blocked=True),
             ),
         }
         for name, (compiled, replaced) in parts.items():

@@ -95,11 +95,9 @@ from defgoal_sys.nets import native
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import GroupNorm1, LinearNormReLU, PointwiseMLP, mlp_stack
 from defgoal_sys.nets.matrix_products import linear_product
-from defgoal_sys.ops.farthest_point_sample import (
-    _fps_cpu,
-    farthest_point_sample,
-    farthest_point_sample_numpy,
-)
+from defgoal_sys.ops.farthest_point_sample import farthest_point_sample, farthest_point_sample_numpy
+from defgoal_sys.ops.knn import smallest_k_indices
+from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 WEIGHT_NET_HIDDEN = (8, 8)
 WEIGHT_NET_OUT = 16
@@ -111,35 +109,8 @@ _MIN_EXP_ARGUMENT = -80.0
 _CHUNK_ENTRIES = 1 << 18
 # The same for the per-sample fast path (see PointConvSetAbstraction._forward_fast).
 _FAST_CHUNK_ENTRIES = 1 << 18
-# Entries per block of rows in the chunked distance/density helpers (512 KiB float32).
+# Entries per block of rows in the chunked density helper (512 KiB float32).
 _GEOMETRY_CHUNK_ENTRIES = 1 << 17
-# Row blocks of the chunked distances start on multiples of this many rows. The CPU GEMM
-# (MKL) rounds an entry differently depending on where its row falls in the kernel's row
-# panels: on an AVX2 CPU (6-row panels; 8/16 in other kernels) blocks of 5 or 8 rows gave
-# distances 1 ulp off the unchunked product, blocks of 24 or 48 gave bit-identical ones
-# (tests/nets/test_fast_inference.py); on an AVX-512 CPU every block size did.
-_GEOMETRY_ROW_ALIGNMENT = 48
-
-
-def pairwise_sq_distances(first: torch.Tensor, second: torch.Tensor) -> torch.Tensor:
-    """Squared Euclidean distances between two batched clouds.
-
-    Both clouds are centred on ``second``'s mean first, which keeps the float32 error of the
-    ``|a|^2 + |b|^2 - 2 a.b`` expansion relative to the clouds' extent.
-
-    Args:
-        first: ``(B, N, 3)`` coordinates.
-        second: ``(B, M, 3)`` coordinates.
-
-    Returns:
-        ``(B, N, M)`` squared distances (units of the input squared), clamped at 0.
-    """
-    centre = second.mean(dim=1, keepdim=True)
-    first, second = first - centre, second - centre
-    first_sq = first.square().sum(-1, keepdim=True)
-    second_sq = second.square().sum(-1).unsqueeze(1)
-    cross = torch.baddbmm(first_sq + second_sq, first, second.transpose(1, 2), alpha=-2.0)
-    return cross.clamp_min_(0.0)
 
 
 def inverse_kernel_density(sq_distances: torch.Tensor, bandwidth: float) -> torch.Tensor:
@@ -154,44 +125,6 @@ def inverse_kernel_density(sq_distances: torch.Tensor, bandwidth: float) -> torc
     """
     exponent = (sq_distances * (-0.5 / (bandwidth * bandwidth))).clamp_min_(_MIN_EXP_ARGUMENT)
     return exponent.exp_().mean(-1).reciprocal()
-
-
-def _pairwise_sq_distances_chunked(
-    first: torch.Tensor, second: torch.Tensor, name: str | None = None
-) -> torch.Tensor:
-    """:func:`pairwise_sq_distances`, computed in cache-sized blocks of rows (inference).
-
-    Bit-identical to :func:`pairwise_sq_distances` (the same float operations per entry:
-    ``|a|^2 + |b|^2`` then ``baddbmm`` with ``alpha=-2`` and the clamp, on blocks of rows
-    that stay in the CPU cache between the three passes instead of streaming the whole
-    ``(B, N, M)`` matrix through memory three times; ~2x faster at ``N = M = 1024``).
-    Bit-identity matters: the kNN selection reads these values. The blocks start on
-    multiples of ``_GEOMETRY_ROW_ALIGNMENT`` rows, where the GEMM's row panels line up.
-
-    Args:
-        first: ``(B, N, 3)`` coordinates.
-        second: ``(B, M, 3)`` coordinates.
-        name: If given, the result is the :func:`_scratch` buffer of that name.
-
-    Returns:
-        ``(B, N, M)`` squared distances, clamped at 0.
-    """
-    centre = second.mean(dim=1, keepdim=True)
-    first, second = first - centre, second - centre
-    first_sq = first.square().sum(-1, keepdim=True)
-    second_sq = second.square().sum(-1).unsqueeze(1)
-    second_t = second.transpose(1, 2)
-    batch_size, num_rows, _ = first.shape
-    result = _scratch(name, (batch_size, num_rows, second.shape[1])) if name else first.new_empty(
-        batch_size, num_rows, second.shape[1]
-    )
-    rows = _GEOMETRY_CHUNK_ENTRIES // max(1, batch_size * second.shape[1])
-    rows = max(_GEOMETRY_ROW_ALIGNMENT, rows // _GEOMETRY_ROW_ALIGNMENT * _GEOMETRY_ROW_ALIGNMENT)
-    for start in range(0, num_rows, rows):
-        block = result[:, start : start + rows]
-        torch.add(first_sq[:, start : start + rows], second_sq, out=block)
-        block.baddbmm_(first[:, start : start + rows], second_t, alpha=-2.0).clamp_min_(0.0)
-    return result
 
 
 def _inverse_kernel_density_chunked(sq_distances: torch.Tensor, bandwidth: float) -> torch.Tensor:
@@ -235,12 +168,13 @@ def index_rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def farthest_point_indices(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
-    """Farthest point sampling of every cloud, starting at index 0.
+    """Farthest point sampling of every cloud, starting at index 0 (the layers' centroids).
 
-    On the CPU each cloud goes through compiled FPS
-    (:func:`~defgoal_sys.ops.farthest_point_sample.farthest_point_sample_numpy`), several
-    times faster than a batched Python loop for these sizes; on accelerators the batched
-    torch front-end is used.
+    On the CPU each cloud goes through the op's NumPy front-end
+    (:func:`~defgoal_sys.ops.farthest_point_sample.farthest_point_sample_numpy`, float32),
+    which picks its kernel by the cloud's own size (compiled FPS for these sizes, several
+    times faster than a batched Python loop); the op's torch front-end would pick by the
+    batch's total size and keep float64, so it serves only accelerator tensors here.
 
     Args:
         xyz: ``(B, N, 3)`` coordinates (no gradient needed).
@@ -253,29 +187,6 @@ def farthest_point_indices(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
         return farthest_point_sample(xyz, npoint)
     coords = xyz.detach().float().numpy()
     return torch.from_numpy(np.stack([farthest_point_sample_numpy(c, npoint) for c in coords]))
-
-
-def smallest_indices(values: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of the ``k`` smallest entries along the last dimension, in no set order.
-
-    On the CPU this uses ``numpy.argpartition`` (about 2x faster than ``torch.topk`` for
-    the encoder's ``(512, 512)`` and ``(128, 512)`` selections); elsewhere ``torch.topk``.
-    Either is deterministic for a given input.
-
-    Args:
-        values: ``(B, S, N)`` tensor (e.g. squared distances), no gradient needed.
-        k: Entries to select, ``1 <= k <= N``.
-
-    Returns:
-        ``(B, S, k)`` int64 indices into ``N``.
-    """
-    size = values.shape[-1]
-    if k == size:
-        return torch.arange(size).expand(*values.shape[:-1], size).contiguous()
-    if values.device.type != "cpu":
-        return values.topk(k, dim=-1, largest=False, sorted=False).indices
-    order = np.argpartition(values.detach().numpy(), k - 1, axis=-1)[..., :k]
-    return torch.from_numpy(np.ascontiguousarray(order, dtype=np.int64))
 
 
 _WORKSPACE = threading.local()
@@ -556,7 +467,7 @@ class PointConvSetAbstraction(nn.Module):
             centroid_rows: ``(B, S, N)`` squared distances of the centroids to every point.
             inverse_density: ``(B, N)`` inverse kernel density of every point.
         """
-        neighbour_index = smallest_indices(centroid_rows, self.config.k)
+        neighbour_index = smallest_k_indices(centroid_rows, self.config.k)
         grouped_density = index_rows(inverse_density.unsqueeze(-1), neighbour_index).squeeze(-1)
         return LayerGeometry(
             new_xyz=new_xyz,
@@ -571,15 +482,15 @@ class PointConvSetAbstraction(nn.Module):
     ) -> tuple[LayerGeometry, torch.Tensor | None]:
         """:meth:`geometry` for no-grad CPU float32 inference, with the same grouping.
 
-        Distances and densities come from the chunked helpers (distances bit-identical,
-        so the kNN sets are the same; with the compiled kernels the densities come from
-        :func:`~defgoal_sys.nets.native.inverse_density`, equal to a few float32 ulp),
-        FPS runs per cloud without re-validating (the compiled
+        Distances and densities come in blocks of rows (``pairwise_sq_distances(...,
+        blocked=True)``, bit-identical, so the kNN sets are the same; with the compiled
+        kernels the densities come from :func:`~defgoal_sys.nets.native.inverse_density`,
+        equal to a few float32 ulp), FPS runs per cloud (the compiled
         :func:`~defgoal_sys.nets.native.farthest_point_sample`, the same indices as the NumPy
-        loop, or else the reference path's kernel), and the centroid rows and sub-matrix are
-        gathered into reused buffers (:func:`_scratch`). The returned distance matrix is such
-        a buffer, valid until the next fast-path layer of that size runs; the encoder only
-        hands it to the next layer.
+        loop, or else :func:`farthest_point_indices` like the reference path), and the
+        centroid rows and sub-matrix are gathered into reused buffers (:func:`_scratch`). The
+        returned distance matrix is such a buffer, valid until the next fast-path layer of
+        that size runs; the encoder only hands it to the next layer.
 
         Args:
             xyz: ``(B, N, 3)`` layer input coordinates.
@@ -605,14 +516,14 @@ class PointConvSetAbstraction(nn.Module):
                         native.sq_distances(centred[item], out=sq_distances[item])
                 return self._geometry_native(xyz.contiguous(), sq_distances)
             if sq_distances is None:
-                sq_distances = _pairwise_sq_distances_chunked(xyz, xyz, name=distance_buffer or f"sq_{num_points}")
+                buffer = _scratch(distance_buffer or f"sq_{num_points}", (batch_size, num_points, num_points))
+                sq_distances = pairwise_sq_distances(xyz, xyz, blocked=True, out=buffer)
             inverse_density = _inverse_kernel_density_chunked(sq_distances, self.config.bandwidth)
             centroid_index = None
             new_xyz, centroid_rows, next_sq = xyz, sq_distances, sq_distances
             npoint = self.config.npoint
             if npoint < num_points:
-                coords = xyz.numpy()
-                centroid_index = torch.from_numpy(np.stack([_fps_cpu(cloud[None], npoint, 0)[0] for cloud in coords]))
+                centroid_index = farthest_point_indices(xyz, npoint)
                 new_xyz = index_rows(xyz, centroid_index)
                 centroid_rows = _scratch("centroid_rows", (batch_size, npoint, num_points))
                 # Named by size: never the buffer of this layer's input (npoint < N).

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import torch
 
-from defgoal_sys.ops._tensor_utils import compute_dtype, gather_points, safe_sqrt
+from defgoal_sys.ops._tensor_utils import centred_sq_distance_chunks, gather_points, safe_sqrt
 from defgoal_sys.ops.errors import check_points, check_same_device_dtype
 
 # Largest number of (B, chunk, M) distance entries materialised at once (128 MiB float32).
@@ -83,22 +83,10 @@ def _nearest_both_ways(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, 
         ``(nn_of_a (B, N), nn_of_b (B, M))`` int64: index into ``b`` of each ``a`` point's
         nearest neighbour, and index into ``a`` of each ``b`` point's.
     """
-    batch_size, num_a, _ = a.shape
-    num_b = b.shape[1]
-    work_dtype = compute_dtype(a.dtype)
-    centre = b.to(work_dtype).mean(dim=1, keepdim=True)
-    a_c = a.to(work_dtype) - centre
-    b_c = b.to(work_dtype) - centre
-    b_sq_norm = b_c.square().sum(dim=-1).unsqueeze(1)  # (B, 1, M)
-    b_c_t = b_c.transpose(1, 2)  # (B, 3, M)
-    chunk = max(1, _MAX_DISTANCE_ENTRIES // max(1, batch_size * num_b))
     nn_of_a_pieces = []
     best_sq_of_b = None
     nn_of_b = None
-    for start in range(0, num_a, chunk):
-        a_chunk = a_c[:, start : start + chunk]
-        sq = torch.baddbmm(b_sq_norm, a_chunk, b_c_t, alpha=-2.0)
-        sq.add_(a_chunk.square().sum(dim=-1, keepdim=True))  # (B, chunk, M)
+    for start, sq in centred_sq_distance_chunks(a, b, _MAX_DISTANCE_ENTRIES):  # (B, chunk, M)
         nn_of_a_pieces.append(sq.argmin(dim=2))
         chunk_best, chunk_arg = sq.min(dim=1)  # (B, M)
         chunk_arg = chunk_arg + start

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from defgoal_sys.ops._tensor_utils import compute_dtype, gather_points
+from defgoal_sys.ops._tensor_utils import centred_sq_distance_chunks, gather_points
 from defgoal_sys.ops.errors import (
     PointCloudError,
     check_count,
@@ -127,52 +127,53 @@ def knn_gather(features: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return gather_points(features, idx)
 
 
+def smallest_k_indices(values: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the ``k`` smallest entries along the last dimension, in no set order.
+
+    The selection step of every kNN here (:func:`knn_points`, the PointConv layers'
+    groups). CPU tensors use ``numpy.argpartition`` (introselect; measured ~2-3x faster
+    than ``torch.topk`` at B=8, M=N=512, k=32 on one thread, and ~2x for the encoder's
+    ``(512, 512)`` and ``(128, 512)`` selections); other devices use ``torch.topk``.
+    ``k == N`` gives ``0..N-1`` in order. Deterministic for a given input; entries tied
+    at the ``k``-th value may be chosen either way. No gradient flows.
+
+    Args:
+        values: ``(..., N)`` float tensor, e.g. squared distances in m^2 (no NaN),
+            ``N >= 1``.
+        k: Entries to select, ``1 <= k <= N``.
+
+    Returns:
+        ``(..., k)`` int64 indices into ``N`` on ``values.device``.
+
+    Raises:
+        PointCloudError: If ``values`` has no dimension or ``k`` is out of range.
+    """
+    if values.ndim == 0:
+        raise PointCloudError("values: expected a tensor of shape (..., N), got a scalar")
+    size = values.shape[-1]
+    check_count(k, "k", minimum=1, maximum=size, maximum_name="N (last dimension)")
+    if k == size:
+        return torch.arange(size, device=values.device).expand(values.shape).contiguous()
+    if values.device.type != "cpu":
+        return values.topk(k, dim=-1, largest=False, sorted=False).indices
+    order = np.argpartition(values.detach().numpy(), k - 1, axis=-1)[..., :k]
+    return torch.from_numpy(np.ascontiguousarray(order, dtype=np.int64))
+
+
 def _select_neighbours(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
     """Indices of the ``k`` nearest points per query, chunked over queries.
 
     Args:
-        query: ``(B, M, 3)`` detached tensor.
-        points: ``(B, N, 3)`` detached tensor.
+        query: ``(B, M, 3)`` detached tensor, metres.
+        points: ``(B, N, 3)`` detached tensor, metres.
         k: Number of neighbours.
 
     Returns:
         ``(B, M, k)`` int64 indices of the ``k`` smallest approximate distances, in no
         particular order.
     """
-    batch_size, num_queries, _ = query.shape
-    num_points = points.shape[1]
-    work_dtype = compute_dtype(query.dtype)
-    centre = points.to(work_dtype).mean(dim=1, keepdim=True)
-    query_c = query.to(work_dtype) - centre
-    points_c = points.to(work_dtype) - centre
-    points_sq_norm = points_c.square().sum(dim=-1).unsqueeze(1)  # (B, 1, N)
-    points_c_t = points_c.transpose(1, 2)  # (B, 3, N)
-    chunk = max(1, _MAX_DISTANCE_ENTRIES // max(1, batch_size * num_points))
-    pieces = []
-    for start in range(0, num_queries, chunk):
-        query_chunk = query_c[:, start : start + chunk]
-        sq = torch.baddbmm(points_sq_norm, query_chunk, points_c_t, alpha=-2.0)
-        sq.add_(query_chunk.square().sum(dim=-1, keepdim=True))
-        pieces.append(_smallest_k(sq, k))
+    pieces = [
+        smallest_k_indices(sq, k)
+        for _start, sq in centred_sq_distance_chunks(query, points, _MAX_DISTANCE_ENTRIES)
+    ]
     return pieces[0] if len(pieces) == 1 else torch.cat(pieces, dim=1)
-
-
-def _smallest_k(values: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of the ``k`` smallest entries along the last dim, in no particular order.
-
-    CPU tensors use ``numpy.argpartition`` (introselect; measured ~2-3x faster than
-    ``torch.topk`` at B=8, M=N=512, k=32 on one thread); other devices use ``topk``.
-
-    Args:
-        values: ``(B, M, N)`` tensor.
-        k: Number of entries, ``1 <= k <= N``.
-
-    Returns:
-        ``(B, M, k)`` int64 indices into ``N``.
-    """
-    if values.device.type != "cpu":
-        return values.topk(k, dim=-1, largest=False, sorted=False).indices
-    if k == values.shape[-1]:
-        return torch.arange(k).expand(values.shape).clone()
-    order = np.argpartition(values.numpy(), k - 1, axis=-1)[..., :k]
-    return torch.from_numpy(np.ascontiguousarray(order, dtype=np.int64))

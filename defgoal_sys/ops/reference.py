@@ -81,6 +81,19 @@ def pairwise_sq_distances_dense(a: torch.Tensor, b: torch.Tensor) -> torch.Tenso
     return ((a[:, :, None, :] - b[:, None, :, :]) ** 2).sum(dim=-1)
 
 
+def smallest_k_indices_naive(values: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the ``k`` smallest entries along the last dimension, by a full stable sort.
+
+    Args:
+        values: ``(..., N)`` tensor (e.g. squared distances, m^2).
+        k: Entries to select, ``1 <= k <= N``.
+
+    Returns:
+        ``(..., k)`` int64 indices in ascending order of value (ties: lower index first).
+    """
+    return torch.sort(values, dim=-1, stable=True).indices[..., :k]
+
+
 def knn_points_naive(
     query: torch.Tensor, points: torch.Tensor, k: int
 ) -> tuple[torch.Tensor, torch.Tensor]:

@@ -22,10 +22,10 @@ from defgoal_sys.nets.pointconv import (
     PointConvEncoder,
     PointConvSetAbstraction,
     inverse_kernel_density,
-    pairwise_sq_distances,
     reference_inference,
 )
 from defgoal_sys.nets.synthetic import box_surface_points
+from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
 TOLERANCE_M = 1e-5
@@ -65,13 +65,12 @@ def _encoder(layers, in_channels: int = 0, seed: int = 0) -> PointConvEncoder:
     ("points", "columns", "batch", "offset"),
     [(512, 512, 1, 0.0), (1024, 1024, 1, 0.0), (300, 700, 2, 0.0), (257, 257, 3, 100.0)],
 )
-def test_chunked_distances_are_bit_identical(monkeypatch, points, columns, batch, offset):
+def test_chunked_densities_match(monkeypatch, points, columns, batch, offset):
+    # The blocked distances' bit-identity: tests/ops/test_pairwise_sq_distances.py.
     first = _cloud(batch, points, seed=1, scale=0.05, offset=offset)
     second = _cloud(batch, columns, seed=2, scale=0.05, offset=offset)
     expected = pairwise_sq_distances(first, second)
-    assert torch.equal(pointconv._pairwise_sq_distances_chunked(first, second), expected)
-    monkeypatch.setattr(pointconv, "_GEOMETRY_CHUNK_ENTRIES", 3000)  # many blocks (of the aligned minimum), the last ragged
-    assert torch.equal(pointconv._pairwise_sq_distances_chunked(first, second), expected)
+    monkeypatch.setattr(pointconv, "_GEOMETRY_CHUNK_ENTRIES", 3000)  # many blocks, the last ragged
     for bandwidth in (0.1, 0.4):
         torch.testing.assert_close(
             pointconv._inverse_kernel_density_chunked(expected, bandwidth),

@@ -26,9 +26,9 @@ from defgoal_sys.nets.pointconv import (
     PointConvSetAbstraction,
     inverse_kernel_density,
     native_kernels,
-    pairwise_sq_distances,
 )
 from defgoal_sys.ops.farthest_point_sample import _fps_batched_numpy
+from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -281,10 +281,8 @@ def test_group_all_grouping_matches_the_torch_geometry():
 
 @pytest.mark.parametrize(("points", "scale"), [(512, 0.3), (128, 3.0), (37, 0.01), (1000, 1.0)])
 def test_sq_distances_match_the_torch_fast_path(points, scale):
-    from defgoal_sys.nets.pointconv import _pairwise_sq_distances_chunked
-
     xyz = torch.randn(1, points, 3, generator=torch.Generator().manual_seed(points)) * scale
-    expected = _pairwise_sq_distances_chunked(xyz, xyz)[0]
+    expected = pairwise_sq_distances(xyz, xyz, blocked=True)[0]
     centred = (xyz - xyz.mean(dim=1, keepdim=True))[0].contiguous()
     computed = native.sq_distances(centred)
     # Bit-identical where the BLAS rounds the K = 3 product as MKL's AVX-512 kernel does (the

@@ -18,8 +18,8 @@ from defgoal_sys.nets.pointconv import (
     PointConvSetAbstraction,
     index_rows,
     inverse_kernel_density,
-    pairwise_sq_distances,
 )
+from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 
 def _cloud(batch: int, points: int, seed: int) -> torch.Tensor:
@@ -166,12 +166,6 @@ def test_inverse_density_is_higher_for_isolated_points():
     assert inverse.shape == (1, 64)
     assert inverse[0, -1] == pytest.approx(64.0, rel=1e-4)  # only its own kernel term
     assert float(inverse[0, :-1].max()) < 10.0
-
-
-def test_pairwise_sq_distances_match_cdist_far_from_origin():
-    cloud = _cloud(2, 50, seed=7) * 0.05 + 100.0
-    expected = torch.cdist(cloud.double(), cloud.double()).square()
-    torch.testing.assert_close(pairwise_sq_distances(cloud, cloud).double(), expected, atol=1e-5, rtol=1e-4)
 
 
 def test_chunked_inference_path_equals_the_training_path():

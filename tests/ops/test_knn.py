@@ -6,8 +6,8 @@ import pytest
 import torch
 
 import defgoal_sys.ops.knn as knn_module
-from defgoal_sys.ops import knn_gather, knn_points
-from defgoal_sys.ops.reference import knn_points_naive
+from defgoal_sys.ops import PointCloudError, knn_gather, knn_points, smallest_k_indices
+from defgoal_sys.ops.reference import knn_points_naive, smallest_k_indices_naive
 
 
 @pytest.mark.parametrize(
@@ -123,3 +123,31 @@ def test_cuda_matches_cpu(generator: torch.Generator) -> None:
     on_device = knn_points(query.cuda(), points.cuda(), 16)
     assert torch.equal(on_device.idx.cpu(), on_cpu.idx)
     torch.testing.assert_close(on_device.sq_dists.cpu(), on_cpu.sq_dists)
+
+
+@pytest.mark.parametrize(("shape", "k"), [((2, 30, 50), 7), ((40,), 1), ((3, 5, 9), 9), ((1, 128, 512), 32)])
+def test_smallest_k_indices_select_the_k_smallest(generator: torch.Generator, shape: tuple, k: int) -> None:
+    values = torch.rand(shape, generator=generator)
+    got = smallest_k_indices(values, k)
+    assert got.shape == (*shape[:-1], k) and got.dtype == torch.int64
+    # The same set as the full sort (random values: no ties), in no set order.
+    assert torch.equal(got.sort(dim=-1).values, smallest_k_indices_naive(values, k).sort(dim=-1).values)
+
+
+def test_smallest_k_indices_of_all_entries_are_in_order() -> None:
+    values = torch.tensor([[3.0, 1.0, 2.0], [0.0, 5.0, 4.0]])
+    assert smallest_k_indices(values, 3).tolist() == [[0, 1, 2], [0, 1, 2]]
+
+
+@pytest.mark.parametrize(
+    ("values", "k", "message"),
+    [
+        (torch.tensor(1.0), 1, "got a scalar"),
+        (torch.zeros(2, 5), 0, r"k: expected 1 <= k <= 5"),
+        (torch.zeros(2, 5), 6, r"k: expected 1 <= k <= 5"),
+    ],
+    ids=["scalar", "k_zero", "k_beyond_n"],
+)
+def test_smallest_k_indices_rejects_bad_arguments(values: torch.Tensor, k: int, message: str) -> None:
+    with pytest.raises(PointCloudError, match=message):
+        smallest_k_indices(values, k)

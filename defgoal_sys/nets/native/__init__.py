@@ -594,7 +594,7 @@ def sq_distances(centred: torch.Tensor, out: torch.Tensor | None = None) -> torc
     """Squared pairwise distances of one cloud, the float operations of the torch fast path.
 
     ``max(|a_i|^2 + |a_j|^2 - 2 a_i . a_j, 0)`` as
-    :func:`defgoal_sys.nets.pointconv._pairwise_sq_distances_chunked` computes it on
+    :func:`defgoal_sys.ops.pairwise_sq_distances.pairwise_sq_distances` computes it on
     coordinates centred on their mean (the dot product as MKL's AVX-512 kernel rounds it:
     bit-identical there, within an ulp where the BLAS rounds differently).
 
