@@ -21,16 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from defgoal_sys.ops.chamfer import chamfer_distance
-
-
-def mean_nn_m(first: np.ndarray, second: np.ndarray) -> float:
-    """Symmetric mean nearest-neighbour distance (m) between two ``(N, 3)`` clouds."""
-    import torch
-
-    result = chamfer_distance(torch.from_numpy(np.ascontiguousarray(first, np.float32))[None],
-                              torch.from_numpy(np.ascontiguousarray(second, np.float32))[None])
-    return float(result.mean_nn_m[0])
+from defgoal_sys.ops.chamfer import mean_nn_distance_m
 
 
 class JacobianRefinedServo:
@@ -87,7 +78,7 @@ class JacobianRefinedServo:
         self._centroids.append(centroid)
         delta_p, delta_R = self._servo.predict(current_W, goal_W, p_manip_W)
         if not self.refining:
-            near = mean_nn_m(current_W, goal_W) < self._switch_distance
+            near = mean_nn_distance_m(current_W, goal_W) < self._switch_distance
             small = float(np.linalg.norm(np.asarray(delta_p)[0])) < self._switch_step
             self.refining = len(self._points) >= 2 and (near or small)
         if not self.refining:

@@ -8,7 +8,8 @@ One op per module, each with its shapes and units in its docstring:
   front-ends, and a faster one whose start point the kernel picks);
 * :mod:`~defgoal_sys.ops.knn` -- the ``k`` nearest neighbours, their features, and the
   selection of the ``k`` smallest entries every kNN here uses;
-* :mod:`~defgoal_sys.ops.chamfer` -- Chamfer distance;
+* :mod:`~defgoal_sys.ops.chamfer` -- Chamfer distance (and a NumPy front-end for the
+  mean nearest-neighbour distance);
 * :mod:`~defgoal_sys.ops.earth_movers_distance` -- exact EMD and its training loss.
 
 Clouds are ``(B, N, 3)`` float tensors (or ``(N, 3)`` NumPy arrays for the data-prep
@@ -20,7 +21,7 @@ kernels of :mod:`defgoal_sys.nets.native` compute the same FPS indices, kNN sets
 distances for the PointConv inference path.
 """
 
-from defgoal_sys.ops.chamfer import ChamferDistance, chamfer_distance
+from defgoal_sys.ops.chamfer import ChamferDistance, chamfer_distance, mean_nn_distance_m
 from defgoal_sys.ops.earth_movers_distance import (
     earth_movers_distance,
     earth_movers_distance_approx,
@@ -50,6 +51,7 @@ __all__ = [
     "knn_gather",
     "knn_points",
     "matched_mean_distance",
+    "mean_nn_distance_m",
     "optimal_assignment",
     "pairwise_sq_distances",
     "smallest_k_indices",

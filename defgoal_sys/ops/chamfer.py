@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from defgoal_sys.ops._tensor_utils import centred_sq_distance_chunks, gather_points, safe_sqrt
@@ -70,6 +71,29 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> ChamferDistance:
     sum_sq = sq_a_to_b.sum(dim=1) + sq_b_to_a.sum(dim=1)
     mean_nn = 0.5 * (safe_sqrt(sq_a_to_b).mean(dim=1) + safe_sqrt(sq_b_to_a).mean(dim=1))
     return ChamferDistance(sum_sq_m2=sum_sq, mean_nn_m=mean_nn)
+
+
+def mean_nn_distance_m(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric mean nearest-neighbour distance between two NumPy clouds (NumPy front-end).
+
+    ``chamfer_distance(a[None], b[None]).mean_nn_m`` computed in float32, as a float; the
+    servo controllers compare it with thresholds in metres.
+
+    Args:
+        a: ``(N, 3)`` float array, metres (converted to float32).
+        b: ``(M, 3)`` float array, metres (converted to float32).
+
+    Returns:
+        The mean nearest-neighbour distance averaged over both directions, metres.
+
+    Raises:
+        PointCloudError: On invalid clouds (shape, NaN/inf, empty).
+    """
+    result = chamfer_distance(
+        torch.from_numpy(np.ascontiguousarray(a, np.float32))[None],
+        torch.from_numpy(np.ascontiguousarray(b, np.float32))[None],
+    )
+    return float(result.mean_nn_m[0])
 
 
 def _nearest_both_ways(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

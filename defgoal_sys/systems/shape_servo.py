@@ -8,7 +8,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from defgoal_sys.ops.chamfer import chamfer_distance
+from defgoal_sys.ops.chamfer import mean_nn_distance_m
 
 # Termination codes in the status output.
 RUNNING = 0.0
@@ -19,14 +19,6 @@ DONE_STALLED = 4.0
 DONE_OVERSHOOT = 5.0
 REASONS = {RUNNING: "running", DONE_SMALL_STEP: "small_step", DONE_SHAPE_REACHED: "shape_reached",
            DONE_STEP_BUDGET: "step_budget", DONE_STALLED: "stalled", DONE_OVERSHOOT: "overshoot"}
-
-
-def _chamfer_mean_nn_m(a: np.ndarray, b: np.ndarray) -> float:
-    import torch
-
-    result = chamfer_distance(torch.from_numpy(np.ascontiguousarray(a, np.float32))[None],
-                              torch.from_numpy(np.ascontiguousarray(b, np.float32))[None])
-    return float(result.mean_nn_m[0])
 
 
 class ShapeServo(LeafSystem):
@@ -199,7 +191,7 @@ class ShapeServo(LeafSystem):
         current = np.array(self.get_input_port(0).Eval(context), np.float32, copy=True)
         goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
         poses = self._measured(context)
-        error = _chamfer_mean_nn_m(current, goal) if len(current) and len(goal) else float("nan")
+        error = mean_nn_distance_m(current, goal) if len(current) and len(goal) else float("nan")
         best, best_step, smallest, first = context.get_discrete_state(self._progress_index).value()
         if np.isnan(first) and np.isfinite(error):
             first = error

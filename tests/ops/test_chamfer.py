@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 import defgoal_sys.ops.chamfer as chamfer_module
-from defgoal_sys.ops import ChamferDistance, chamfer_distance
+from defgoal_sys.ops import ChamferDistance, PointCloudError, chamfer_distance, mean_nn_distance_m
 from defgoal_sys.ops.reference import chamfer_distance_naive
 
 
@@ -104,3 +105,15 @@ def test_training_reduces_chamfer(generator: torch.Generator) -> None:
         chamfer_distance(cloud, target).sum_sq_m2.sum().backward()
         optimiser.step()
     assert chamfer_distance(cloud, target).sum_sq_m2.item() < 0.3 * initial
+
+
+def test_mean_nn_distance_m_is_the_float32_mean_nn(rng) -> None:
+    a = rng.normal(size=(40, 3)) * 0.05  # float64 in, computed in float32
+    b = (rng.normal(size=(25, 3)) * 0.05).astype(np.float32)
+    got = mean_nn_distance_m(a, b)
+    assert isinstance(got, float)
+    expected = chamfer_distance_naive(torch.from_numpy(a.astype(np.float32))[None], torch.from_numpy(b)[None])[1]
+    assert got == pytest.approx(float(expected[0]), rel=1e-6)
+    assert mean_nn_distance_m(b, b) == 0.0
+    with pytest.raises(PointCloudError, match="a: expected finite coordinates"):
+        mean_nn_distance_m(np.full((3, 3), np.nan), b)
