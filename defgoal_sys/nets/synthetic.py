@@ -64,15 +64,12 @@ def _sphere_points(centre: np.ndarray, radius: float, count: int, rng: np.random
     return centre + radius * directions
 
 
-def _fps(points: np.ndarray, num_points: int) -> np.ndarray:
-    return downsample_cloud(points.astype(np.float32), num_points)
-
-
 def _random_box(rng: np.random.Generator, num_points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A tissue box on the table: ``(cloud (N, 3) float32, size (3,), centre (3,))``."""
     size = np.array([rng.uniform(0.10, 0.16), rng.uniform(0.07, 0.11), THICKNESS_M])
     centre = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), THICKNESS_M / 2.0])
-    cloud = _fps(box_surface_points(size, _OVERSAMPLE * num_points, rng) + centre, num_points)
+    surface = box_surface_points(size, _OVERSAMPLE * num_points, rng) + centre
+    cloud = downsample_cloud(surface.astype(np.float32), num_points)
     return cloud, size, centre
 
 
@@ -125,7 +122,8 @@ def make_fold_dataset(num_samples: int, num_points: int, seed: int) -> dict[str,
         )
         blob_centre[axis_index] += sign * (size[axis_index] / 2.0 + 0.05)
         blob_centre[2] = 0.03
-        blob = _fps(_sphere_points(blob_centre, 0.02, _OVERSAMPLE * num_points, rng), num_points)
+        sphere = _sphere_points(blob_centre, 0.02, _OVERSAMPLE * num_points, rng)
+        blob = downsample_cloud(sphere.astype(np.float32), num_points)
         current.append(cloud)
         context.append(blob)
         goal.append(fold_goal(cloud, size, centre, side))
