@@ -21,9 +21,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
-from defgoal_sys.ops._tensor_utils import compute_dtype, gather_points, safe_sqrt
+from defgoal_sys.ops._tensor_utils import centred_sq_distance_chunks, gather_points, safe_sqrt
 from defgoal_sys.ops.errors import check_points, check_same_device_dtype
 
 # Largest number of (B, chunk, M) distance entries materialised at once (128 MiB float32).
@@ -72,6 +73,29 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor) -> ChamferDistance:
     return ChamferDistance(sum_sq_m2=sum_sq, mean_nn_m=mean_nn)
 
 
+def mean_nn_distance_m(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric mean nearest-neighbour distance between two NumPy clouds (NumPy front-end).
+
+    ``chamfer_distance(a[None], b[None]).mean_nn_m`` computed in float32, as a float; the
+    servo controllers compare it with thresholds in metres.
+
+    Args:
+        a: ``(N, 3)`` float array, metres (converted to float32).
+        b: ``(M, 3)`` float array, metres (converted to float32).
+
+    Returns:
+        The mean nearest-neighbour distance averaged over both directions, metres.
+
+    Raises:
+        PointCloudError: On invalid clouds (shape, NaN/inf, empty).
+    """
+    result = chamfer_distance(
+        torch.from_numpy(np.ascontiguousarray(a, np.float32))[None],
+        torch.from_numpy(np.ascontiguousarray(b, np.float32))[None],
+    )
+    return float(result.mean_nn_m[0])
+
+
 def _nearest_both_ways(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Nearest-neighbour indices ``a -> b`` and ``b -> a`` from shared distance chunks.
 
@@ -83,22 +107,10 @@ def _nearest_both_ways(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, 
         ``(nn_of_a (B, N), nn_of_b (B, M))`` int64: index into ``b`` of each ``a`` point's
         nearest neighbour, and index into ``a`` of each ``b`` point's.
     """
-    batch_size, num_a, _ = a.shape
-    num_b = b.shape[1]
-    work_dtype = compute_dtype(a.dtype)
-    centre = b.to(work_dtype).mean(dim=1, keepdim=True)
-    a_c = a.to(work_dtype) - centre
-    b_c = b.to(work_dtype) - centre
-    b_sq_norm = b_c.square().sum(dim=-1).unsqueeze(1)  # (B, 1, M)
-    b_c_t = b_c.transpose(1, 2)  # (B, 3, M)
-    chunk = max(1, _MAX_DISTANCE_ENTRIES // max(1, batch_size * num_b))
     nn_of_a_pieces = []
     best_sq_of_b = None
     nn_of_b = None
-    for start in range(0, num_a, chunk):
-        a_chunk = a_c[:, start : start + chunk]
-        sq = torch.baddbmm(b_sq_norm, a_chunk, b_c_t, alpha=-2.0)
-        sq.add_(a_chunk.square().sum(dim=-1, keepdim=True))  # (B, chunk, M)
+    for start, sq in centred_sq_distance_chunks(a, b, _MAX_DISTANCE_ENTRIES):  # (B, chunk, M)
         nn_of_a_pieces.append(sq.argmin(dim=2))
         chunk_best, chunk_arg = sq.min(dim=1)  # (B, M)
         chunk_arg = chunk_arg + start
