@@ -84,6 +84,7 @@ import torch
 
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, CLOUD_SIZE
 from defgoal_sys.nets.baselines import NearestNeighbourDemoBaseline
+from defgoal_sys.nets.datasets import GoalDataset
 from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet_loss
 from defgoal_sys.nets import matrix_products, native
 from defgoal_sys.nets.pointconv import (
@@ -97,7 +98,6 @@ from defgoal_sys.nets.pointconv import (
 )
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.nets.synthetic import box_surface_points
-from defgoal_sys.nets.training import GoalDataset
 
 TARGET_MS = 10.0
 CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "checkpoints" / "retraction_defgoalnet.pt"

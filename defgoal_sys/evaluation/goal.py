@@ -48,7 +48,8 @@ from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.data.split import check_train_seeds, is_test_seed, subset_seeds
 from defgoal_sys.nets.baselines import MeanGoalBaseline, NearestNeighbourDemoBaseline
 from defgoal_sys.nets.checkpoint import load_checkpoint
-from defgoal_sys.nets.training import GoalDataset, predict_goal_dataset
+from defgoal_sys.nets.datasets import GoalDataset
+from defgoal_sys.nets.training import predict_goal_dataset
 from defgoal_sys.ops.chamfer import chamfer_distance
 from defgoal_sys.ops.earth_movers_distance import earth_movers_distance
 

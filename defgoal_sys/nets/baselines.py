@@ -25,9 +25,9 @@ import torch
 
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
 from defgoal_sys.nets.config import check_float, check_int
+from defgoal_sys.nets.datasets import GoalDataset, sample_indices
 from defgoal_sys.nets.errors import NetInputError
 from defgoal_sys.nets.processor import prepare_goal_inputs
-from defgoal_sys.nets.training import GoalDataset, sample_indices
 from defgoal_sys.ops.chamfer import chamfer_distance
 
 MEDOID_CANDIDATES = 32

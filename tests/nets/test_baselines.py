@@ -12,7 +12,6 @@ from defgoal_sys.nets.baselines import (
 )
 from defgoal_sys.nets.errors import NetInputError
 from defgoal_sys.nets.synthetic import make_fold_dataset
-from defgoal_sys.nets.training import MeanGoalBaseline as ReExported
 from defgoal_sys.ops.chamfer import chamfer_distance
 from defgoal_sys.ops.errors import PointCloudError
 
@@ -48,7 +47,6 @@ def test_mean_goal_fits_better_than_its_starting_medoid(data):
         return float(chamfer_distance(torch.from_numpy(predictions), goals).sum_sq_m2.mean())
 
     assert average_chamfer(baseline) < average_chamfer(start)
-    assert ReExported is MeanGoalBaseline
     # Context is ignored: only the current cloud's frame matters.
     current = data[BATCH_CURRENT][0]
     np.testing.assert_array_equal(
