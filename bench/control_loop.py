@@ -38,10 +38,10 @@ from defgoal_sys.diagram import InitializeTaskContext, LearnedPolicyBuilder, Mak
 from defgoal_sys.episode import episode_workdir, plan_goal_and_grasp, sense_initial_clouds
 from defgoal_sys.nets import native
 from defgoal_sys.nets.deformernet import ServoPipeline
+from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.ops.farthest_point_sample import farthest_point_sample_any_start, farthest_point_sample_numpy
 from defgoal_sys.scenario import load_scenario
-from defgoal_sys.services.models import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 from defgoal_sys.tasks.retraction import sample_retraction_params
 

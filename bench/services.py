@@ -50,10 +50,10 @@ import torch
 # Run as a script: import this checkout's package, not whichever one the venv installed.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from defgoal_sys.client import ClientError, GoalClient, ServiceError  # noqa: E402
+from defgoal_sys.nets.pipelines import DEFAULT_CHECKPOINT_DIR, checkpoint_path, load_pipelines  # noqa: E402
 from defgoal_sys.services import wire  # noqa: E402
+from defgoal_sys.services.client import ClientError, GoalClient, ServiceError  # noqa: E402
 from defgoal_sys.services.config import build_config  # noqa: E402
-from defgoal_sys.services.models import DEFAULT_CHECKPOINT_DIR, checkpoint_path, load_pipelines  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TASK = "retraction"
@@ -334,7 +334,7 @@ def measure_shm(points_list: list[int], requests: int) -> None:
 SESSION_SCRIPT = """
 import sys
 import numpy as np
-from defgoal_sys.client import GoalClient
+from defgoal_sys.services.client import GoalClient
 from defgoal_sys.services.config import build_config
 config = build_config("client", connect=[sys.argv[1]], overrides={
     "open/return_conditions/declares": "false",

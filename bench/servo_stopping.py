@@ -30,8 +30,8 @@ from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.constant_action import ConstantActionPolicy
+from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.scenario import load_scenario, parse_overrides
-from defgoal_sys.services.models import load_pipelines
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "models" / "checkpoints"
 LOGGER = logging.getLogger("bench.servo_stopping")

@@ -25,6 +25,8 @@ KEY_PREFIX = "defgoal"
 SERVICE_GOAL = "goal"
 SERVICE_ACTION = "action"
 SERVICE_GRASP_POINT = "grasp_point"
+# The three services, in this order wherever they are listed.
+SERVICES = (SERVICE_GOAL, SERVICE_ACTION, SERVICE_GRASP_POINT)
 
 TASKS = ("retraction", "wrapping", "hand_retraction")
 # Robots a scenario can hold the tool with (scenario key ``robot``).

@@ -23,7 +23,6 @@ import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
-from defgoal_sys.client import ClientError
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.diagram import (
     InitializeTaskContext,
@@ -32,6 +31,7 @@ from defgoal_sys.diagram import (
     MakeWrappingDiagram,
     TaskDiagram,
 )
+from defgoal_sys.models import ModelCallError
 from defgoal_sys.scenario import Scenario
 from defgoal_sys.tasks.retraction import RetractionParams, success_percentage
 from defgoal_sys.tasks.scenes import sample_task_params
@@ -248,7 +248,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
             check_tissue_state(task, plant.GetMyContextFromRoot(context))
     except Divergence as error:
         diverged, reason = True, f"diverged: {error}"
-    except ClientError as error:  # A remote policy failed: the episode ends, the physics was fine.
+    except ModelCallError as error:  # A remote policy failed: the episode ends, the physics was fine.
         reason = f"policy_error: {type(error).__name__}: {error}"
     except RuntimeError as error:  # Drake's SAP solver reports non-convergence this way.
         diverged, reason = True, f"diverged: solver failure ({str(error).splitlines()[0][:200]})"

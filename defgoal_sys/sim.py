@@ -15,6 +15,8 @@ the commands that make them), ``--policy scripted`` the bimanual demonstrator.
 """
 
 import argparse
+import contextlib
+import importlib
 import logging
 import sys
 from pathlib import Path
@@ -37,20 +39,23 @@ SCRIPTED_ONLY_TASKS: tuple[str, ...] = ()
 # checkpoint is an error, not a silent fall-back to the demonstrator).
 LEARNED_DEFAULT_TASKS = ("wrapping",)
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "models" / "checkpoints"
+# ``--policy zenoh``: the context manager that yields the task's (goal, action, grasp) remote
+# models. Named, not imported: the transport depends on the core, never the reverse.
+REMOTE_MODELS = "defgoal_sys.services.client:remote_models"
 
 
 def shipped_checkpoints_exist(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) -> bool:
     """Whether the learned pipeline's three checkpoints are present for ``task``."""
-    from defgoal_sys.services.keys import SERVICES
-    from defgoal_sys.services.models import checkpoint_path
+    from defgoal_sys.constants import SERVICES
+    from defgoal_sys.nets.pipelines import checkpoint_path
 
     return all(checkpoint_path(task, service, checkpoint_dir).is_file() for service in SERVICES)
 
 
 def missing_checkpoints(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) -> list[Path]:
     """The learned pipeline's checkpoints of ``task`` that are not in ``checkpoint_dir``."""
-    from defgoal_sys.services.keys import SERVICES
-    from defgoal_sys.services.models import checkpoint_path
+    from defgoal_sys.constants import SERVICES
+    from defgoal_sys.nets.pipelines import checkpoint_path
 
     return [path for path in (checkpoint_path(task, service, checkpoint_dir) for service in SERVICES)
             if not path.is_file()]
@@ -238,7 +243,7 @@ def _run(args, scenario, policy: str, meshcat, progress, goal_file_W: np.ndarray
 def _load_learned(args):
     """The task's goal, action and grasp-point pipelines from ``args.checkpoints``."""
     from defgoal_sys.nets.errors import CheckpointError
-    from defgoal_sys.services.models import ModelLoadError, load_pipelines
+    from defgoal_sys.nets.pipelines import ModelLoadError, load_pipelines
 
     try:
         return load_pipelines(args.task, args.checkpoints)
@@ -252,18 +257,19 @@ def _run_over_zenoh(args, run_episode_fn):
     Raises:
         PolicyUnavailable: If the services are not reachable or fail before the loop starts.
     """
-    from defgoal_sys.client import ActionClient, ClientError, GoalClient, GraspClient, open_client_session
+    from defgoal_sys.models import ModelCallError
 
-    with open_client_session(args.zenoh_config, connect=args.zenoh_connect) as session:
-        clients = [cls(session, args.task, timeout=args.zenoh_timeout) for cls in (GoalClient, ActionClient, GraspClient)]
+    module_name, function_name = REMOTE_MODELS.split(":")
+    remote_models = getattr(importlib.import_module(module_name), function_name)
+    with contextlib.ExitStack() as stack:
         try:
-            for client in clients:
-                client.wait_until_available(timeout=10.0)
-        except ClientError as error:
+            clients = stack.enter_context(remote_models(
+                args.task, config_file=args.zenoh_config, connect=args.zenoh_connect, timeout=args.zenoh_timeout))
+        except ModelCallError as error:
             raise PolicyUnavailable(f"Zenoh services for {args.task!r} not reachable: {error}") from error
         try:
             return run_episode_fn(*clients)
-        except ClientError as error:  # Before the loop starts (sensing, goal, grasp).
+        except ModelCallError as error:  # Before the loop starts (sensing, goal, grasp).
             raise PolicyUnavailable(f"Zenoh service failed: {error}") from error
 
 

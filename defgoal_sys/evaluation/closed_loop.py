@@ -594,9 +594,8 @@ def main(argv: list[str] | None = None) -> int:
     from defgoal_sys.episode import run_learned_retraction, run_learned_wrapping
     from defgoal_sys.nets.deformernet import ServoPipeline
     from defgoal_sys.nets.dense_predictor import GraspPipeline
+    from defgoal_sys.nets.pipelines import checkpoint_path
     from defgoal_sys.nets.processor import GoalPredictorPipeline
-
-    from defgoal_sys.services.models import checkpoint_path
 
     goal_models = _goal_variants(args.checkpoints, args.task)
     known = [*goal_models, *FIXED_VARIANTS]

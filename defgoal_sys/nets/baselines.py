@@ -18,12 +18,13 @@ processor: downsampling to ``N`` and normalisation by the current cloud.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
 
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
+from defgoal_sys.models import GoalModel
 from defgoal_sys.nets.config import check_float, check_int
 from defgoal_sys.nets.datasets import GoalDataset, sample_indices
 from defgoal_sys.nets.errors import NetInputError
@@ -31,13 +32,6 @@ from defgoal_sys.nets.processor import prepare_goal_inputs
 from defgoal_sys.ops.chamfer import chamfer_distance
 
 MEDOID_CANDIDATES = 32
-
-
-class GoalPredictor(Protocol):
-    """Anything with the goal pipeline's ``predict`` (pipelines and baselines)."""
-
-    def predict(self, current_W: np.ndarray, context_W: np.ndarray) -> np.ndarray:
-        """``(M_c, 3)``, ``(M_t, 3)`` float32 metres -> ``(N, 3)`` float32 metres."""
 
 
 def _num_points_of(train_data: Mapping[str, Any]) -> int:
@@ -210,7 +204,7 @@ class NearestNeighbourDemoBaseline:
         return normalizer.denormalize(self.goals_n[demo].unsqueeze(0))[0].numpy()
 
 
-def evaluate_goal_predictor(predictor: GoalPredictor, data: Mapping[str, Any]) -> dict[str, Any]:
+def evaluate_goal_predictor(predictor: GoalModel, data: Mapping[str, Any]) -> dict[str, Any]:
     """Chamfer of a predictor's outputs against ground-truth goals, one sample at a time.
 
     Args:

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 import zenoh
 
 from defgoal_sys.constants import TASKS
+from defgoal_sys.nets.pipelines import DEFAULT_CHECKPOINT_DIR, ModelLoadError, load_pipelines
 from defgoal_sys.services.config import (
     bound_endpoints,
     build_config,
@@ -34,7 +35,6 @@ from defgoal_sys.services.config import (
     parse_override,
 )
 from defgoal_sys.services.keys import SERVICES
-from defgoal_sys.services.models import DEFAULT_CHECKPOINT_DIR, ModelLoadError, load_pipelines
 from defgoal_sys.services.server import (
     DuplicateServiceError,
     ServiceServer,

@@ -10,16 +10,8 @@
 
 from __future__ import annotations
 
-from defgoal_sys.constants import (
-    KEY_PREFIX,
-    LIVELINESS_CHUNK,
-    SERVICE_ACTION,
-    SERVICE_GOAL,
-    SERVICE_GRASP_POINT,
-    TASKS,
-)
+from defgoal_sys.constants import KEY_PREFIX, LIVELINESS_CHUNK, SERVICES, TASKS
 
-SERVICES = (SERVICE_GOAL, SERVICE_ACTION, SERVICE_GRASP_POINT)
 LIVELINESS_QUERY = f"{KEY_PREFIX}/{LIVELINESS_CHUNK}/**"
 
 

@@ -31,7 +31,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from types import TracebackType
-from typing import Protocol, Self
+from typing import Self
 
 import numpy as np
 import zenoh
@@ -43,6 +43,7 @@ from defgoal_sys.constants import (
     SERVICE_GOAL,
     SERVICE_GRASP_POINT,
 )
+from defgoal_sys.models import ActionModel, GoalModel, GraspModel
 from defgoal_sys.services import wire
 from defgoal_sys.services.keys import (
     SERVICES,
@@ -80,28 +81,6 @@ MODEL_EXCEPTIONS: tuple[type[BaseException], ...] = (
     ArithmeticError,
     MemoryError,
 )
-
-
-class GoalModel(Protocol):
-    """DefGoalNet pipeline: ``predict(current_W (N, 3), context_W (M, 3)) -> goal_W (512, 3)``."""
-
-    def predict(self, current_W: np.ndarray, context_W: np.ndarray) -> np.ndarray: ...
-
-
-class ActionModel(Protocol):
-    """DeformerNet pipeline: ``predict(current_W (N, 3), goal_W (K, 3), p_manip_W (A, 3))
-    -> (delta_p_W (A, 3) m, delta_R_W (A, 3, 3))``, float32 or float64 outputs."""
-
-    def predict(
-        self, current_W: np.ndarray, goal_W: np.ndarray, p_manip_W: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]: ...
-
-
-class GraspModel(Protocol):
-    """Dense predictor pipeline: ``predict(current_W (N, 3), goal_W (K, 3)) -> p_grasp_W (A, 3)``
-    (float32 or float64)."""
-
-    def predict(self, current_W: np.ndarray, goal_W: np.ndarray) -> np.ndarray: ...
 
 
 Compute = Callable[[Mapping[str, np.ndarray]], Mapping[str, object]]

@@ -29,8 +29,8 @@ from defgoal_sys.diagram import InitializeTaskContext, MakeTaskDiagram
 from defgoal_sys.episode import plan_goal_and_grasp
 from defgoal_sys.evaluation.goal import METHODS, METRICS
 from defgoal_sys.nets.checkpoint import load_checkpoint
+from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.scenario import load_scenario
-from defgoal_sys.services.models import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR
 from defgoal_sys.tasks.scenes import sample_task_params
 

@@ -11,9 +11,9 @@ import pytest
 import torch
 import zenoh
 
-from defgoal_sys.client import ActionClient, GoalClient, GraspClient
+from defgoal_sys.nets.pipelines import DEFAULT_CHECKPOINT_DIR, load_pipelines
+from defgoal_sys.services.client import ActionClient, GoalClient, GraspClient
 from defgoal_sys.services.config import build_config
-from defgoal_sys.services.models import DEFAULT_CHECKPOINT_DIR, load_pipelines
 from defgoal_sys.services.server import ServiceServer
 
 TASK = "retraction"

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from defgoal_sys.services.models import CHECKPOINT_SUFFIXES, ModelLoadError, checkpoint_path, load_pipelines
+from defgoal_sys.nets.pipelines import CHECKPOINT_SUFFIXES, ModelLoadError, checkpoint_path, load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 
 SHIPPED = ("retraction_deformernet.pt", "retraction_dense_predictor.pt")

@@ -14,9 +14,9 @@ import pytest
 import zenoh
 from safetensors.numpy import save as safetensors_save
 
-from defgoal_sys.client import ActionClient, GoalClient, GraspClient, ServiceError, ServiceTimeoutError
 from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT
 from defgoal_sys.services import wire
+from defgoal_sys.services.client import ActionClient, GoalClient, GraspClient, ServiceError, ServiceTimeoutError
 from defgoal_sys.services.keys import SERVICES, service_key
 from defgoal_sys.services.server import ServiceServer
 

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from defgoal_sys.client import GoalClient, ServiceError
 from defgoal_sys.services import wire
+from defgoal_sys.services.client import GoalClient, ServiceError
 from defgoal_sys.services.server import FairQueue, PendingRequest, ServiceServer
 
 TASK = "retraction"

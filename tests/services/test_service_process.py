@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from defgoal_sys.client import (
+from defgoal_sys.services.client import (
     GoalClient,
     ServiceTimeoutError,
     ServiceUnavailableError,

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from defgoal_sys.client import (
+from defgoal_sys.services import wire
+from defgoal_sys.services.client import (
     ActionClient,
     GoalClient,
     GraspClient,
@@ -18,7 +19,6 @@ from defgoal_sys.client import (
     ServiceUnavailableError,
     list_services,
 )
-from defgoal_sys.services import wire
 from defgoal_sys.services.config import build_config
 from defgoal_sys.services.server import ServiceServer, select_services
 
@@ -186,8 +186,8 @@ def test_wrapping_action_service_replies_for_both_arms(
     """The wrapping task's action service (untrained 2-arm DeformerNet) answers with one
     translation and rotation per arm, equal to the in-process pipeline; the grasp service
     gives two points; a 1-arm request is refused with ``bad_shape`` (expected vs got)."""
-    from defgoal_sys.client import ServiceError
-    from defgoal_sys.services.models import load_pipelines
+    from defgoal_sys.nets.pipelines import load_pipelines
+    from defgoal_sys.services.client import ServiceError
 
     models = load_pipelines("wrapping", services=("action", "grasp_point"), untrained=True, seed=0)
     p_manip = clouds["current_W"][[0, -1]].copy()

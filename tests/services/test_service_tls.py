@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from defgoal_sys.client import GoalClient, ServiceUnavailableError
+from defgoal_sys.services.client import GoalClient, ServiceUnavailableError
 from defgoal_sys.services.config import SERVICES_DIR, build_config, check_tls, describe_config
 from defgoal_sys.services.server import ServiceServer
 

@@ -11,9 +11,9 @@ from pydrake.math import RigidTransform
 
 from defgoal_sys.diagram import MakeRetractionDiagram
 from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
+from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.scenario import ScenarioError, load_scenario
 from defgoal_sys.scene.baxter import BAXTER_JOINT_NAMES, BAXTER_LEFT_ARM_JOINT_NAMES, MakeBaxterIkPlant
-from defgoal_sys.services.models import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 from defgoal_sys.tasks.retraction import sample_retraction_params
 

@@ -8,9 +8,9 @@ import pytest
 from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.constant_action import ConstantActionPolicy
+from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.psm import PSM_JOINT_LIMITS, PSM_JOINT_NAMES
-from defgoal_sys.services.models import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 
 COARSE = {"tissue.divisions": [6, 5, 1], "kidney.resolution": 6}

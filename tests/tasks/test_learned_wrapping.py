@@ -40,7 +40,7 @@ from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.dense_predictor import GraspPipeline, grasp_labels
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.psm import PSM_JOINT_LIMITS, PSM_JOINT_NAMES
-from defgoal_sys.services.models import load_pipelines
+from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 from defgoal_sys.tasks import retraction, wrapping
 from defgoal_sys.tasks.registry import resolve_demo_function

@@ -1,4 +1,7 @@
-"""Loading the pipelines the services call.
+"""Loading the goal, action and grasp-point pipelines for local inference.
+
+The simulator's learned policy, the evaluations and the services all build their
+pipelines here (each fits its interface in :mod:`defgoal_sys.models`).
 
 Checkpoints live at ``<checkpoint_dir>/<task>_defgoalnet.pt`` (goal),
 ``<task>_deformernet.pt`` (action) and ``<task>_dense_predictor.pt`` (grasp point) and are
@@ -17,8 +20,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT, TASKS
-from defgoal_sys.services.keys import SERVICES
+from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT, SERVICES, TASKS
 
 _LOG = logging.getLogger(__name__)
 

@@ -7,7 +7,8 @@ Zenoh id as ``client_id`` and the call's timeout as ``timeout_ms``::
     with GoalClient(None, "retraction") as goal_client:      # opens services/zenoh_client.json5
         goal_W = goal_client.predict(current_W, context_W)    # (512, 3) float32, metres
 
-Errors are all :class:`ClientError` subclasses:
+Errors are all :class:`ClientError` subclasses (and so
+:class:`defgoal_sys.models.ModelCallError`, what the episode runner catches):
 
 * :class:`ServiceUnavailableError`: no queryable answered (service not running, not
   reachable, or just died);
@@ -24,13 +25,14 @@ the server applies.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
 import os
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import ClassVar, Self
@@ -39,6 +41,7 @@ import numpy as np
 import zenoh
 
 from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT
+from defgoal_sys.models import ModelCallError
 from defgoal_sys.services import wire
 from defgoal_sys.services.config import build_config
 from defgoal_sys.services.keys import (
@@ -54,7 +57,7 @@ DEFAULT_TIMEOUT_S = 1.0
 _TIMEOUT_PAYLOAD = b"Timeout"  # what Zenoh puts in the ReplyError of an expired query
 
 
-class ClientError(RuntimeError):
+class ClientError(ModelCallError):
     """Base class of every failure of a service call (other than bad inputs)."""
 
 
@@ -414,3 +417,35 @@ class GraspClient(_ServiceClient):
         """
         message = self._call({"current_W": current, "goal_W": goal}, timeout)
         return message.arrays["p_grasp_W"]
+
+
+@contextlib.contextmanager
+def remote_models(
+    task: str,
+    *,
+    config_file: str | os.PathLike[str] | None = None,
+    connect: Sequence[str] | None = None,
+    timeout: float = DEFAULT_TIMEOUT_S,
+    wait_s: float = 10.0,
+) -> Iterator[tuple[GoalClient, ActionClient, GraspClient]]:
+    """The goal, action and grasp-point clients of ``task`` on one new session, once all
+    three services are live (the simulator's ``--policy zenoh``).
+
+    Args:
+        task: One of ``TASKS``.
+        config_file: Client json5 file (default ``services/zenoh_client.json5``).
+        connect: Endpoints replacing ``connect/endpoints``.
+        timeout: Default per-call timeout of each client, seconds.
+        wait_s: Seconds to wait for each service's liveliness token.
+
+    Yields:
+        ``(goal, action, grasp)`` clients sharing the session, which is closed on exit.
+
+    Raises:
+        ServiceUnavailableError: If a service's token does not appear within ``wait_s``.
+    """
+    with open_client_session(config_file, connect=connect) as session:
+        clients = tuple(cls(session, task, timeout=timeout) for cls in (GoalClient, ActionClient, GraspClient))
+        for client in clients:
+            client.wait_until_available(timeout=wait_s)
+        yield clients
