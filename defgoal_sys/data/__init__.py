@@ -7,6 +7,9 @@ Modules:
     dataset: the dataset directory (``meta.json``, logs) and
         :class:`~defgoal_sys.data.dataset.DemoDataset`.
     split: train seeds, the 100 held-out test seeds, random training subsets.
+    demo_functions: task name -> ``"module:function"`` demonstration function, resolved.
+    demonstrations: the registered demonstration functions (scripted and random-action
+        episodes -> records).
     workers: per-seed job and the local-process / Ray back-ends.
     collector: the resumable collection loop behind ``python -m defgoal_sys.collect``.
     cloud_files: PLY / PCD / NPZ / NPY point-cloud readers that validate what they read.

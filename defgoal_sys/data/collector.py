@@ -18,7 +18,7 @@ import os
 import time
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,12 @@ from defgoal_sys.data.dataset import (
     read_meta,
     write_meta,
 )
+from defgoal_sys.data.demo_functions import (
+    DEMO_FUNCTIONS,
+    UnknownTaskError,
+    current_demo_function_path,
+    demo_function_path,
+)
 from defgoal_sys.data.hdf5_format import SPLIT_TEST, SPLIT_TRAIN, demo_file_name
 from defgoal_sys.data.split import held_out_seeds, spare_held_out_seeds
 from defgoal_sys.data.workers import (
@@ -52,7 +58,6 @@ from defgoal_sys.data.workers import (
     RayBackend,
     WorkerLostError,
 )
-from defgoal_sys.tasks.registry import DEMO_FUNCTIONS, UnknownTaskError, demo_function_path
 
 logger = logging.getLogger(__name__)
 
@@ -339,6 +344,8 @@ def ensure_meta(requested: DatasetMeta, out_dir: Path, error_type: type[Exceptio
             )
         write_meta(out_dir, requested)
         return
+    # A dataset made before its demonstration function moved names the old path.
+    stored = replace(stored, demo_function=current_demo_function_path(stored.demo_function))
     differences = stored.differences(requested)
     if differences:
         raise error_type(

@@ -2,8 +2,9 @@
 
 A :class:`DemoRecord` is a frozen, self-validating dataclass. Clouds are ``(N, 3)``
 float32 arrays in metres, world frame. The record is what crosses the contract between a
-demonstration function (e.g. ``defgoal_sys.tasks.retraction:run_demonstration``) and the
-collector, and what :class:`defgoal_sys.data.dataset.DemoDataset` hands back.
+demonstration function (e.g.
+``defgoal_sys.data.demonstrations:run_retraction_demonstration``) and the collector, and
+what :class:`defgoal_sys.data.dataset.DemoDataset` hands back.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Training arrays for DeformerNet (random-action servo records) and the dense predictor.
 
 **DeformerNet** (:func:`servo_training_arrays`). A servo record (task
-``servo_retraction``, written by ``defgoal_sys.tasks.retraction:run_servo_demonstration``)
-holds ``T`` waypoint clouds; cloud ``i`` was taken with the tool tip at the world pose
+``servo_retraction``, written by
+``defgoal_sys.data.demonstrations:run_servo_demonstration``) holds ``T`` waypoint
+clouds; cloud ``i`` was taken with the tool tip at the world pose
 ``X_WT[i] = extras["recorded_tool_poses_W"][i]`` (``(T, 4, 4)``). Every ordered pair
 ``i < j`` is one sample (optionally also ``i > j``, the path walked back, and ``i = j``,
 goal reached: :func:`pair_indices`):
@@ -19,9 +20,10 @@ current = initial object cloud, goal = final object cloud, grasp point =
 grasp point by the training loop (its 50 nearest current points).
 
 **Several arms** (the bimanual wrapping task, ``A = 2``): a servo record written by
-``defgoal_sys.tasks.wrapping:run_servo_demonstration`` stores ``(T, A, 4, 4)`` tool poses
-(arm order of ``scene_params["arm_names"]``); each arm's manipulation point, translation
-and rotation are formed as above from its own poses. A wrapping demonstration stores
+``defgoal_sys.data.demonstrations:run_wrapping_servo_demonstration`` stores
+``(T, A, 4, 4)`` tool poses (arm order of ``scene_params["arm_names"]``); each arm's
+manipulation point, translation and rotation are formed as above from its own poses. A
+wrapping demonstration stores
 ``extras["grasp_points_W"]`` ``(A, 3)``; the dense predictor's labels for two arms are its
 4-class scheme (:func:`defgoal_sys.nets.dense_predictor.grasp_labels`).
 

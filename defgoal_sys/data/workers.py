@@ -25,9 +25,9 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
 
+from defgoal_sys.data.demo_functions import DemoFunction, resolve_demo_function
 from defgoal_sys.data.hdf5_format import encode_record
 from defgoal_sys.data.record import DemoRecord
-from defgoal_sys.tasks.registry import DemoFunction, resolve_demo_function
 
 logger = logging.getLogger(__name__)
 

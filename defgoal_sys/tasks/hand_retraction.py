@@ -211,26 +211,3 @@ def make_hand_retraction_layout(scenario: Scenario, params: HandRetractionParams
         hinge_axis_W=R_WT[:, 0].copy(),
         anchor_point_W=X_WT.multiply(np.array([0.0, -0.5 * width + t.anchor_width_m, 0.0])),
         anchor_normal_W=R_WT[:, 1].copy())
-
-
-def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
-    """Runs the scripted demonstrator on one hand scene; returns its demonstration record.
-
-    The contract of :mod:`defgoal_sys.tasks.registry` (task ``hand_retraction``): the
-    context cloud is the hand's partial view.
-
-    Args:
-        seed: Scene seed.
-        scenario_path: Scenario YAML (default ``diagrams/hand_retraction.yaml``).
-        overrides: Dotted scenario keys -> values.
-
-    Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord`.
-
-    Raises:
-        RuntimeError: If the simulation diverged (the collector logs it as failed).
-    """
-    from defgoal_sys.scenario import load_scenario
-    from defgoal_sys.tasks.retraction import demonstration_record
-
-    return demonstration_record(load_scenario(scenario_path, task="hand_retraction", overrides=overrides), seed)

@@ -22,7 +22,6 @@ body has no self-contact).
 """
 
 import dataclasses
-import json
 import math
 
 import numpy as np
@@ -285,74 +284,6 @@ def retraction_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, *, ste
     return points
 
 
-def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
-    """Runs the scripted demonstrator on one scene and returns its demonstration record.
-
-    The contract of :mod:`defgoal_sys.tasks.registry`: the record holds the initial and
-    final tissue clouds, the kidney's unoccluded (context) cloud, clouds along the way,
-    the scene parameters and the demonstrator's success percentage (full-mesh vertices).
-
-    Args:
-        seed: Scene seed.
-        scenario_path: Scenario YAML (default ``diagrams/retraction.yaml``).
-        overrides: Dotted scenario keys -> values.
-
-    Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord`.
-
-    Raises:
-        RuntimeError: If the simulation diverged (the collector logs it as failed).
-    """
-    from defgoal_sys.scenario import load_scenario
-
-    return demonstration_record(load_scenario(scenario_path, task="retraction", overrides=overrides), seed)
-
-
-def demonstration_record(scenario: Scenario, seed: int):
-    """The scripted demonstrator's record of one scene of ``scenario.task``.
-
-    Shared by the kidney and the hand-conditioned retraction (same demonstrator, same
-    record layout; the context cloud is the kidney's or the hand's).
-
-    Args:
-        scenario: A retraction-task scenario.
-        seed: Scene seed.
-
-    Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord` of task ``scenario.task``.
-
-    Raises:
-        RuntimeError: If the simulation diverged.
-    """
-    # Imported here: the episode runner imports this module.
-    from defgoal_sys.data.record import DemoRecord
-    from defgoal_sys.episode import run_scripted_retraction
-    from defgoal_sys.scenario import scenario_to_yaml
-
-    result, artifacts, params = run_scripted_retraction(scenario, seed)
-    if result.diverged:
-        raise RuntimeError(f"seed {seed}: {result.reason}")
-    if len(artifacts.final_object_cloud) == 0:
-        raise RuntimeError(f"seed {seed}: the final tissue cloud is empty (the tissue is hidden from every "
-                           "camera at the end, e.g. behind the robot): no goal to record")
-    threshold = scenario.demonstrator.success_threshold_percentage
-    scene = params.to_dict()
-    scene.update({"n_tetrahedra": result.n_tetrahedra, "tissue_divisions": list(scenario.tissue.divisions),
-                  "scenario_yaml": scenario_to_yaml(scenario), "episode": json.loads(result.to_json())})
-    return DemoRecord(
-        task=scenario.task, seed=int(seed),
-        initial_object_cloud=artifacts.initial_object_cloud,
-        context_cloud=artifacts.context_cloud,
-        final_object_cloud=artifacts.final_object_cloud,
-        waypoint_clouds=tuple(artifacts.waypoint_clouds),
-        success_percentage=float(result.success_percentage),
-        success=bool(result.success_percentage >= threshold),
-        scene_params=scene,
-        extras={"final_vertices_W": artifacts.final_vertices_W.astype(np.float32),
-                "grasp_point_W": artifacts.grasp_point_W.astype(np.float32),
-                "tool_tip_trajectory_W": artifacts.tool_tip_trajectory_W.astype(np.float32)})
-
-
 def random_servo_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, rng: np.random.Generator, *,
                            step_m: float, max_steps: int) -> np.ndarray:
     """A random tool path for DeformerNet's training data (FACTS.md section 2).
@@ -381,63 +312,3 @@ def random_servo_waypoints(layout: RetractionLayout, p_grasp_W: np.ndarray, rng:
     wobble_amplitude = float(rng.uniform(0.0, 0.01))
     wobble = wobble_amplitude * np.sin(np.pi * s * float(rng.uniform(1.0, 3.0))) * np.array([0.0, 0.0, 1.0])
     return base + drift + wobble
-
-
-def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
-    """One random-action episode for DeformerNet: a random tool path, clouds recorded.
-
-    The record's ``waypoint_clouds[i]`` was taken with the tool tip at
-    ``extras["recorded_tool_poses_W"][i]`` (4 x 4, world); any pair ``i < j`` is a
-    training sample (current = cloud i, goal = cloud j, action = the tool motion i -> j).
-
-    Args:
-        seed: Scene and path seed.
-        scenario_path: Scenario YAML of a retraction task (default
-            ``diagrams/retraction.yaml``; ``diagrams/hand_retraction.yaml`` for the hand task);
-            ``diagrams/wrapping.yaml`` runs the bimanual random-action episode of
-            :func:`defgoal_sys.tasks.wrapping.run_servo_demonstration` instead.
-        overrides: Dotted scenario keys -> values.
-
-    Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord` (task ``servo``).
-
-    Raises:
-        RuntimeError: If the simulation diverged.
-    """
-    from defgoal_sys.data.record import DemoRecord
-    from defgoal_sys.diagram import MakeRetractionDiagram
-    from defgoal_sys.episode import run_random_action_episode, scripted_status_fn
-    from defgoal_sys.scenario import load_scenario
-
-    from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
-
-    # Any retraction-task scenario: the kidney scene by default, or e.g.
-    # diagrams/hand_retraction.yaml for the hand task's servo data.
-    scenario = load_scenario(scenario_path, task="retraction", overrides=overrides)
-    if scenario.task == "wrapping":  # diagrams/wrapping.yaml: both arms, random bimanual paths.
-        from defgoal_sys.tasks.wrapping import servo_demonstration_record
-
-        return servo_demonstration_record(scenario, seed)
-    params = sample_task_params(scenario, seed)
-    layout = make_task_layout(scenario, params)
-    rng = np.random.default_rng([int(seed), 7001])
-    top = layout.tissue_mesh_W.vertices[top_surface_vertices(layout, scenario.tissue.divisions)]
-    p_grasp = farthest_point_from_plane(top, layout, band_m=float(rng.uniform(0.005, 0.02)))
-    demo = scenario.demonstrator
-    waypoints = random_servo_waypoints(layout, p_grasp, rng, step_m=demo.step_m, max_steps=demo.max_steps)
-    _, result, artifacts, keep = run_random_action_episode(
-        lambda workdir: MakeRetractionDiagram(scenario, params, mesh_dir=workdir, grasp_point_W=p_grasp,
-                                              demonstrator_waypoints_W=waypoints),
-        seed=seed, num_waypoints=len(waypoints), control_period_s=demo.control_period_s,
-        status_fn_of=scripted_status_fn)
-    clouds = [artifacts.waypoint_clouds[index] for index in keep]
-    poses = artifacts.recorded_tool_poses_W[keep]
-    return DemoRecord(
-        task="servo", seed=int(seed),
-        initial_object_cloud=artifacts.initial_object_cloud, context_cloud=artifacts.context_cloud,
-        final_object_cloud=artifacts.final_object_cloud, waypoint_clouds=tuple(clouds),
-        success_percentage=float(result.success_percentage), success=True,
-        scene_params={**params.to_dict(), "n_tetrahedra": result.n_tetrahedra},
-        extras={"recorded_tool_poses_W": poses.astype(np.float32),
-                "grasp_point_W": artifacts.grasp_point_W.astype(np.float32),
-                "final_vertices_W": artifacts.final_vertices_W.astype(np.float32)})

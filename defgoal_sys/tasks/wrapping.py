@@ -31,7 +31,6 @@ the first's. Success
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import numpy as np
@@ -256,58 +255,6 @@ def wrapping_waypoints(layout: WrappingLayout, scenario: Scenario, grasp_points_
     return np.stack([_resample(path, count) for path in paths])
 
 
-def run_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
-    """Runs the bimanual scripted demonstrator on one scene; returns its demonstration record.
-
-    The contract of :mod:`defgoal_sys.tasks.registry` (task ``wrapping``): initial, final
-    and waypoint tissue clouds, the cylinder's partial-view (context) cloud, the scene
-    parameters, ``success_percentage`` = the final coverage percentage and ``success`` =
-    coverage >= ``wrapping.success_threshold_percentage``; ``extras`` hold each arm's
-    manipulation point and tool-tip path (arm order in ``scene_params["arm_names"]``).
-
-    Args:
-        seed: Scene seed.
-        scenario_path: Scenario YAML (default ``diagrams/wrapping.yaml``).
-        overrides: Dotted scenario keys -> values.
-
-    Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord`.
-
-    Raises:
-        RuntimeError: If the simulation diverged or the final tissue cloud is empty (the
-            collector logs it as failed).
-    """
-    from defgoal_sys.data.record import DemoRecord
-    from defgoal_sys.episode import run_scripted_wrapping
-    from defgoal_sys.scenario import load_scenario, scenario_to_yaml
-
-    scenario = load_scenario(scenario_path, task="wrapping", overrides=overrides)
-    result, artifacts, params = run_scripted_wrapping(scenario, seed)
-    if result.diverged:
-        raise RuntimeError(f"seed {seed}: {result.reason}")
-    if len(artifacts.final_object_cloud) == 0:
-        raise RuntimeError(f"seed {seed}: the final tissue cloud is empty (hidden from every camera): "
-                           "no goal to record")
-    scene = params.to_dict()
-    arm_names = list(artifacts.arm_tool_tip_trajectories_W)
-    scene.update({"n_tetrahedra": result.n_tetrahedra, "tissue_divisions": list(scenario.tissue.divisions),
-                  "arm_names": arm_names, "scenario_yaml": scenario_to_yaml(scenario),
-                  "episode": json.loads(result.to_json())})
-    return DemoRecord(
-        task="wrapping", seed=int(seed),
-        initial_object_cloud=artifacts.initial_object_cloud,
-        context_cloud=artifacts.context_cloud,
-        final_object_cloud=artifacts.final_object_cloud,
-        waypoint_clouds=tuple(artifacts.waypoint_clouds),
-        success_percentage=float(result.success_percentage),
-        success=bool(result.success_percentage >= scenario.wrapping.success_threshold_percentage),
-        scene_params=scene,
-        extras={"final_vertices_W": artifacts.final_vertices_W.astype(np.float32),
-                "grasp_points_W": np.array([artifacts.arm_grasp_points_W[name] for name in arm_names], np.float32),
-                "tool_tip_trajectories_W": np.array(
-                    [artifacts.arm_tool_tip_trajectories_W[name] for name in arm_names], np.float32)})
-
-
 def random_wrapping_waypoints(layout: WrappingLayout, scenario: Scenario, grasp_points_W: np.ndarray,
                               rng: np.random.Generator) -> np.ndarray:
     """Random smooth paths for both arms: bimanual DeformerNet training data.
@@ -354,61 +301,3 @@ def random_wrapping_waypoints(layout: WrappingLayout, scenario: Scenario, grasp_
     longest = max(float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))) for path in dense)
     count = int(min(w.max_steps, max(2, math.ceil(longest / w.step_m) + 1)))
     return np.stack([_resample(path, count) for path in dense])
-
-
-def run_servo_demonstration(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None):
-    """One bimanual random-action episode for DeformerNet: random paths, clouds recorded.
-
-    Both arms grasp their edges (the demonstrator's grasp points) and follow
-    :func:`random_wrapping_waypoints`. The record's ``waypoint_clouds[i]`` was taken with
-    the arms' tool tips at ``extras["recorded_tool_poses_W"][i]`` (``(T, A, 4, 4)``, world,
-    arm order in ``scene_params["arm_names"]``); any pair ``i < j`` is a training sample
-    (:func:`defgoal_sys.data.servo_pairs.servo_pairs_from_record`, ``A = 2``).
-
-    Args:
-        seed: Scene and path seed.
-        scenario_path: A wrapping scenario YAML (default ``diagrams/wrapping.yaml``).
-        overrides: Dotted scenario keys -> values.
-
-    Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord` (task ``servo``).
-
-    Raises:
-        ValueError: If the scenario is not a wrapping one.
-        RuntimeError: If the simulation diverged.
-    """
-    from defgoal_sys.scenario import load_scenario
-
-    scenario = load_scenario(scenario_path, task="wrapping", overrides=overrides)
-    if scenario.task != "wrapping":
-        raise ValueError(f"wrapping servo data: expected a wrapping scenario, got task {scenario.task!r}")
-    return servo_demonstration_record(scenario, seed)
-
-
-def servo_demonstration_record(scenario: Scenario, seed: int):
-    """The bimanual random-action record of one seed (see :func:`run_servo_demonstration`)."""
-    from defgoal_sys.data.record import DemoRecord
-    from defgoal_sys.diagram import MakeWrappingDiagram
-    from defgoal_sys.episode import path_status_fn, run_random_action_episode
-
-    params = sample_wrapping_params(scenario, seed)
-    layout = make_wrapping_layout(scenario, params)
-    rng = np.random.default_rng([int(seed), 7002])
-    waypoints = random_wrapping_waypoints(layout, scenario, layout.edge_grasp_points_W, rng)
-    demo = scenario.demonstrator
-    task, result, artifacts, keep = run_random_action_episode(
-        lambda workdir: MakeWrappingDiagram(scenario, params, mesh_dir=workdir, waypoints_W=waypoints),
-        seed=seed, num_waypoints=waypoints.shape[1], control_period_s=demo.control_period_s,
-        status_fn_of=path_status_fn)
-    clouds = [artifacts.waypoint_clouds[index] for index in keep]
-    poses = artifacts.arm_recorded_tool_poses_W[keep]
-    arm_names = [arm.name for arm in task.arms]
-    return DemoRecord(
-        task="servo", seed=int(seed),
-        initial_object_cloud=artifacts.initial_object_cloud, context_cloud=artifacts.context_cloud,
-        final_object_cloud=artifacts.final_object_cloud, waypoint_clouds=tuple(clouds),
-        success_percentage=float(result.success_percentage), success=True,
-        scene_params={**params.to_dict(), "n_tetrahedra": result.n_tetrahedra, "arm_names": arm_names},
-        extras={"recorded_tool_poses_W": poses.astype(np.float32),
-                "grasp_points_W": np.array([arm.grasp_point_W for arm in task.arms], np.float32),
-                "final_vertices_W": artifacts.final_vertices_W.astype(np.float32)})

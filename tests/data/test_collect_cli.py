@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,9 @@ import pytest
 from defgoal_sys.collect import main
 from defgoal_sys.constants import TEST_SEED_OFFSET
 from defgoal_sys.data.atomic_io import read_jsonl
-from defgoal_sys.data.dataset import DEMOS_DIR, FAILED_LOG, LOCK_FILE, DemoDataset
+from defgoal_sys.data.collector import CollectError, ensure_meta, prepare_out_dir
+from defgoal_sys.data.dataset import DEMOS_DIR, FAILED_LOG, LOCK_FILE, DatasetMeta, DemoDataset, write_meta
+from defgoal_sys.data.demo_functions import DEMO_FUNCTIONS, MOVED_DEMO_FUNCTIONS, demo_function_path
 from defgoal_sys.data.hdf5_format import demo_file_name
 from tests.data.collect_helpers import check_directory, run_cli, summary_of
 from tests.data.synthetic_demo import DEMO_FUNCTION, TASK, expected_record, outcome_of
@@ -176,3 +179,15 @@ def test_scenario_file_is_pinned_by_its_hash(tmp_path: Path) -> None:
     scenario.write_text("task: synthetic\nsize_m: 0.2\n")  # same path, other content
     changed = run_cli(out, "--scenario", str(scenario), demos=2)
     assert changed.returncode == 2 and "scenario_sha256: stored" in changed.stderr
+
+
+def test_a_dataset_naming_a_moved_demo_function_resumes(tmp_path: Path) -> None:
+    """meta.json of a dataset made before the functions moved to data/demonstrations.py."""
+    for old, new in MOVED_DEMO_FUNCTIONS.items():
+        assert demo_function_path(old) == new and new in DEMO_FUNCTIONS.values()
+    requested = DatasetMeta(task="retraction", split="train", demo_function=DEMO_FUNCTIONS["retraction"])
+    out = prepare_out_dir(tmp_path / "old")
+    write_meta(out, replace(requested, demo_function="defgoal_sys.tasks.retraction:run_demonstration"))
+    ensure_meta(requested, out)  # Same function, old name: no error.
+    with pytest.raises(CollectError, match="demo_function: stored"):
+        ensure_meta(replace(requested, demo_function=DEMO_FUNCTIONS["hand_retraction"]), out)

@@ -10,7 +10,7 @@ import numpy as np
 
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
 from defgoal_sys.data.dataset import DemoDataset
-from defgoal_sys.tasks.retraction import run_demonstration
+from defgoal_sys.data.demonstrations import run_retraction_demonstration
 from tests.data.collect_helpers import REPO_ROOT, cli_env, summary_of
 
 COARSE = {"tissue.divisions": [4, 3, 1], "kidney.resolution": 4}
@@ -50,7 +50,7 @@ def test_collect_two_real_retraction_demos(tmp_path: Path) -> None:
     # What was stored is exactly what the demonstrator returns for that seed.
     seed = dataset.seeds[0]
     stored = dataset.get(seed)
-    fresh = run_demonstration(seed, overrides=dict(COARSE))
+    fresh = run_retraction_demonstration(seed, overrides=dict(COARSE))
     assert _without_timings(stored.scene_params) == _without_timings(fresh.scene_params)
     for name in ("initial_object_cloud", "context_cloud", "final_object_cloud"):
         assert np.array_equal(getattr(stored, name), getattr(fresh, name)), name

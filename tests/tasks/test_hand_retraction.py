@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from defgoal_sys.constants import TASKS
+from defgoal_sys.data.demo_functions import resolve_demo_function
 from defgoal_sys.episode import run_scripted_retraction
 from defgoal_sys.ops.reference import chamfer_distance_naive
 from defgoal_sys.scenario import ScenarioError, load_scenario
@@ -23,7 +24,6 @@ from defgoal_sys.tasks.hand_retraction import (
     make_hand_retraction_layout,
     sample_hand_retraction_params,
 )
-from defgoal_sys.tasks.registry import resolve_demo_function
 from defgoal_sys.tasks.retraction import success_percentage
 
 COARSE = {"tissue.divisions": [6, 5, 1]}

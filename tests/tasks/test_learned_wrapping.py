@@ -27,7 +27,9 @@ from defgoal_sys.constants import (
     BATCH_SEEDS,
     BATCH_TRANSLATION,
 )
+from defgoal_sys.data import demonstrations
 from defgoal_sys.data.dataset import DemoDataset
+from defgoal_sys.data.demo_functions import resolve_demo_function
 from defgoal_sys.data.servo_pairs import (
     ServoPairsError,
     grasp_training_arrays,
@@ -38,12 +40,10 @@ from defgoal_sys.diagram import LearnedPolicyBuilder, MakeWrappingDiagram
 from defgoal_sys.episode import plan_goal_and_grasp, run_learned_wrapping, run_scripted_wrapping
 from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.dense_predictor import GraspPipeline, grasp_labels
+from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.psm import PSM_JOINT_LIMITS, PSM_JOINT_NAMES
-from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
-from defgoal_sys.tasks import retraction, wrapping
-from defgoal_sys.tasks.registry import resolve_demo_function
 from defgoal_sys.tasks.wrapping import make_wrapping_layout, sample_wrapping_params, wrapping_coverage
 from tests.data.collect_helpers import REPO_ROOT, cli_env
 from tests.tasks.wrapping_checks import flat_coverage, reference_coverage
@@ -69,10 +69,10 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = tmp_path_factory.mktemp("learned_wrapping")
     # Seed 0 through the ``servo`` task with the wrapping scenario, the others directly.
     wrapping_yaml = str(REPO_ROOT / "diagrams" / "wrapping.yaml")
-    records = [retraction.run_servo_demonstration(SERVO_SEEDS[0], scenario_path=wrapping_yaml, overrides=COARSE)]
-    records += [wrapping.run_servo_demonstration(seed, overrides=COARSE) for seed in SERVO_SEEDS[1:]]
+    records = [demonstrations.run_servo_demonstration(SERVO_SEEDS[0], scenario_path=wrapping_yaml, overrides=COARSE)]
+    records += [demonstrations.run_wrapping_servo_demonstration(seed, overrides=COARSE) for seed in SERVO_SEEDS[1:]]
     servo_data = write_records(root / "servo", "servo", "train", records)
-    demos = [wrapping.run_demonstration(seed, overrides=COARSE) for seed in DEMO_SEEDS]
+    demos = [demonstrations.run_wrapping_demonstration(seed, overrides=COARSE) for seed in DEMO_SEEDS]
     demo_data = write_records(root / "demos", "wrapping", "train", demos)
     checkpoints = root / "checkpoints"
     checkpoints.mkdir()
@@ -110,7 +110,7 @@ class EdgeGrasp:
 
 
 def test_bimanual_random_records_give_two_arm_samples(trained: dict) -> None:
-    assert resolve_demo_function("wrapping_servo") is wrapping.run_servo_demonstration
+    assert resolve_demo_function("wrapping_servo") is demonstrations.run_wrapping_servo_demonstration
     for record in trained["records"]:
         poses = record.extras["recorded_tool_poses_W"]
         assert record.task == "servo" and record.scene_params["arm_names"] == ["left", "right"]
@@ -245,7 +245,8 @@ def test_evaluate_wrapping_reports_coverage_and_resumes(trained: dict) -> None:
     from defgoal_sys.evaluation.closed_loop import METRICS
 
     root = trained["root"]
-    test = write_records(root / "test", "wrapping", "test", [wrapping.run_demonstration(TEST_SEED, overrides=COARSE)])
+    test_demos = [demonstrations.run_wrapping_demonstration(TEST_SEED, overrides=COARSE)]
+    test = write_records(root / "test", "wrapping", "test", test_demos)
     checkpoints = root / "eval_checkpoints"
     checkpoints.mkdir()
     for name in ("wrapping_deformernet.pt", "wrapping_dense_predictor.pt"):

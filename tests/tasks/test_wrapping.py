@@ -15,11 +15,11 @@ from pydrake.multibody.plant import MultibodyPlant
 
 from defgoal_sys.data.atomic_io import read_jsonl
 from defgoal_sys.data.dataset import REJECTED_LOG, DemoDataset
+from defgoal_sys.data.demo_functions import resolve_demo_function
 from defgoal_sys.diagram import InitializeTaskContext, MakeTaskDiagram, MakeWrappingDiagram, gravity_vector
 from defgoal_sys.episode import path_status_fn, run_episode, run_scripted_wrapping
 from defgoal_sys.scenario import ScenarioError, load_scenario, scenario_to_yaml
 from defgoal_sys.scene.robots import AddTaskRobots
-from defgoal_sys.tasks.registry import resolve_demo_function
 from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
 from defgoal_sys.tasks.wrapping import (
     make_wrapping_layout,
@@ -219,7 +219,7 @@ def test_sim_cli_wrapping(tmp_path):
 
 
 def test_collect_keeps_covered_demos_and_logs_rejected_ones(tmp_path):
-    assert resolve_demo_function("wrapping").__module__ == "defgoal_sys.tasks.wrapping"
+    assert resolve_demo_function("wrapping").__module__ == "defgoal_sys.data.demonstrations"
     out = tmp_path / "wrapping"
     command = [sys.executable, "-m", "defgoal_sys.collect", "wrapping", "--demos", "1", "--out", str(out),
                "--no-progress", "--set", "tissue.divisions=[4, 8, 1]", "--max-attempts", "2"]

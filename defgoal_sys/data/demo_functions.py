@@ -19,15 +19,24 @@ from defgoal_sys.data.record import DemoRecord
 DemoFunction = Callable[..., DemoRecord]
 
 DEMO_FUNCTIONS: dict[str, str] = {
-    "retraction": "defgoal_sys.tasks.retraction:run_demonstration",
+    "retraction": "defgoal_sys.data.demonstrations:run_retraction_demonstration",
     # Context = a human hand's partial view; the hand's pose sets the goal.
-    "hand_retraction": "defgoal_sys.tasks.hand_retraction:run_demonstration",
+    "hand_retraction": "defgoal_sys.data.demonstrations:run_hand_retraction_demonstration",
     # Two PSMs wrap a tissue round a cylinder; kept when coverage >= 95 %.
-    "wrapping": "defgoal_sys.tasks.wrapping:run_demonstration",
+    "wrapping": "defgoal_sys.data.demonstrations:run_wrapping_demonstration",
     # Random tool paths with recorded clouds: DeformerNet training data.
-    "servo": "defgoal_sys.tasks.retraction:run_servo_demonstration",
+    "servo": "defgoal_sys.data.demonstrations:run_servo_demonstration",
     # The same for the two wrapping PSMs (also: task servo with --scenario diagrams/wrapping.yaml).
-    "wrapping_servo": "defgoal_sys.tasks.wrapping:run_servo_demonstration",
+    "wrapping_servo": "defgoal_sys.data.demonstrations:run_wrapping_servo_demonstration",
+}
+# Where the registered functions lived before: datasets name them in meta.json and
+# ``--demo-fn`` may too; both still mean the same function.
+MOVED_DEMO_FUNCTIONS: dict[str, str] = {
+    "defgoal_sys.tasks.retraction:run_demonstration": DEMO_FUNCTIONS["retraction"],
+    "defgoal_sys.tasks.hand_retraction:run_demonstration": DEMO_FUNCTIONS["hand_retraction"],
+    "defgoal_sys.tasks.wrapping:run_demonstration": DEMO_FUNCTIONS["wrapping"],
+    "defgoal_sys.tasks.retraction:run_servo_demonstration": DEMO_FUNCTIONS["servo"],
+    "defgoal_sys.tasks.wrapping:run_servo_demonstration": DEMO_FUNCTIONS["wrapping_servo"],
 }
 
 _PATH_PATTERN = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
@@ -44,7 +53,7 @@ def demo_function_path(task_or_path: str) -> str:
         task_or_path: ``"retraction"`` or e.g. ``"my.module:my_demo"``.
 
     Returns:
-        The path string.
+        The path string (a path of :data:`MOVED_DEMO_FUNCTIONS` gives the current one).
 
     Raises:
         UnknownTaskError: If the argument is neither registered nor path-shaped.
@@ -56,11 +65,16 @@ def demo_function_path(task_or_path: str) -> str:
     if task_or_path in DEMO_FUNCTIONS:
         return DEMO_FUNCTIONS[task_or_path]
     if _PATH_PATTERN.match(task_or_path):
-        return task_or_path
+        return current_demo_function_path(task_or_path)
     raise UnknownTaskError(
         f"task: expected a registered task {sorted(DEMO_FUNCTIONS)} or a 'module:function' "
         f"path, got {task_or_path!r}"
     )
+
+
+def current_demo_function_path(path: str) -> str:
+    """``path`` itself, or where the function it names lives now (:data:`MOVED_DEMO_FUNCTIONS`)."""
+    return MOVED_DEMO_FUNCTIONS.get(path, path)
 
 
 def resolve_demo_function(task_or_path: str) -> DemoFunction:
