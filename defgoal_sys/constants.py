@@ -28,7 +28,7 @@ SERVICE_GRASP_POINT = "grasp_point"
 # The three services, in this order wherever they are listed.
 SERVICES = (SERVICE_GOAL, SERVICE_ACTION, SERVICE_GRASP_POINT)
 
-TASKS = ("retraction", "wrapping", "hand_retraction")
+# The task names are in defgoal_sys.tasks.registry (TASK_NAMES).
 # Robots a scenario can hold the tool with (scenario key ``robot``).
 ROBOT_NAMES = ("psm", "baxter")
 

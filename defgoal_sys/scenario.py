@@ -21,6 +21,7 @@ import yaml
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from defgoal_sys.constants import ROBOT_NAMES
+from defgoal_sys.tasks.registry import TASK_NAMES
 
 DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
 
@@ -473,8 +474,8 @@ def validate_scenario(scenario: Scenario) -> Scenario:
     Returns:
         The same scenario, for chaining.
     """
-    if scenario.task not in ("retraction", "wrapping", "hand_retraction"):
-        _fail("task", scenario.task, "'retraction', 'wrapping' or 'hand_retraction'")
+    if scenario.task not in TASK_NAMES:
+        _fail("task", scenario.task, ", ".join(map(repr, TASK_NAMES[:-1])) + f" or {TASK_NAMES[-1]!r}")
     _check_positive("time_step_s", scenario.time_step_s)
     if scenario.discrete_contact_approximation not in CONTACT_APPROXIMATIONS:
         _fail("discrete_contact_approximation", scenario.discrete_contact_approximation,

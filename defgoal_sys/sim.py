@@ -25,10 +25,10 @@ import numpy as np
 from tqdm import tqdm
 
 from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
+from defgoal_sys.tasks.registry import TASK_NAMES
 
 LOGGER = logging.getLogger("defgoal_sys.sim")
 POLICIES = ("learned", "scripted", "zenoh")
-TASKS = ("retraction", "hand_retraction", "wrapping")
 # ``--goal`` keywords; any other value is the path of an .npy goal cloud.
 GOAL_KEYWORDS = ("predicted", "oracle")
 # ``--save-clouds`` file names (each (N, 3) float32, world metres).
@@ -78,7 +78,7 @@ def wrapping_checkpoint_commands(checkpoint_dir: Path = CHECKPOINT_DIR) -> list[
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.sim", description=__doc__.splitlines()[0])
-    parser.add_argument("task", choices=TASKS, help="task to run")
+    parser.add_argument("task", choices=TASK_NAMES, help="task to run")
     parser.add_argument("--policy", choices=POLICIES, default=None,
                         help="who drives the PSM: the learned pipeline from the shipped checkpoints "
                              "(default when they exist), the scripted demonstrator, or the learned "

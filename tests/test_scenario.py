@@ -5,6 +5,8 @@ import textwrap
 import pytest
 
 from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides, project_point
+from defgoal_sys.tasks.registry import TASK_NAMES, task_info
+from defgoal_sys.tasks.scenes import SCENE_RULES
 
 
 def test_default_retraction_scenario_loads():
@@ -14,6 +16,21 @@ def test_default_retraction_scenario_loads():
     assert scenario.tissue.divisions == [10, 8, 2]
     assert 0 < scenario.tissue.poisson_ratio < 0.5
     assert scenario.kidney.length_m.min == pytest.approx(0.10)
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_every_registered_task_has_a_scenario_and_scene_rules(task):
+    assert load_scenario(task=task).task == task and task in SCENE_RULES
+    assert task_info(task).num_arms in (1, 2)
+    assert task_info(task).shares_policy_with in (None, *TASK_NAMES)
+
+
+def test_an_unregistered_task_is_refused_with_the_list():
+    assert set(SCENE_RULES) == set(TASK_NAMES)
+    with pytest.raises(ValueError, match=r"task: expected one of \('retraction', 'wrapping', 'hand_retraction'\)"):
+        task_info("folding")
+    with pytest.raises(ScenarioError, match="'retraction', 'wrapping' or 'hand_retraction'"):
+        load_scenario(task="retraction", overrides={"task": "folding"})
 
 
 @pytest.mark.parametrize(

@@ -52,6 +52,7 @@ from defgoal_sys.nets.datasets import GoalDataset
 from defgoal_sys.nets.training import predict_goal_dataset
 from defgoal_sys.ops.chamfer import chamfer_distance
 from defgoal_sys.ops.earth_movers_distance import earth_movers_distance
+from defgoal_sys.tasks.registry import TASK_NAMES
 
 _LOG = logging.getLogger("defgoal_sys.evaluate.goal")
 
@@ -340,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m defgoal_sys.evaluate goal", description=__doc__.splitlines()[0])
     parser.add_argument("--test-data", type=Path, required=True, help="held-out test dataset directory")
     parser.add_argument("--checkpoints", type=Path, required=True, help="folder of <task>_defgoalnet_*_*.pt")
-    parser.add_argument("--task", default="retraction", choices=("retraction", "hand_retraction", "wrapping"),
+    parser.add_argument("--task", default="retraction", choices=TASK_NAMES,
                         help="which checkpoints to evaluate (file-name prefix)")
     parser.add_argument("--train-data", type=Path, required=True, help="training dataset (for the baselines)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")

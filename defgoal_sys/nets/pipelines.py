@@ -20,7 +20,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT, SERVICES, TASKS
+from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT, SERVICES
+from defgoal_sys.tasks.registry import TASK_NAMES, task_info
 
 _LOG = logging.getLogger(__name__)
 
@@ -32,28 +33,22 @@ CHECKPOINT_SUFFIXES = {
 }
 # Checkpoint kind (defgoal_sys.nets.checkpoint.MODEL_KINDS) of each service's model.
 CHECKPOINT_KINDS = dict(CHECKPOINT_SUFFIXES)
-# Arms per task: wrapping is bimanual, the retraction tasks use one arm.
-TASK_NUM_ARMS = {"retraction": 1, "wrapping": 2, "hand_retraction": 1}
 
 
 class ModelLoadError(ValueError):
     """A pipeline could not be built: missing or invalid checkpoint, or bad arguments."""
 
 
-# The hand-conditioned retraction moves the same kind of tissue with the same tool: it
-# uses the retraction servo (DeformerNet) and grasp (dense predictor) models unless
-# task-specific checkpoints are present. Its goal model (DefGoalNet) is always its own.
-SHARED_POLICY_TASKS = {"hand_retraction": "retraction"}
-
-
 def checkpoint_path(task: str, service: str, checkpoint_dir: str | os.PathLike[str]) -> Path:
     """The checkpoint of one service: ``<checkpoint_dir>/<task>_<kind>.pt``.
 
-    For a task in :data:`SHARED_POLICY_TASKS` the action and grasp-point services fall
-    back to the shared task's checkpoint when the task's own is absent.
+    For a task that shares its policy (the hand-conditioned retraction: see
+    :attr:`defgoal_sys.tasks.registry.TaskInfo.shares_policy_with`) the action and
+    grasp-point services fall back to the shared task's checkpoint when the task's own
+    is absent.
     """
     own = Path(checkpoint_dir) / f"{task}_{CHECKPOINT_SUFFIXES[service]}.pt"
-    shared = SHARED_POLICY_TASKS.get(task)
+    shared = task_info(task).shares_policy_with if task in TASK_NAMES else None
     if own.is_file() or shared is None or service == SERVICE_GOAL:
         return own
     return Path(checkpoint_dir) / f"{shared}_{CHECKPOINT_SUFFIXES[service]}.pt"
@@ -72,7 +67,7 @@ def load_pipelines(
     """Builds the pipeline of each requested service.
 
     Args:
-        task: One of ``TASKS``.
+        task: One of ``TASK_NAMES``.
         checkpoint_dir: Folder holding ``<task>_<kind>.pt`` checkpoints.
         services: Which of ``goal``, ``action``, ``grasp_point`` to load.
         allow_untrained: Build a randomly initialised network (from ``seed``) when a
@@ -90,8 +85,8 @@ def load_pipelines(
             without ``allow_untrained``. Invalid checkpoints raise the nets package's
             ``CheckpointError`` (a ``ValueError``) re-raised as :class:`ModelLoadError`.
     """
-    if task not in TASKS:
-        raise ModelLoadError(f"task: expected one of {TASKS}, got {task!r}")
+    if task not in TASK_NAMES:
+        raise ModelLoadError(f"task: expected one of {TASK_NAMES}, got {task!r}")
     unknown = [service for service in services if service not in SERVICES]
     if unknown or not services:
         raise ModelLoadError(
@@ -158,7 +153,7 @@ def build_untrained(task: str, service: str, seed: int = 0) -> object:
     """A real, randomly initialised pipeline for ``service`` of ``task`` (shipped sizes).
 
     Args:
-        task: One of ``TASKS`` (selects the number of arms for action/grasp models).
+        task: One of ``TASK_NAMES`` (its number of arms sizes the action/grasp models).
         service: ``goal``, ``action`` or ``grasp_point``.
         seed: Parameter initialisation seed; equal seeds give bit-identical networks.
 
@@ -170,7 +165,7 @@ def build_untrained(task: str, service: str, seed: int = 0) -> object:
     from defgoal_sys.nets.dense_predictor import DensePredictor, DensePredictorConfig
 
     classes = _pipeline_classes()
-    num_arms = TASK_NUM_ARMS[task]
+    num_arms = task_info(task).num_arms
     if service == SERVICE_GOAL:
         return classes[service](DefGoalNet(DefGoalNetConfig(seed=seed)))
     if service == SERVICE_ACTION:

@@ -24,7 +24,6 @@ from collections.abc import Sequence
 
 import zenoh
 
-from defgoal_sys.constants import TASKS
 from defgoal_sys.nets.pipelines import DEFAULT_CHECKPOINT_DIR, ModelLoadError, load_pipelines
 from defgoal_sys.services.config import (
     bound_endpoints,
@@ -41,6 +40,7 @@ from defgoal_sys.services.server import (
     select_services,
     serve_until,
 )
+from defgoal_sys.tasks.registry import TASK_NAMES
 
 _LOG = logging.getLogger("defgoal_sys.services")
 
@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with 'action': serve the action service alone",
     )
-    parser.add_argument("--task", required=True, choices=TASKS)
+    parser.add_argument("--task", required=True, choices=TASK_NAMES)
     parser.add_argument("--checkpoint-dir", default=str(DEFAULT_CHECKPOINT_DIR))
     parser.add_argument(
         "--untrained",

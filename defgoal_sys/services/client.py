@@ -329,7 +329,7 @@ class GoalClient(_ServiceClient):
         session_or_config: An open ``zenoh.Session`` (borrowed, not closed), a
             ``zenoh.Config`` or json5 path (a session is opened and owned), or ``None`` for
             ``services/zenoh_client.json5``.
-        task: One of ``TASKS``.
+        task: One of ``TASK_NAMES``.
         timeout: Default per-call timeout, seconds.
     """
 
@@ -432,7 +432,7 @@ def remote_models(
     three services are live (the simulator's ``--policy zenoh``).
 
     Args:
-        task: One of ``TASKS``.
+        task: One of ``TASK_NAMES``.
         config_file: Client json5 file (default ``services/zenoh_client.json5``).
         connect: Endpoints replacing ``connect/endpoints``.
         timeout: Default per-call timeout of each client, seconds.

@@ -1,6 +1,6 @@
 """Key expressions of the defgoal services and their liveliness tokens.
 
-* service: ``defgoal/<task>/<service>`` (``KEY_PREFIX``, one of ``TASKS``, one of
+* service: ``defgoal/<task>/<service>`` (``KEY_PREFIX``, one of ``TASK_NAMES``, one of
   :data:`SERVICES`);
 * liveliness token: ``defgoal/@live/<task>/<service>/<instance>`` (``LIVELINESS_CHUNK``;
   ``<instance>`` is the serving Zenoh session's id, so that every instance of a service is
@@ -10,7 +10,8 @@
 
 from __future__ import annotations
 
-from defgoal_sys.constants import KEY_PREFIX, LIVELINESS_CHUNK, SERVICES, TASKS
+from defgoal_sys.constants import KEY_PREFIX, LIVELINESS_CHUNK, SERVICES
+from defgoal_sys.tasks.registry import TASK_NAMES
 
 LIVELINESS_QUERY = f"{KEY_PREFIX}/{LIVELINESS_CHUNK}/**"
 
@@ -19,11 +20,11 @@ def check_task_and_service(task: str, service: str) -> None:
     """Raises ``ValueError`` naming the allowed values if either name is unknown.
 
     Args:
-        task: Task name, one of ``TASKS``.
+        task: Task name, one of ``TASK_NAMES``.
         service: Service name, one of :data:`SERVICES`.
     """
-    if task not in TASKS:
-        raise ValueError(f"task: expected one of {TASKS}, got {task!r}")
+    if task not in TASK_NAMES:
+        raise ValueError(f"task: expected one of {TASK_NAMES}, got {task!r}")
     if service not in SERVICES:
         raise ValueError(f"service: expected one of {SERVICES}, got {service!r}")
 
@@ -42,7 +43,7 @@ def liveliness_key(task: str, service: str, instance: str | None = None) -> str:
     """The liveliness token key ``defgoal/@live/<task>/<service>[/<instance>]``.
 
     Args:
-        task: One of ``TASKS``.
+        task: One of ``TASK_NAMES``.
         service: One of :data:`SERVICES`.
         instance: The serving session's id (servers always give it), or ``None`` for the
             service's prefix.
@@ -78,6 +79,6 @@ def parse_liveliness_instance(key: str) -> tuple[str, str, str] | None:
     if len(parts) not in (4, 5) or parts[0] != KEY_PREFIX or parts[1] != LIVELINESS_CHUNK:
         return None
     task, service = parts[2], parts[3]
-    if task not in TASKS or service not in SERVICES:
+    if task not in TASK_NAMES or service not in SERVICES:
         return None
     return task, service, parts[4] if len(parts) == 5 else ""

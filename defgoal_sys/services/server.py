@@ -624,7 +624,7 @@ class ServiceServer:
 
     Args:
         session: An open Zenoh session (not closed by the server).
-        task: One of ``TASKS``.
+        task: One of ``TASK_NAMES``.
         models: Service name (``goal``, ``action``, ``grasp_point``) to its pipeline.
         join_timeout_s: How long closing waits for a worker that is mid-request.
         allow_duplicate: Start (with a warning) even if another instance is live.
@@ -770,7 +770,7 @@ def serve_until(
 
     Args:
         session: Open Zenoh session.
-        task: One of ``TASKS``.
+        task: One of ``TASK_NAMES``.
         models: Service name -> pipeline.
         stop: Event that ends serving (set it from a signal handler or another thread).
         on_ready: Called once every queryable and token is declared.

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from defgoal_sys.constants import TASKS
 from defgoal_sys.data.demo_functions import resolve_demo_function
 from defgoal_sys.episode import run_scripted_retraction
 from defgoal_sys.ops.reference import chamfer_distance_naive
@@ -24,6 +23,7 @@ from defgoal_sys.tasks.hand_retraction import (
     make_hand_retraction_layout,
     sample_hand_retraction_params,
 )
+from defgoal_sys.tasks.registry import TASK_NAMES
 from defgoal_sys.tasks.retraction import success_percentage
 
 COARSE = {"tissue.divisions": [6, 5, 1]}
@@ -103,7 +103,7 @@ def test_hand_heading_decides_which_side_is_lifted():
 
 def test_demonstration_record_has_the_hand_as_context():
     record = resolve_demo_function("hand_retraction")(3, overrides=COARSE)
-    assert record.task == "hand_retraction" and "hand_retraction" in TASKS
+    assert record.task == "hand_retraction" and "hand_retraction" in TASK_NAMES
     assert record.success and record.success_percentage >= 99.0
     scenario = load_scenario(task="hand_retraction", overrides=COARSE)
     params = sample_hand_retraction_params(scenario, 3)
