@@ -1,94 +1,59 @@
-"""Task name -> demonstration function, and resolution of ``"module:function"`` paths.
+"""The tasks, listed once: their names and the facts other packages need about each.
 
-A demonstration function has the signature::
+A task's name is ``scenario.task``, the ``<task>`` of the service keys, the prefix of its
+checkpoint files and the task argument of the command lines. Its scene rules
+(parameters, layout, demonstrator waypoints, success metric) are in its own module
+(:mod:`~defgoal_sys.tasks.retraction`, :mod:`~defgoal_sys.tasks.hand_retraction`,
+:mod:`~defgoal_sys.tasks.wrapping`), picked by name in :mod:`defgoal_sys.tasks.scenes`;
+its demonstration functions are in :mod:`defgoal_sys.data.demo_functions`.
 
-    fn(seed: int, *, scenario_path: str | None = None, overrides: dict | None = None)
-        -> defgoal_sys.data.record.DemoRecord
-
-It may raise; the collector logs the traceback into the dataset's failure log.
+This module imports nothing else of the package, so that any module (the services'
+key checks included) can read the task list without loading a scene.
 """
 
 from __future__ import annotations
 
-import importlib
-import re
-from collections.abc import Callable
-
-from defgoal_sys.data.record import DemoRecord
-
-DemoFunction = Callable[..., DemoRecord]
-
-DEMO_FUNCTIONS: dict[str, str] = {
-    "retraction": "defgoal_sys.tasks.retraction:run_demonstration",
-    # Context = a human hand's partial view; the hand's pose sets the goal.
-    "hand_retraction": "defgoal_sys.tasks.hand_retraction:run_demonstration",
-    # Two PSMs wrap a tissue round a cylinder; kept when coverage >= 95 %.
-    "wrapping": "defgoal_sys.tasks.wrapping:run_demonstration",
-    # Random tool paths with recorded clouds: DeformerNet training data.
-    "servo": "defgoal_sys.tasks.retraction:run_servo_demonstration",
-    # The same for the two wrapping PSMs (also: task servo with --scenario diagrams/wrapping.yaml).
-    "wrapping_servo": "defgoal_sys.tasks.wrapping:run_servo_demonstration",
-}
-
-_PATH_PATTERN = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+import dataclasses
 
 
-class UnknownTaskError(ValueError):
-    """Neither a registered task name nor an importable ``module:function`` path."""
+@dataclasses.dataclass(frozen=True)
+class TaskInfo:
+    """What the package needs to know about one task besides its scene rules.
 
-
-def demo_function_path(task_or_path: str) -> str:
-    """The ``"module:function"`` path for a registered task name or an explicit path.
-
-    Args:
-        task_or_path: ``"retraction"`` or e.g. ``"my.module:my_demo"``.
-
-    Returns:
-        The path string.
-
-    Raises:
-        UnknownTaskError: If the argument is neither registered nor path-shaped.
+    Attributes:
+        name: The task name.
+        num_arms: Arms its learned policy commands (the action and grasp-point models'
+            ``A``): 1, or 2 for the bimanual wrapping.
+        shares_policy_with: The task whose action (DeformerNet) and grasp-point (dense
+            predictor) checkpoints it uses where it has none of its own, or None. Its goal
+            model (DefGoalNet) is always its own.
     """
-    if not isinstance(task_or_path, str):
-        raise UnknownTaskError(
-            f"task_or_path: expected a str, got {type(task_or_path).__name__}"
-        )
-    if task_or_path in DEMO_FUNCTIONS:
-        return DEMO_FUNCTIONS[task_or_path]
-    if _PATH_PATTERN.match(task_or_path):
-        return task_or_path
-    raise UnknownTaskError(
-        f"task: expected a registered task {sorted(DEMO_FUNCTIONS)} or a 'module:function' "
-        f"path, got {task_or_path!r}"
+
+    name: str
+    num_arms: int
+    shares_policy_with: str | None = None
+
+
+_TASKS: dict[str, TaskInfo] = {
+    info.name: info
+    for info in (
+        TaskInfo("retraction", num_arms=1),
+        TaskInfo("wrapping", num_arms=2),
+        # Same kind of tissue, same tool as the kidney retraction: its servo and grasp
+        # models serve unless task-specific checkpoints exist.
+        TaskInfo("hand_retraction", num_arms=1, shares_policy_with="retraction"),
     )
+}
+# Every task name, in the order messages and command lines list them.
+TASK_NAMES: tuple[str, ...] = tuple(_TASKS)
 
 
-def resolve_demo_function(task_or_path: str) -> DemoFunction:
-    """Imports and returns the demonstration function of a task name or path.
-
-    Args:
-        task_or_path: A key of :data:`DEMO_FUNCTIONS` or a ``"module:function"`` path.
-
-    Returns:
-        The callable.
+def task_info(name: str) -> TaskInfo:
+    """The facts of task ``name``.
 
     Raises:
-        UnknownTaskError: If the name is unknown, the module cannot be imported, or it has
-            no such callable attribute (the message says which).
+        ValueError: If ``name`` is not one of :data:`TASK_NAMES`.
     """
-    path = demo_function_path(task_or_path)
-    module_name, function_name = path.split(":")
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as error:
-        raise UnknownTaskError(
-            f"demo function {path!r}: expected an importable module {module_name!r}, "
-            f"got {error}"
-        ) from error
-    function = getattr(module, function_name, None)
-    if not callable(function):
-        raise UnknownTaskError(
-            f"demo function {path!r}: expected a callable {function_name!r} in module "
-            f"{module_name!r}, got {type(function).__name__}"
-        )
-    return function
+    if name not in _TASKS:
+        raise ValueError(f"task: expected one of {TASK_NAMES}, got {name!r}")
+    return _TASKS[name]
