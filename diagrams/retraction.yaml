@@ -77,6 +77,6 @@ servo:                        # learned closed loop (DeformerNet), replans every
   stall_steps: 12             # stop when the goal distance has not improved by
   stall_tolerance_m: 0.001    #   1 mm in 12 steps
   settle_time_s: 0.3
-  refine: true                # centroid servo with an online Jacobian once the goal is within
-  refine_switch_distance_m: 0.018   # 18 mm mean NN (rules chosen on validation seeds 5000-5005:
-  refine_gain: 0.7            #   bench/servo_stopping.py, docs/servo.md)
+  refine: false               # centroid servo with an online Jacobian once the goal is within
+  refine_switch_distance_m: 0.018   # 18 mm mean NN; off: with the shipped servo it ends further
+  refine_gain: 0.7            #   from the goal (validation seeds 5000-5005, docs/servo.md)

@@ -17,18 +17,15 @@ from defgoal_sys.nets.deformernet import ServoPipeline
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
 SCENES = Path(__file__).resolve().parents[1] / "fixtures" / "servo_scenes"
-# The wrapping servo is still the first, collapsed network (one action for every input):
-# its tests must fail until it is retrained (strict: a pass is reported as an error).
-COLLAPSED = pytest.mark.xfail(strict=True, reason="wrapping_deformernet.pt is the first, constant network")
-TASKS = ("retraction", "hand_retraction", pytest.param("wrapping", marks=COLLAPSED))
+TASKS = ("retraction", "hand_retraction", "wrapping")
 # Length (m) the goal is moved by, per axis.
 GOAL_SHIFT_M = 0.03
-# (task, axis) pairs the shipped single-arm servos do not yet answer along the shift
-# (measured on these scenes, docs/servo.md): a goal moved 3 cm along x (the anchored edge)
-# changes the action by 1-6 mm, the random paths drift at most 1.5 cm along x; a goal
-# raised 3 cm is read as "lift further over": the action grows along -y more than along z.
+# (task, axis) pairs a shipped servo does not yet answer along the shift (measured on
+# these scenes, docs/servo.md). The hand servo has no linear centroid map (linear_skip):
+# a goal moved 3 cm along x changes its action by 1-6 mm, and a goal raised 3 cm is read
+# as "lift further over" (the action grows along -y more than along z).
 # Strict: once a retrained servo answers along them these tests report it.
-ALONG_THE_SHIFT_OPEN = {("retraction", 0), ("retraction", 2), ("hand_retraction", 0), ("hand_retraction", 2)}
+ALONG_THE_SHIFT_OPEN = {("hand_retraction", 0), ("hand_retraction", 2)}
 
 
 @pytest.fixture(scope="module", params=TASKS)

@@ -59,7 +59,7 @@ def oracle_scene():
     return scenario, seed, demo.final_object_cloud, load_pipelines("retraction", CHECKPOINT_DIR)
 
 
-def _final_to_goal_mm(oracle_scene, servo=None, grasp_selector=None, refine=True):
+def _final_to_goal_mm(oracle_scene, servo=None, grasp_selector=None, refine=False):
     scenario, seed, goal, pipelines = oracle_scene
     scenario = dataclasses.replace(scenario, servo=dataclasses.replace(scenario.servo, refine=refine))
     result, artifacts, _ = run_learned_retraction(
@@ -74,23 +74,21 @@ def _final_to_goal_mm(oracle_scene, servo=None, grasp_selector=None, refine=True
 
 @pytest.mark.skipif(not shipped_checkpoints_exist("retraction", CHECKPOINT_DIR),
                     reason="trained checkpoints are not in models/checkpoints")
-@pytest.mark.xfail(strict=True, reason="DeformerNet alone stops short of the goal: 34.9 mm against the "
-                   "constant push's 13.2 mm on this scene (docs/servo.md)")
 def test_trained_servo_ends_closer_to_the_goal_than_a_constant_push(oracle_scene):
-    """Same scene, goal and grasp, the refinement stage off (it steers both to ~3 mm); the
-    constant policy is the training labels' mean action (forward pairs), stored in the
-    checkpoint."""
+    """Same scene, goal and grasp, the refinement stage off; the constant policy is the
+    training labels' mean action (forward pairs), stored in the checkpoint. Measured: 3.0 mm
+    against 13.2 mm (the servo without its linear centroid map ended at 34.9 mm)."""
     _, _, extra = load_checkpoint(CHECKPOINT_DIR / "retraction_deformernet.pt", "deformernet")
     constant = ConstantActionPolicy.from_checkpoint_extra(extra)
-    learned_mm = _final_to_goal_mm(oracle_scene, refine=False)
-    constant_mm = _final_to_goal_mm(oracle_scene, servo=constant, refine=False)
+    learned_mm = _final_to_goal_mm(oracle_scene)
+    constant_mm = _final_to_goal_mm(oracle_scene, servo=constant)
     assert learned_mm <= 0.8 * constant_mm, (learned_mm, constant_mm)
 
 
 @pytest.mark.skipif(not shipped_checkpoints_exist("retraction", CHECKPOINT_DIR),
                     reason="trained checkpoints are not in models/checkpoints")
 def test_dense_predictor_grasp_beats_the_point_nearest_the_centroid(oracle_scene):
-    """The shipped loop (refinement on) with the dense predictor's grasp against the same
+    """The shipped loop (refinement off, as in diagrams/retraction.yaml) with the dense predictor's grasp against the same
     loop grasping the point nearest the cloud's centroid."""
     learned_mm = _final_to_goal_mm(oracle_scene)
     centroid_mm = _final_to_goal_mm(oracle_scene, grasp_selector=NearestToCentroidGrasp())
