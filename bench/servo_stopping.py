@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/servo_stopping.py [--task retraction|hand_retraction] [--seeds 5000 5001 ...]
         [--grid small_step_m=0.006,0.002 stall_steps=8,4 ...] [--set key=value ...]
-        [--servo constant] [--cache DIR]
+        [--servo constant] [--goal oracle|other] [--cache DIR]
 
 Validation scenes are training-range seeds (default 5000-5007), never the held-out test
 configurations. For each seed the scripted demonstrator runs once (its final camera
@@ -12,7 +12,10 @@ learned loop (shipped checkpoints) servos to it once per setting of the grid of
 ``final_to_goal_mean_nn_mm``, steps, termination reason) and one summary line per
 setting (median and quartiles of the final mean NN distance to the goal, mm).
 ``--servo constant`` replaces DeformerNet by the training labels' mean action
-(stored in the checkpoint by ``train servo``), the control baseline.
+(stored in the checkpoint by ``train servo``), the control baseline. ``--goal other``
+gives each seed the next seed's oracle goal (a wrong input: the distance is still measured
+to the seed's own demonstrated shape, ``final_to_reference_mean_nn_mm``). ``--task
+wrapping`` runs the bimanual loop (no refinement stage).
 """
 
 import argparse
@@ -27,7 +30,12 @@ import numpy as np
 import yaml
 
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
-from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
+from defgoal_sys.episode import (
+    run_learned_retraction,
+    run_learned_wrapping,
+    run_scripted_retraction,
+    run_scripted_wrapping,
+)
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.constant_action import ConstantActionPolicy
 from defgoal_sys.nets.pipelines import load_pipelines
@@ -50,7 +58,8 @@ def _oracle(scenario, seed: int, cache: Path | None) -> np.ndarray:
     path = None if cache is None else cache / f"{scenario.task}_{seed}.npy"
     if path is not None and path.is_file():
         return np.load(path, allow_pickle=False)
-    goal = run_scripted_retraction(scenario, seed)[1].final_object_cloud
+    demonstrate = run_scripted_wrapping if scenario.task == "wrapping" else run_scripted_retraction
+    goal = demonstrate(scenario, seed)[1].final_object_cloud
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.save(path, goal, allow_pickle=False)
@@ -60,11 +69,13 @@ def _oracle(scenario, seed: int, cache: Path | None) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     """Runs the grid and prints JSON lines."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", choices=("retraction", "hand_retraction"), default="retraction")
+    parser.add_argument("--task", choices=("retraction", "hand_retraction", "wrapping"), default="retraction")
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(5000, 5008)))
     parser.add_argument("--grid", nargs="*", default=[], metavar="KEY=V1,V2")
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE")
     parser.add_argument("--servo", choices=("learned", "constant"), default="learned")
+    parser.add_argument("--goal", choices=("oracle", "other"), default="oracle",
+                        help="other: each seed gets the next seed's demonstrated goal (a wrong input)")
     parser.add_argument("--refine", action="store_true",
                         help="wrap the servo in the centroid-Jacobian refinement stage")
     parser.add_argument("--switch-distance", type=float, default=0.012,
@@ -84,27 +95,33 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{args.task}_deformernet.pt stores no label mean action (retrain it with train servo)")
     scenario = load_scenario(task=args.task, overrides=base)
     goals = {seed: _oracle(scenario, seed, args.cache) for seed in args.seeds}
+    given = (goals if args.goal == "oracle"
+             else {seed: goals[args.seeds[(i + 1) % len(args.seeds)]] for i, seed in enumerate(args.seeds)})
+    run_learned = run_learned_wrapping if args.task == "wrapping" else run_learned_retraction
     for setting in _grid(args.grid):
         distances = []
         scenario = load_scenario(task=args.task, overrides={**base, **setting})
         for seed in args.seeds:
             policy = (JacobianRefinedServo(servo, switch_distance_m=args.switch_distance, gain=args.gain)
                       if args.refine else servo)
-            result, _, _ = run_learned_retraction(
+            result, _, _ = run_learned(
                 scenario, seed, goal_predictor=pipelines["goal"], servo=policy,
-                grasp_selector=pipelines["grasp_point"], oracle_goal_W=goals[seed], reference_goal_W=goals[seed])
+                grasp_selector=pipelines["grasp_point"], oracle_goal_W=given[seed], reference_goal_W=goals[seed])
             row = json.loads(result.to_json())
-            line = {"what": "episode", "servo": args.servo, "refine": args.refine, "setting": setting, "seed": seed,
+            line = {"what": "episode", "servo": args.servo, "goal": args.goal, "refine": args.refine,
+                    "setting": setting, "seed": seed,
                     "refined_steps": getattr(policy, "refined_steps", 0),
                     "success_percentage": row["success_percentage"], "diverged": row["diverged"],
                     "final_to_goal_mean_nn_mm": row.get("final_to_goal_mean_nn_mm"),
+                    "final_to_reference_mean_nn_mm": row.get("final_to_reference_mean_nn_mm"),
                     "steps": row.get("steps"), "reason": row.get("reason"), "wall_time_s": row["wall_time_s"]}
             print(json.dumps(line), flush=True)
-            if line["final_to_goal_mean_nn_mm"] is not None and not row["diverged"]:
-                distances.append(line["final_to_goal_mean_nn_mm"])
+            if line["final_to_reference_mean_nn_mm"] is not None and not row["diverged"]:
+                distances.append(line["final_to_reference_mean_nn_mm"])
         quartiles = statistics.quantiles(distances, n=4) if len(distances) > 1 else [float("nan")] * 3
-        print(json.dumps({"what": "summary", "servo": args.servo, "refine": args.refine, "setting": setting, "episodes": len(args.seeds),
-                          "finished": len(distances), "median_final_to_goal_mean_nn_mm": quartiles[1],
+        print(json.dumps({"what": "summary", "servo": args.servo, "goal": args.goal, "refine": args.refine,
+                          "setting": setting, "episodes": len(args.seeds), "finished": len(distances),
+                          "median_final_to_reference_mean_nn_mm": quartiles[1],
                           "q25_mm": quartiles[0], "q75_mm": quartiles[2]}), flush=True)
     return 0
 

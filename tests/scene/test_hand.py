@@ -420,7 +420,9 @@ def test_cli_writes_the_default_urdf(tmp_path: Path, capsys) -> None:
     assert main([str(out)]) == 0
     assert json.loads(capsys.readouterr().out) == {"written": str(out)}
     assert out.read_text() == hand_urdf_text()
-    assert main([]) == 2
+    with pytest.raises(SystemExit) as usage:  # argparse: no output path
+        main([])
+    assert usage.value.code == 2
 
 
 @pytest.mark.parametrize("field, value, message", [

@@ -76,10 +76,12 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
     demo_data = write_records(root / "demos", "wrapping", "train", demos)
     checkpoints = root / "checkpoints"
     checkpoints.mkdir()
-    # Forward pairs only, as the shipped wrapping servo was trained: 100 steps on four records
-    # learn the forward push this loop test needs (pairs both ways average to no motion).
+    # Forward pairs and the head alone: 100 steps on four coarse records learn the forward
+    # push this plumbing test needs. (Pairs both ways average to no motion; a centroid map
+    # fitted on four records moved coverage 13 points, not the 15 asserted below. The
+    # shipped servo's answers are checked in tests/nets/test_servo_response.py and below.)
     _train(["servo", "--data", str(servo_data), "--out", str(checkpoints / "wrapping_deformernet.pt"),
-            "--steps", "100", "--pair-directions", "forward", "--identity-pairs", "0"])
+            "--steps", "100", "--pair-directions", "forward", "--identity-pairs", "0", "--no-linear-skip"])
     _train(["grasp", "--data", str(demo_data), "--demos", "2", "--out",
             str(checkpoints / "wrapping_dense_predictor.pt"), "--steps", "5"])
     _train(["goal", "--data", str(demo_data), "--demos", "2", "--out", str(checkpoints / "wrapping_defgoalnet.pt"),
