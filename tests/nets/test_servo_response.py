@@ -20,12 +20,6 @@ SCENES = Path(__file__).resolve().parents[1] / "fixtures" / "servo_scenes"
 TASKS = ("retraction", "hand_retraction", "wrapping")
 # Length (m) the goal is moved by, per axis.
 GOAL_SHIFT_M = 0.03
-# (task, axis) pairs a shipped servo does not yet answer along the shift (measured on
-# these scenes, docs/servo.md). The hand servo has no linear centroid map (linear_skip):
-# a goal moved 3 cm along x changes its action by 1-6 mm, and a goal raised 3 cm is read
-# as "lift further over" (the action grows along -y more than along z).
-# Strict: once a retrained servo answers along them these tests report it.
-ALONG_THE_SHIFT_OPEN = {("hand_retraction", 0), ("hand_retraction", 2)}
 
 
 @pytest.fixture(scope="module", params=TASKS)
@@ -53,10 +47,8 @@ def test_goal_equal_to_current_asks_for_little_motion(servo):
 
 
 @pytest.mark.parametrize("axis", [0, 1, 2], ids=["x", "y", "z"])
-def test_translated_goal_moves_the_action_along_the_translation(servo, axis, request):
+def test_translated_goal_moves_the_action_along_the_translation(servo, axis):
     task, pipeline, scenes = servo
-    if (task, axis) in ALONG_THE_SHIFT_OPEN:
-        request.applymarker(pytest.mark.xfail(strict=True, reason="the servo does not answer this shift yet"))
     shift = np.zeros(3, np.float32)
     shift[axis] = GOAL_SHIFT_M
     for current, goal, grasp in zip(scenes["initial"], scenes["final"], scenes["grasp"]):
