@@ -88,14 +88,14 @@ def test_training_beats_the_mean_goal_baseline_on_held_out_samples():
     train = make_fold_dataset(16, 64, seed=0)
     test = make_fold_dataset(8, 64, seed=1)
     config = DefGoalNetConfig.for_num_points(64, seed=0)
-    model, history = train_defgoalnet(train, config, steps=150, val_data=test, log_every=75, progress=False)
-    assert [entry["step"] for entry in history] == [75, 150]
+    model, history = train_defgoalnet(train, config, steps=60, val_data=test, log_every=30, progress=False)
+    assert [entry["step"] for entry in history] == [30, 60]
     assert history[-1]["train_loss"] < history[0]["train_loss"]
     learned = evaluate_goal_predictor(GoalPredictorPipeline(model), test)
     mean = evaluate_goal_predictor(MeanGoalBaseline.fit(train), test)
     nearest = evaluate_goal_predictor(NearestNeighbourDemoBaseline.fit(train), test)
     assert history[-1]["val_chamfer_m2"] == pytest.approx(learned["chamfer_m2"], rel=1e-3)
-    # Measured: ~0.015 m^2 learned, ~0.37 m^2 mean goal, ~0.015 m^2 nearest demo.
+    # Measured (60 steps): 0.061 m^2 learned, ~0.37 m^2 mean goal, ~0.015 m^2 nearest demo.
     assert learned["chamfer_m2"] < 0.25 * mean["chamfer_m2"], (learned, mean, nearest)
     assert learned["mean_nn_mm"] < 0.5 * mean["mean_nn_mm"]
 

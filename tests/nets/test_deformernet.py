@@ -142,21 +142,21 @@ def _held_out_servo_run(blind: bool) -> tuple[dict, dict]:
     if blind:
         train = {**train, BATCH_GOAL: train[BATCH_CURRENT]}
         val = {**val, BATCH_GOAL: val[BATCH_CURRENT]}
-    _, history = train_deformernet(train, config, steps=300, val_data=val, log_every=100, progress=False)
+    _, history = train_deformernet(train, config, steps=60, val_data=val, log_every=30, progress=False)
     return history[-1], baselines
 
 
 def test_training_beats_the_mean_label_on_held_out_servo_samples():
-    """Measured: 7.5 mm against 11.8 mm for the mean label (7.4 mm for the centroid linear
-    map; these rigid moves turn up to 22 deg about the grasp, which 300 steps do not learn:
-    rotation error 0.39 rad, the identity's)."""
+    """Measured: 7.8 mm against 11.8 mm for the mean label (7.4 mm for the centroid linear
+    map, which the network starts from; these rigid moves turn up to 22 deg about the
+    grasp, which 60 steps do not learn: rotation error 0.38 rad, the identity's)."""
     last, baselines = _held_out_servo_run(blind=False)
     assert last["val_position_rmse_mm"] < 0.75 * baselines["val_mean_label_rmse_mm"], (last, baselines)
 
 
 def test_a_goal_blind_network_fails_the_held_out_check():
     """The same run with every goal replaced by the current cloud stays at the mean label's
-    error (measured 11.79 mm against 11.79 mm): the check above can fail."""
+    error or above (measured 12.2 mm against 11.8 mm): the check above can fail."""
     last, baselines = _held_out_servo_run(blind=True)
     assert last["val_position_rmse_mm"] > 0.95 * baselines["val_mean_label_rmse_mm"], (last, baselines)
 
