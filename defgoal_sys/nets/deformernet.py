@@ -481,13 +481,14 @@ class DeformerNet(nn.Module):
             )
             raise NetInputError(f"manipulation: expected shape {expected}, got {got}")
         features = self.head_input(current, goal, manipulation, goal_geometries)
+        # linear_skip implies geometry_features: pair_geometry is the head input's last columns.
+        geometry = features[:, -self.skip_weight_mm.shape[0]:] if self.config.linear_skip else None
         if self.config.standardize_head_input:
             features = (features - self.head_input_mean) / self.head_input_std
         raw = self.head_out(self.head(features)).view(-1, num_arms, 9)
         rotation_6d = raw[..., 3:] + self.rotation_offset
         translation_mm = raw[..., :3] * self.config.translation_unit_mm
-        if self.config.linear_skip:
-            geometry = pair_geometry(current, goal, manipulation.to(current.dtype))
+        if geometry is not None:
             skip = geometry @ self.skip_weight_mm + self.skip_bias_mm
             translation_mm = translation_mm + skip.view(-1, num_arms, 3)
         return DeformerNetOutput(
