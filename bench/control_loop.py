@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from pydrake.math import RigidTransform
 
-from defgoal_sys.diagram import InitializeTaskContext, LearnedPolicyBuilder, MakeRetractionDiagram
+from defgoal_sys.diagram import AddLearnedPolicy, MakeTaskDiagram
 from defgoal_sys.episode import episode_workdir, plan_goal_and_grasp, sense_initial_clouds
 from defgoal_sys.nets import native
 from defgoal_sys.nets.deformernet import ServoPipeline
@@ -42,8 +42,9 @@ from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.nets.pointconv import reference_inference
 from defgoal_sys.ops.farthest_point_sample import farthest_point_sample_any_start, farthest_point_sample_numpy
 from defgoal_sys.scenario import load_scenario
+from defgoal_sys.station import InitializeStation
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
-from defgoal_sys.tasks.retraction import sample_retraction_params
+from defgoal_sys.tasks.retraction import make_retraction_layout, sample_retraction_params
 
 
 def _percentiles(samples_s: list[float]) -> dict:
@@ -74,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     servo_diff = 0.0
     fast_delta: list[np.ndarray] = []
     with episode_workdir() as workdir:
-        object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
+        layout = make_retraction_layout(scenario, params)
+        object_cloud, context_cloud = sense_initial_clouds(scenario, layout, workdir / "sensing")
         for repeat in range(5):
             for path in ("reference", "fast") if repeat % 2 else ("fast", "reference"):
                 if path == "reference" and not compare:
@@ -88,16 +90,16 @@ def main(argv: list[str] | None = None) -> int:
                     p_grasp = pipelines["grasp_point"].predict(object_cloud, goal)
                     target["grasp"].append(time.perf_counter() - start)
         goal, p_grasp = plan_goal_and_grasp(pipelines["goal"], pipelines["grasp_point"], object_cloud, context_cloud)
-        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir / "episode", grasp_point_W=p_grasp,
-                                     policy_builder=LearnedPolicyBuilder(
-                                         goal_predictor=pipelines["goal"], servo=pipelines["action"],
-                                         servo_config=scenario.servo, fixed_goal_W=goal))
+        task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir / "episode", grasp_points_W=p_grasp,
+                               add_policy=lambda builder, station: AddLearnedPolicy(
+                                   builder, station, servo=pipelines["action"], servo_config=scenario.servo,
+                                   goal_W=goal))
         context = task.diagram.CreateDefaultContext()
-        InitializeTaskContext(task, context)
-        extractor = task.cloud_extractor
+        InitializeStation(task.station, context)
+        extractor = task.station.cloud_extractor
         ik = task.diagram.GetSubsystemByName("differential_ik")
         ik_context = ik.GetMyMutableContextFromRoot(context)
-        X_WE = RigidTransform(task.robot.tool_tip_frame.CalcPoseInWorld(task.plant.GetMyContextFromRoot(context)))
+        X_WE = RigidTransform(task.station.robot.tool_tip_frame.CalcPoseInWorld(task.station.plant.GetMyContextFromRoot(context)))
         # The paths run one after the other (all fast steps, then all reference steps), not
         # interleaved: alternating them step by step let each evict the other's caches and
         # buffers, which made both slower than the sim (one path) runs.
@@ -130,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
                 target.setdefault("ik", []).append(ik_s)
                 target["step"].append(sense_s + servo_s + ik_s)
     common = {"bench": "control_loop", "weights": "shipped" if trained else "untrained", "threads": args.threads,
-              "n_tetrahedra": task.tissue.num_tetrahedra}
+              "n_tetrahedra": task.station.tissue.num_tetrahedra}
     baseline = statistics.median(timings["step"])
     for name, samples in timings.items():
         line = {**common, "part": name, "path": "fast", **_percentiles(samples),

@@ -20,9 +20,9 @@ import time
 import numpy as np
 from pydrake.systems.analysis import Simulator
 
-from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram
-from defgoal_sys.episode import episode_workdir
+from defgoal_sys.episode import episode_workdir, make_demonstration_diagram
 from defgoal_sys.scenario import load_scenario
+from defgoal_sys.station import InitializeStation
 from defgoal_sys.tasks.retraction import sample_retraction_params
 
 RESOLUTIONS = ([6, 5, 1], [8, 6, 2], [10, 8, 2], [12, 9, 2])
@@ -35,15 +35,15 @@ def measure(divisions: list[int], contact: bool, seed: int, sim_time_s: float, *
         "tissue.divisions": divisions, "contact": contact, "time_step_s": time_step_s, "fem_threads": fem_threads})
     params = sample_retraction_params(scenario, seed)
     with episode_workdir() as workdir:
-        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir)
+        task = make_demonstration_diagram(scenario, params, mesh_dir=workdir)
         simulator = Simulator(task.diagram)
         context = simulator.get_mutable_context()
-        InitializeTaskContext(task, context)
+        InitializeStation(task.station, context)
         simulator.Initialize()
         start = time.perf_counter()
         simulator.AdvanceTo(sim_time_s)
         sim_wall = time.perf_counter() - start
-        extractor = task.cloud_extractor
+        extractor = task.station.cloud_extractor
         render_times = []
         for _ in range(5):
             # A new time invalidates the cached images, forcing a fresh render.
@@ -53,9 +53,9 @@ def measure(divisions: list[int], contact: bool, seed: int, sim_time_s: float, *
             extractor.GetOutputPort("object_cloud_W").Eval(extractor_context)
             extractor.GetOutputPort("context_cloud_W").Eval(extractor_context)
             render_times.append(time.perf_counter() - start)
-        vertices = task.plant.deformable_model().GetPositions(
-            task.plant.GetMyContextFromRoot(context), task.tissue.body_id)
-    return {"n_tetrahedra": task.tissue.num_tetrahedra, "sim_wall_per_sim_s": sim_wall / sim_time_s,
+        vertices = task.station.plant.deformable_model().GetPositions(
+            task.station.plant.GetMyContextFromRoot(context), task.station.tissue.body_id)
+    return {"n_tetrahedra": task.station.tissue.num_tetrahedra, "sim_wall_per_sim_s": sim_wall / sim_time_s,
             "render_cloud_ms": 1e3 * statistics.median(render_times), "finite": bool(np.isfinite(vertices).all())}
 
 

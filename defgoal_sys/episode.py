@@ -3,7 +3,7 @@
 The runner advances the simulator one control period at a time, watches for divergence
 (solver failure, NaN, exploding velocities) and for the policy's termination, then lets
 the scene settle and measures success on the full tissue mesh and on the camera cloud
-(the task diagram's ``success_fn``: the wrapping task's coverage on the mesh only).
+(the station's ``success_fn``: the wrapping task's coverage on the mesh only).
 A diverged simulation ends the episode with ``diverged: true`` and a reason; it never
 escapes as a traceback.
 """
@@ -23,18 +23,16 @@ import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
+from pydrake.systems.framework import DiagramBuilder
+
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
-from defgoal_sys.diagram import (
-    InitializeTaskContext,
-    MakeRetractionDiagram,
-    MakeTaskDiagram,
-    MakeWrappingDiagram,
-    TaskDiagram,
-)
+from defgoal_sys.diagram import AddLearnedPolicy, AddScriptedDemonstrator, MakeTaskDiagram, TaskDiagram
 from defgoal_sys.models import ModelCallError
 from defgoal_sys.scenario import Scenario
-from defgoal_sys.tasks.retraction import RetractionParams, success_percentage
-from defgoal_sys.tasks.scenes import sample_task_params
+from defgoal_sys.station import AddStation, InitializeStation, StationClouds
+from defgoal_sys.tasks.registry import task_info
+from defgoal_sys.tasks.retraction import RetractionParams
+from defgoal_sys.tasks.scenes import DemonstratorPlan, make_task_layout, plan_demonstration, sample_task_params
 
 LOGGER = logging.getLogger(__name__)
 
@@ -156,30 +154,29 @@ def episode_workdir(prefix: str = "defgoal_episode_") -> Iterator[Path]:
 
 def check_tissue_state(task: TaskDiagram, plant_context) -> None:
     """Raises :class:`Divergence` on NaN, exploding speeds or runaway vertices."""
-    model = task.plant.deformable_model()
-    positions = model.GetPositions(plant_context, task.tissue.body_id)
-    velocities = model.GetVelocities(plant_context, task.tissue.body_id)
+    tissue = task.station.tissue
+    model = task.station.plant.deformable_model()
+    positions = model.GetPositions(plant_context, tissue.body_id)
+    velocities = model.GetVelocities(plant_context, tissue.body_id)
     if not (np.all(np.isfinite(positions)) and np.all(np.isfinite(velocities))):
         raise Divergence("non-finite tissue state")
     speed = float(np.max(np.linalg.norm(velocities, axis=0)))
     if speed > MAX_VERTEX_SPEED_M_S:
         raise Divergence(f"tissue vertex speed {speed:.2f} m/s > {MAX_VERTEX_SPEED_M_S} m/s")
-    displacement = np.linalg.norm(positions.T - task.tissue.reference_vertices_W, axis=1).max()
+    displacement = np.linalg.norm(positions.T - tissue.reference_vertices_W, axis=1).max()
     if displacement > MAX_VERTEX_DISPLACEMENT_M:
         raise Divergence(f"tissue vertex moved {displacement:.2f} m from its rest position")
 
 
 def tissue_vertices(task: TaskDiagram, context) -> np.ndarray:
     """(V, 3) current tissue mesh vertices in world, metres."""
-    plant_context = task.plant.GetMyContextFromRoot(context)
-    return task.plant.deformable_model().GetPositions(plant_context, task.tissue.body_id).T.copy()
+    station = task.station
+    plant_context = station.plant.GetMyContextFromRoot(context)
+    return station.plant.deformable_model().GetPositions(plant_context, station.tissue.body_id).T.copy()
 
 
 def _clouds(task: TaskDiagram, context) -> tuple[np.ndarray, np.ndarray]:
-    extractor_context = task.cloud_extractor.GetMyContextFromRoot(context)
-    tissue = task.cloud_extractor.GetOutputPort("object_cloud_W").Eval(extractor_context)
-    kidney = task.cloud_extractor.GetOutputPort("context_cloud_W").Eval(extractor_context)
-    return np.array(tissue, np.float32), np.array(kidney, np.float32)
+    return StationClouds(task.station, context)
 
 
 def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: int,
@@ -204,9 +201,10 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     start = time.perf_counter()
     simulator = Simulator(task.diagram)
     context = simulator.get_mutable_context()
-    InitializeTaskContext(task, context)
+    station = task.station
+    InitializeStation(station, context)
     simulator.Initialize()
-    plant = task.plant
+    plant = station.plant
     initial_cloud, context_cloud = _clouds(task, context)
     waypoint_clouds = [initial_cloud]
     tool_poses = [_tool_pose(task, context)]
@@ -214,10 +212,9 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     trajectory = []
     reason, diverged, steps = "step_budget", False, 0
     sim_start = time.perf_counter()
-    arms = task.arms
-    arm_ports = [task.policy.GetOutputPort(arm.policy_port_name) for arm in arms] if arms else \
-        [task.policy.GetOutputPort("X_WE_desired")]
-    instances = [arm.robot.model_instance for arm in arms] if arms else [task.robot.model_instance]
+    arms = station.arms
+    arm_ports = [task.policy.GetOutputPort(arm.pose_command_name) for arm in arms]
+    instances = [arm.robot.model_instance for arm in arms]
     arm_trajectories = [[] for _ in arm_ports]
     status_port = task.policy.GetOutputPort("status")
     joints, statuses = [], []
@@ -260,25 +257,21 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         cloud_success = float("nan")
     else:
         final_cloud = _clouds(task, context)[0]
-        if task.success_fn is None:
-            mesh_success = success_percentage(vertices, task.layout)
-            cloud_success = success_percentage(final_cloud, task.layout)
-        else:
-            mesh_success = float(task.success_fn(vertices))
-            cloud_success = float(task.cloud_success_fn(final_cloud)) if task.cloud_success_fn else float("nan")
+        mesh_success = float(station.success_fn(vertices))
+        cloud_success = float(station.success_fn(final_cloud)) if station.success_on_cloud else float("nan")
     waypoint_clouds.append(final_cloud)
     tool_poses.append(_tool_pose(task, context))
     arm_tool_poses.append(_arm_tool_poses(task, context))
     result = EpisodeResult(
         task=task.diagram.get_name().removesuffix("_diagram"), policy=policy_name, seed=int(seed), success_percentage=mesh_success,
         success_percentage_cloud=cloud_success, sim_time_s=float(context.get_time()),
-        wall_time_s=0.0, n_tetrahedra=task.tissue.num_tetrahedra, diverged=diverged, reason=reason,
+        wall_time_s=0.0, n_tetrahedra=station.tissue.num_tetrahedra, diverged=diverged, reason=reason,
         steps=int(steps), sim_wall_time_s=sim_wall)
     result.wall_time_s = time.perf_counter() - start
-    joint_count = sum(arm.q0.size for arm in arms) if arms else task.q0.size
+    joint_count = sum(arm.q0.size for arm in arms)
     artifacts = EpisodeArtifacts(
         initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
-        waypoint_clouds=waypoint_clouds, final_vertices_W=vertices, grasp_point_W=task.grasp_point_W.copy(),
+        waypoint_clouds=waypoint_clouds, final_vertices_W=vertices, grasp_point_W=arms[0].grasp_point_W.copy(),
         tool_tip_trajectory_W=np.array(trajectory).reshape(-1, 3),
         recorded_tool_poses_W=np.array(tool_poses),
         joint_positions=np.array(joints).reshape(len(joints), joint_count),
@@ -293,15 +286,15 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
 
 def _tool_pose(task: TaskDiagram, context) -> np.ndarray:
     """(4, 4) measured tool-tip pose in world."""
-    plant_context = task.plant.GetMyContextFromRoot(context)
-    return task.robot.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4()
+    plant_context = task.station.plant.GetMyContextFromRoot(context)
+    return task.station.robot.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4()
 
 
 def _arm_tool_poses(task: TaskDiagram, context) -> np.ndarray:
     """(A, 4, 4) every arm's measured tool-tip pose in world (the single-arm tasks: A = 1)."""
-    plant_context = task.plant.GetMyContextFromRoot(context)
-    robots = [arm.robot for arm in task.arms] if task.arms else [task.robot]
-    return np.array([robot.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4() for robot in robots])
+    plant_context = task.station.plant.GetMyContextFromRoot(context)
+    return np.array([arm.robot.tool_tip_frame.CalcPoseInWorld(plant_context).GetAsMatrix4()
+                     for arm in task.station.arms])
 
 
 def scripted_status_fn(task: TaskDiagram):
@@ -317,12 +310,41 @@ def scripted_status_fn(task: TaskDiagram):
     return status
 
 
+def make_scripted_diagram(scenario: Scenario, layout, plan: DemonstratorPlan, *, mesh_dir: Path,
+                          meshcat: Meshcat | None = None) -> TaskDiagram:
+    """The diagram of a scripted episode: the station grasping at ``plan.grasp_points_W``,
+    the demonstrator walking ``plan`` (one waypoint per ``demonstrator.control_period_s``).
+
+    Args:
+        scenario: The scenario.
+        layout: The scene's layout.
+        plan: The demonstrator's grasps and paths (world, metres).
+        mesh_dir: Directory for the generated meshes.
+        meshcat: Optional live visualisation.
+    """
+    period_s = scenario.demonstrator.control_period_s
+    return MakeTaskDiagram(scenario, layout, mesh_dir=mesh_dir, grasp_points_W=plan.grasp_points_W,
+                           add_policy=lambda builder, station: AddScriptedDemonstrator(
+                               builder, station, plan, control_period_s=period_s),
+                           meshcat=meshcat)
+
+
+def make_demonstration_diagram(scenario: Scenario, params, *, mesh_dir: Path,
+                               meshcat: Meshcat | None = None) -> TaskDiagram:
+    """The scripted demonstrator's diagram of the scene of ``params``: its layout, its
+    task's plan (:func:`defgoal_sys.tasks.scenes.plan_demonstration`), then
+    :func:`make_scripted_diagram`."""
+    layout = make_task_layout(scenario, params)
+    return make_scripted_diagram(scenario, layout, plan_demonstration(scenario, layout), mesh_dir=mesh_dir,
+                                 meshcat=meshcat)
+
+
 def run_scripted_retraction(scenario: Scenario, seed: int, *, meshcat: Meshcat | None = None,
                             progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
     """Samples a retraction scene, builds it with the scripted demonstrator and runs it.
 
     Args:
-        scenario: The retraction scenario.
+        scenario: The retraction scenario (kidney or hand).
         seed: Scene seed.
         meshcat: Optional live visualisation.
         progress: Optional ``f(step, max_steps)``.
@@ -331,22 +353,22 @@ def run_scripted_retraction(scenario: Scenario, seed: int, *, meshcat: Meshcat |
         ``(result, artifacts, params)``.
     """
     params = sample_task_params(scenario, seed)
-    result, artifacts, _ = _run_scripted(scenario, seed, params, MakeRetractionDiagram, scripted_status_fn,
-                                         meshcat=meshcat, progress=progress)
+    result, artifacts, _ = _run_scripted(scenario, seed, params, scripted_status_fn, meshcat=meshcat,
+                                         progress=progress)
     return result, artifacts, params
 
 
-def _run_scripted(scenario: Scenario, seed: int, params, make_diagram, make_status_fn, *,
+def _run_scripted(scenario: Scenario, seed: int, params, make_status_fn, *,
                   meshcat: Meshcat | None, progress) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram]:
-    """Builds ``make_diagram(scenario, params, ...)`` and runs its scripted policy to the end.
+    """Lays out the scene of ``params``, plans the demonstration and runs it to the end.
 
     Returns:
         ``(result, artifacts, task)`` with ``build_time_s`` and ``wall_time_s`` (from
-        the diagram build on) filled in.
+        the layout on) filled in.
     """
     start = time.perf_counter()
     with episode_workdir() as workdir:
-        task = make_diagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
+        task = make_demonstration_diagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
         build_time = time.perf_counter() - start
         demo = scenario.demonstrator
         result, artifacts = run_episode(
@@ -418,10 +440,10 @@ def run_scripted_wrapping(scenario: Scenario, seed: int, *, meshcat: Meshcat | N
     from defgoal_sys.tasks.wrapping import sample_wrapping_params
 
     params = sample_wrapping_params(scenario, seed)
-    result, artifacts, task = _run_scripted(scenario, seed, params, MakeWrappingDiagram, path_status_fn,
-                                            meshcat=meshcat, progress=progress)
+    result, artifacts, task = _run_scripted(scenario, seed, params, path_status_fn, meshcat=meshcat,
+                                            progress=progress)
     result.extra["coverage_percentage"] = result.success_percentage
-    result.extra["arm_names"] = [arm.name for arm in task.arms]
+    result.extra["arm_names"] = [arm.name for arm in task.station.arms]
     return result, artifacts, params
 
 
@@ -438,57 +460,55 @@ def servo_status_fn(task: TaskDiagram):
     return status
 
 
-def sense_initial_clouds(scenario: Scenario, params, workdir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Renders the scene before anything moves (tools parked) -> (object, context) clouds.
+def sense_initial_clouds(scenario: Scenario, layout, mesh_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Renders the scene before anything moves -> ``(object, context)`` clouds.
 
-    The diagram of ``scenario.task`` (:func:`defgoal_sys.diagram.MakeTaskDiagram`: the
-    wrapping scene with both PSMs parked, else the retraction scene).
+    The sensing pass: the station of ``layout`` with nothing grasped and every tool parked
+    out of the cameras' view (:func:`defgoal_sys.station.AddStation` without grasp
+    points), evaluated at ``t = 0``; no policy, no simulation.
+
+    Returns:
+        ``(object_cloud_W (N, 3), context_cloud_W (M, 3))``, float32 world metres.
     """
-    sensing = MakeTaskDiagram(scenario, params, mesh_dir=workdir / "sensing", attach_grasp=False)
-    context = sensing.diagram.CreateDefaultContext()
-    InitializeTaskContext(sensing, context)
-    return _clouds(sensing, context)
+    builder = DiagramBuilder()
+    station = AddStation(builder, scenario, layout, mesh_dir=mesh_dir)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    InitializeStation(station, context)
+    return StationClouds(station, context)
 
 
 def plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud_W: np.ndarray, context_cloud_W: np.ndarray,
                         *, fixed_goal_W: np.ndarray | None = None, num_arms: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Runs the GoalPredictor and GraspSelector systems on the initial clouds.
+    """Plans the learned episode on the initial clouds: the goal (DefGoalNet), then the
+    manipulation points (the dense predictor, its default argmax mode).
+
+    Both models get float32 copies of the clouds, never the caller's arrays.
 
     Args:
         goal_predictor: DefGoalNet pipeline or client (``predict(current, context)``).
-        grasp_selector: Dense-predictor pipeline or client (``predict(current, goal, mode)``).
-        object_cloud_W: (N, 3) initial tissue cloud.
-        context_cloud_W: (M, 3) initial context cloud.
+        grasp_selector: Dense-predictor pipeline or client (``predict(current, goal)``).
+        object_cloud_W: (N, 3) initial tissue cloud, world metres.
+        context_cloud_W: (M, 3) initial context cloud, world metres.
         fixed_goal_W: Optional oracle goal (skips the prediction).
         num_arms: Manipulation points to select (wrapping: 2).
 
     Returns:
-        ``(goal_cloud_W (K, 3), p_grasp_W)``: ``(3,)`` for one arm, else ``(num_arms, 3)``.
+        ``(goal_cloud_W (K, 3) float32, p_grasp_W (num_arms, 3))``, world metres.
 
     Raises:
         ValueError: If the selector returns another number of points than ``num_arms``.
     """
-    from defgoal_sys.systems.goal_predictor import GoalPredictor
-    from defgoal_sys.systems.grasp_selector import GraspSelector
-
-    predictor = GoalPredictor(goal_predictor, fixed_goal_W=fixed_goal_W)
-    predictor_context = predictor.CreateDefaultContext()
-    predictor.GetInputPort("object_cloud_W").FixValue(predictor_context, object_cloud_W)
-    predictor.GetInputPort("context_cloud_W").FixValue(predictor_context, context_cloud_W)
-    predictor.ExecuteInitializationEvents(predictor_context)
-    goal = np.array(predictor.GetOutputPort("goal_cloud_W").Eval(predictor_context), np.float32)
-    if num_arms == 1:
-        selector = GraspSelector(grasp_selector)
-        selector_context = selector.CreateDefaultContext()
-        selector.GetInputPort("object_cloud_W").FixValue(selector_context, object_cloud_W)
-        selector.GetInputPort("goal_cloud_W").FixValue(selector_context, goal)
-        p_grasp = selector.GetOutputPort("p_grasp_W").Eval(selector_context)[:3].copy()
-        return goal, p_grasp
-    selector = GraspSelector(grasp_selector, num_arms=num_arms)
-    selector_context = selector.CreateDefaultContext()
-    selector.GetInputPort("object_cloud_W").FixValue(selector_context, object_cloud_W)
-    selector.GetInputPort("goal_cloud_W").FixValue(selector_context, goal)
-    points = np.array(selector.GetOutputPort("p_grasp_W").Eval(selector_context), float)
+    current = np.array(object_cloud_W, np.float32, copy=True)
+    if fixed_goal_W is not None:
+        goal = np.array(fixed_goal_W, np.float32)
+    else:
+        goal = np.asarray(goal_predictor.predict(current.copy(), np.array(context_cloud_W, np.float32, copy=True)),
+                          np.float32)
+    points = np.asarray(grasp_selector.predict(current, goal.copy()), float)
+    if points.size != 3 * num_arms:
+        raise ValueError(f"plan_goal_and_grasp: expected {num_arms} manipulation point(s), shape ({num_arms}, 3), "
+                         f"from the grasp selector, got shape {points.shape}")
     return goal, points.reshape(num_arms, 3)
 
 
@@ -536,38 +556,38 @@ def _goal_source(goal_source: str | None, oracle_goal_W: np.ndarray | None) -> s
     return "oracle" if oracle_goal_W is not None else "predicted"
 
 
-def _run_learned(scenario: Scenario, seed: int, params, start: float, make_diagram, *, goal_predictor, servo,
-                 grasp_selector, policy_name: str, oracle_goal_W: np.ndarray | None, num_arms: int | None,
+def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_predictor, servo,
+                 grasp_selector, policy_name: str, oracle_goal_W: np.ndarray | None, meshcat: Meshcat | None,
                  progress) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram, np.ndarray, np.ndarray]:
-    """Senses the scene, plans goal and grasp, builds ``make_diagram(workdir, grasp, policy_builder)``
-    with the learned policy and runs it (the part every learned task shares).
+    """Senses the scene, plans goal and grasp, builds the learned episode's diagram and runs
+    it (the part every learned task shares).
 
     Args:
         start: ``time.perf_counter()`` at the episode's start (build time counts from it).
-        num_arms: Manipulation points to plan (``None``: the single-arm default).
 
     Returns:
-        ``(result, artifacts, task, goal_W, p_grasp_W)`` with the initial clouds, build
-        and wall times filled in.
+        ``(result, artifacts, task, goal_W (K, 3), p_grasp_W (A, 3))`` with the initial
+        clouds, build and wall times filled in.
     """
-    from defgoal_sys.diagram import LearnedPolicyBuilder
-
-    arms = {} if num_arms is None else {"num_arms": num_arms}
+    num_arms = task_info(scenario.task).num_arms
+    layout = make_task_layout(scenario, params)
     with episode_workdir() as workdir:
-        object_cloud, context_cloud = sense_initial_clouds(scenario, params, workdir)
+        object_cloud, context_cloud = sense_initial_clouds(scenario, layout, workdir / "sensing")
         goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,
-                                            fixed_goal_W=oracle_goal_W, **arms)
+                                            fixed_goal_W=oracle_goal_W, num_arms=num_arms)
         keep_out = None
         if scenario.servo.keep_out:
             from defgoal_sys.systems.keep_out import CylinderKeepOut
 
             keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=scenario.servo.keep_out_clearance_m)
-        if scenario.servo.refine and (num_arms or 1) == 1:
+        if scenario.servo.refine and num_arms == 1:
             servo = JacobianRefinedServo(servo, switch_distance_m=scenario.servo.refine_switch_distance_m,
                                          gain=scenario.servo.refine_gain)
-        task = make_diagram(workdir / "episode", p_grasp, LearnedPolicyBuilder(
-            goal_predictor=goal_predictor, servo=servo, servo_config=scenario.servo, fixed_goal_W=goal,
-            keep_out=keep_out))
+        task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir / "episode", grasp_points_W=p_grasp,
+                               add_policy=lambda builder, station: AddLearnedPolicy(
+                                   builder, station, servo=servo, servo_config=scenario.servo, goal_W=goal,
+                                   keep_out=keep_out),
+                               meshcat=meshcat)
         build_time = time.perf_counter() - start
         result, artifacts = run_episode(
             task, seed=seed, policy_name=policy_name, max_steps=scenario.servo.max_steps + 2,
@@ -614,12 +634,10 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     start = time.perf_counter()
     params = sample_task_params(scenario, seed)
     result, artifacts, _, goal, p_grasp = _run_learned(
-        scenario, seed, params, start, lambda workdir, grasp, policy_builder: MakeRetractionDiagram(
-            scenario, params, mesh_dir=workdir, grasp_point_W=grasp, meshcat=meshcat, policy_builder=policy_builder),
-        goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector, policy_name=policy_name,
-        oracle_goal_W=oracle_goal_W, num_arms=None, progress=progress)
+        scenario, seed, params, start, goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector,
+        policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress)
     result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)
-    result.extra["p_grasp_W"] = [float(v) for v in p_grasp]
+    result.extra["p_grasp_W"] = [float(v) for v in p_grasp[0]]
     report_final_to_goal(result, artifacts.final_object_cloud, goal)
     if reference_goal_W is not None:
         report_reference(result, goal, artifacts.final_object_cloud, reference_goal_W)
@@ -674,15 +692,12 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
 
     if scenario.task != "wrapping":
         raise ValueError(f"run_learned_wrapping: expected a wrapping scenario, got task {scenario.task!r}")
-    num_arms = len(scenario.wrapping.arms)
     start = time.perf_counter()
     params = sample_wrapping_params(scenario, seed)
     result, artifacts, task, goal, p_grasp = _run_learned(
-        scenario, seed, params, start, lambda workdir, grasp, policy_builder: MakeWrappingDiagram(
-            scenario, params, mesh_dir=workdir, grasp_points_W=grasp, meshcat=meshcat, policy_builder=policy_builder),
-        goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector, policy_name=policy_name,
-        oracle_goal_W=oracle_goal_W, num_arms=num_arms, progress=progress)
-    arm_names = [arm.name for arm in task.arms]
+        scenario, seed, params, start, goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector,
+        policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress)
+    arm_names = [arm.name for arm in task.station.arms]
     result.extra["coverage_percentage"] = result.success_percentage
     result.extra["arm_names"] = arm_names
     result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)

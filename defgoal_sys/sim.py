@@ -33,8 +33,6 @@ POLICIES = ("learned", "scripted", "zenoh")
 GOAL_KEYWORDS = ("predicted", "oracle")
 # ``--save-clouds`` file names (each (N, 3) float32, world metres).
 CLOUD_FILES = {"initial": "initial.npy", "context": "context.npy", "final": "final.npy", "goal": "goal.npy"}
-# Tasks without a learned pipeline yet: only ``--policy scripted`` runs.
-SCRIPTED_ONLY_TASKS: tuple[str, ...] = ()
 # Tasks whose default policy is the learned one even without checkpoints (a missing
 # checkpoint is an error, not a silent fall-back to the demonstrator).
 LEARNED_DEFAULT_TASKS = ("wrapping",)
@@ -321,11 +319,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.record is not None and args.record.suffix.lower() not in (".html", ".htm"):
         print(f"error: --record expects a FILE.html path, got {str(args.record)!r}", file=sys.stderr)
-        return 2
-    if args.task in SCRIPTED_ONLY_TASKS and args.policy != "scripted":
-        print(f"error: task {args.task!r}: the learned policy (DefGoalNet + DeformerNet) for this task does not "
-              f"exist yet; got --policy {args.policy or '(default: learned)'}, expected --policy scripted",
-              file=sys.stderr)
         return 2
     try:
         goal_file_W = load_goal_file(args.goal)

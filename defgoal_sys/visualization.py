@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.geometry import Box, Meshcat, MeshcatAnimation, MeshcatParams, Rgba
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.systems.primitives import ConstantVectorSource, Multiplexer
+from pydrake.systems.primitives import Multiplexer
 
 from defgoal_sys.systems.meshcat_overlay import (
     MeshcatOverlay,
@@ -50,8 +50,6 @@ TARGET_PLANE_PATH = "/guides/target_plane"
 TARGET_PATH_PATH = "/guides/target_path"
 # Where Drake's MeshcatVisualizer (default prefix "visualizer") draws deformable bodies.
 DRAKE_DEFORMABLES_PATH = "/drake/visualizer/deformable_geometries"
-# The learned policy's goal predictor, looked up by this name in the diagram builder.
-GOAL_PREDICTOR_NAME = "goal_predictor"
 # Meshcat's default perspective camera: vertical field of view, degrees.
 MESHCAT_FOV_Y_DEG = 75.0
 
@@ -669,8 +667,8 @@ class MeshcatInspection:
 
     Attributes:
         overlay: The :class:`MeshcatOverlay`.
-        manipulation_point: The :class:`PointOnBody` giving the jaw-held point (a constant
-            source when the jaw holds nothing).
+        manipulation_point: The :class:`PointOnBody` giving the tool tip's point (the
+            jaw-held one), or the Multiplexer of every arm's.
         tissue_recorder: The :class:`TissueRecorder` (only while a recording is active).
         recording: The active recording, if any.
         camera_W: (3,) camera position the view opens with, metres.
@@ -685,49 +683,44 @@ class MeshcatInspection:
     camera_target_W: np.ndarray
 
 
-def AddMeshcatInspection(builder, meshcat: Meshcat, handles: dict, *, tissue_rgba: Rgba,
-                         grasp_held: bool = True, target_path_W: np.ndarray | None = None,
+def AddMeshcatInspection(builder, meshcat: Meshcat, station, *, tissue_rgba: Rgba,
+                         goal_cloud_port=None, target_path_W: np.ndarray | None = None,
                          style: OverlayStyle | None = None) -> MeshcatInspection:
     """Adds the overlays, guides and (while recording) the tissue recorder to a task diagram.
-
-    Call after the policy systems are added: a system named ``goal_predictor`` in
-    ``builder`` has its ``goal_cloud_W`` drawn (green).
 
     Args:
         builder: The task's DiagramBuilder.
         meshcat: The Meshcat (MeshcatVisualizer draws the plant in it separately).
-        handles: The diagram's handles: ``plant``, ``tissue``, ``robot``, ``layout``,
-            ``cloud_extractor``, ``grasp_point_W``.
+        station: The :class:`defgoal_sys.station.Station` in ``builder``.
         tissue_rgba: Colour of the recorded tissue surface.
-        grasp_held: Whether the jaw holds the manipulation point (the sphere then follows
-            the tool tip); otherwise it stays at ``grasp_point_W``.
-        target_path_W: Optional (K, 3) demonstrator waypoints to draw (scripted policy;
-            fewer than 2 are not drawn).
+        goal_cloud_port: Optional output port of the goal cloud ((K, 3) world metres),
+            drawn green.
+        target_path_W: Optional (K, 3) demonstrator waypoints, or (A, K, 3) one path per
+            arm, to draw (fewer than 2 waypoints are not drawn).
         style: Overlay style.
 
     Returns:
         The added systems and the camera pose.
     """
-    plant, robot, layout = handles["plant"], handles["robot"], handles["layout"]
-    extractor, tissue = handles["cloud_extractor"], handles["tissue"]
+    plant, layout = station.plant, station.layout
+    extractor, tissue = station.cloud_extractor, station.tissue
     recording = active_recording(meshcat)
     if recording is not None and recording.sequences:
         raise VisualizationError("AddMeshcatInspection: a recording covers one episode, but this one already "
                                  f"holds {sorted(recording.sequences)}; finish it before building another diagram")
-    with_goal = builder.HasSubsystemNamed(GOAL_PREDICTOR_NAME)
+    with_goal = goal_cloud_port is not None
     style = style or OverlayStyle()
     meshcat.Delete(style.prefix)  # a previous episode's overlays (e.g. its goal cloud)
-    # Several arms (wrapping): one manipulation point per arm.
-    robots = handles.get("robots") or [robot]
+    # Several arms (wrapping): one manipulation point per arm, following its jaw.
+    robots = [arm.robot for arm in station.arms]
     overlay_arguments = {"num_grasp_points": len(robots)} if len(robots) > 1 else {}
     overlay = builder.AddNamedSystem("meshcat_overlay", MeshcatOverlay(
         meshcat, with_goal=with_goal, style=style, recording=recording, **overlay_arguments))
     builder.Connect(extractor.GetOutputPort("object_cloud_W"), overlay.GetInputPort("object_cloud_W"))
     builder.Connect(extractor.GetOutputPort("context_cloud_W"), overlay.GetInputPort("context_cloud_W"))
     if with_goal:
-        goal_port = builder.GetSubsystemByName(GOAL_PREDICTOR_NAME).GetOutputPort("goal_cloud_W")
-        builder.Connect(goal_port, overlay.GetInputPort("goal_cloud_W"))
-    if grasp_held and len(robots) > 1:
+        builder.Connect(goal_cloud_port, overlay.GetInputPort("goal_cloud_W"))
+    if len(robots) > 1:
         point = builder.AddNamedSystem("manipulation_points", Multiplexer([3] * len(robots)))
         for index, arm_robot in enumerate(robots):
             tip = arm_robot.tool_tip_frame
@@ -735,14 +728,11 @@ def AddMeshcatInspection(builder, meshcat: Meshcat, handles: dict, *, tissue_rgb
                 body_index=tip.body().index(), p_B=tip.GetFixedPoseInBodyFrame().translation()))
             builder.Connect(plant.get_body_poses_output_port(), arm_point.get_input_port())
             builder.Connect(arm_point.get_output_port(), point.get_input_port(index))
-    elif grasp_held:
-        tip = robot.tool_tip_frame
+    else:
+        tip = robots[0].tool_tip_frame
         point = builder.AddNamedSystem("manipulation_point", PointOnBody(
             body_index=tip.body().index(), p_B=tip.GetFixedPoseInBodyFrame().translation()))
         builder.Connect(plant.get_body_poses_output_port(), point.get_input_port())
-    else:
-        point = builder.AddNamedSystem("manipulation_point", ConstantVectorSource(
-            np.asarray(handles["grasp_point_W"], float).reshape(3)))
     builder.Connect(point.get_output_port(), overlay.GetInputPort("p_grasp_W"))
     recorder = None
     if recording is not None:

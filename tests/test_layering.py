@@ -26,7 +26,7 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1] / PACKAGE
 
 TRANSPORT = ("zenoh", f"{PACKAGE}.services")
 TASK_FORBIDDEN = tuple(
-    f"{PACKAGE}.{name}" for name in ("diagram", "episode", "data", "nets", "services")
+    f"{PACKAGE}.{name}" for name in ("station", "diagram", "episode", "data", "nets", "services")
 )
 
 

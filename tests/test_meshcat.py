@@ -27,13 +27,13 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import ConstantValueSource, ConstantVectorSource
 
-from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram
-from defgoal_sys.episode import episode_workdir, run_episode, scripted_status_fn
+from defgoal_sys.diagram import GOAL_SOURCE_NAME, AddScriptedDemonstrator, MakeTaskDiagram, hold_plan
+from defgoal_sys.episode import episode_workdir, make_demonstration_diagram, run_episode, scripted_status_fn
 from defgoal_sys.scenario import load_scenario
-from defgoal_sys.systems.goal_predictor import GoalPredictor
+from defgoal_sys.station import InitializeStation
 from defgoal_sys.systems.meshcat_overlay import MeshcatOverlay, OverlayInputError, OverlayStyle
-from defgoal_sys.systems.scripted_demonstrator import ScriptedDemonstrator
 from defgoal_sys.tasks.retraction import make_retraction_layout, sample_retraction_params
+from defgoal_sys.tasks.scenes import plan_demonstration
 from defgoal_sys.visualization import (
     DRAKE_DEFORMABLES_PATH,
     TARGET_PLANE_PATH,
@@ -221,7 +221,7 @@ def recorded_episode(scenario, tmp_path_factory):
     recording = start_episode_recording(meshcat, RecordingOptions(frames_per_second=30.0, frame_period_s=0.1))
     params = sample_retraction_params(scenario, 0)
     with episode_workdir() as workdir:
-        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
+        task = make_demonstration_diagram(scenario, params, mesh_dir=workdir, meshcat=meshcat)
         demo = scenario.demonstrator
         result, artifacts = run_episode(
             task, seed=0, policy_name="scripted", max_steps=task.policy.num_waypoints + 2,
@@ -260,7 +260,7 @@ def test_recording_carries_the_tissue_deformation(recorded_episode):
     frames = recorder.frames_W
     surface = recorder.surface_vertex_indices
     # Frame 0 is the rest shape, the last one the retracted shape (0.05 s before the end).
-    np.testing.assert_allclose(frames[0], task.tissue.reference_vertices_W[surface], atol=1e-6)
+    np.testing.assert_allclose(frames[0], task.station.tissue.reference_vertices_W[surface], atol=1e-6)
     assert np.abs(frames[-1] - artifacts.final_vertices_W[surface]).max() < 0.005
     lift = np.linalg.norm(frames[-1] - frames[0], axis=1).max()
     assert lift > 0.05, f"the free edge should have moved > 5 cm, moved {lift * 100:.1f} cm"
@@ -307,20 +307,11 @@ def test_recording_replays_offline_in_chromium(recorded_episode, tmp_path):
 
 
 def _fixed_goal_policy(goal_W: np.ndarray):
-    """A policy_builder: a GoalPredictor with a fixed goal plus a demonstrator that holds still."""
+    """An ``add_policy``: a fixed goal cloud (drawn green) plus a demonstrator that holds still."""
 
-    def build(builder, handles):
-        extractor = handles["cloud_extractor"]
-        predictor = builder.AddNamedSystem("goal_predictor", GoalPredictor(None, fixed_goal_W=goal_W))
-        builder.Connect(extractor.GetOutputPort("object_cloud_W"), predictor.GetInputPort("object_cloud_W"))
-        builder.Connect(extractor.GetOutputPort("context_cloud_W"), predictor.GetInputPort("context_cloud_W"))
-        X_W_tip0 = handles["X_W_tip0"]
-        hold = builder.AddNamedSystem("hold", ScriptedDemonstrator(
-            waypoints_W=X_W_tip0.translation()[None, :], R_WE=X_W_tip0.rotation(),
-            geometry_id=handles["tissue"].geometry_id, success_fn=lambda vertices: 0.0,
-            success_threshold_percentage=101.0, control_period_s=0.05))
-        builder.Connect(handles["plant"].get_deformable_body_configuration_output_port(), hold.get_input_port(0))
-        return hold
+    def build(builder, station):
+        builder.AddNamedSystem(GOAL_SOURCE_NAME, ConstantValueSource(AbstractValue.Make(goal_W)))
+        return AddScriptedDemonstrator(builder, station, hold_plan(station), control_period_s=0.05)
 
     return build
 
@@ -336,10 +327,12 @@ def test_live_page_shows_scene_and_green_goal(scenario, tmp_path):
     goal_W = generator.uniform(low, high, (600, 3)).astype(np.float32)
     goal_W[:, 2] = high[2] + 0.03
     with episode_workdir() as workdir:
-        task = MakeRetractionDiagram(scenario, params, mesh_dir=workdir, meshcat=meshcat,
-                                     policy_builder=_fixed_goal_policy(goal_W))
+        layout = make_retraction_layout(scenario, params)
+        grasp_W = plan_demonstration(scenario, layout).grasp_points_W
+        task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir, grasp_points_W=grasp_W,
+                               add_policy=_fixed_goal_policy(goal_W), meshcat=meshcat)
         simulator = Simulator(task.diagram)
-        InitializeTaskContext(task, simulator.get_mutable_context())  # the PSM at its grasp pose
+        InitializeStation(task.station, simulator.get_mutable_context())  # the PSM at its grasp pose
         simulator.Initialize()  # the initialization publish draws everything
     overlay = task.diagram.GetSubsystemByName("meshcat_overlay")
     assert overlay.num_input_ports() == 4  # object, context, goal, p_grasp

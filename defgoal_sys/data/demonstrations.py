@@ -30,8 +30,8 @@ import json
 import numpy as np
 
 from defgoal_sys.data.record import DemoRecord
-from defgoal_sys.diagram import MakeRetractionDiagram, MakeWrappingDiagram
 from defgoal_sys.episode import (
+    make_scripted_diagram,
     path_status_fn,
     run_random_action_episode,
     run_scripted_retraction,
@@ -44,7 +44,12 @@ from defgoal_sys.tasks.retraction import (
     random_servo_waypoints,
     top_surface_vertices,
 )
-from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
+from defgoal_sys.tasks.scenes import (
+    WALK_WHOLE_PATH_PERCENTAGE,
+    DemonstratorPlan,
+    make_task_layout,
+    sample_task_params,
+)
 from defgoal_sys.tasks.wrapping import make_wrapping_layout, random_wrapping_waypoints, sample_wrapping_params
 
 
@@ -163,9 +168,10 @@ def run_servo_demonstration(
     demo = scenario.demonstrator
     waypoints = random_servo_waypoints(layout, p_grasp, rng, step_m=demo.step_m, max_steps=demo.max_steps,
                                        drift_m=demo.servo_drift_m, lift_m=demo.servo_lift_m)
+    plan = DemonstratorPlan(grasp_points_W=np.asarray(p_grasp, float)[None], waypoints_W=np.asarray(waypoints)[None],
+                            success_threshold_percentage=WALK_WHOLE_PATH_PERCENTAGE)
     _, result, artifacts, keep = run_random_action_episode(
-        lambda workdir: MakeRetractionDiagram(scenario, params, mesh_dir=workdir, grasp_point_W=p_grasp,
-                                              demonstrator_waypoints_W=waypoints),
+        lambda workdir: make_scripted_diagram(scenario, layout, plan, mesh_dir=workdir),
         seed=seed, num_waypoints=len(waypoints), control_period_s=demo.control_period_s,
         status_fn_of=scripted_status_fn)
     clouds = [artifacts.waypoint_clouds[index] for index in keep]
@@ -244,13 +250,15 @@ def wrapping_servo_record(scenario: Scenario, seed: int) -> DemoRecord:
     rng = np.random.default_rng([int(seed), 7002])
     waypoints = random_wrapping_waypoints(layout, scenario, layout.edge_grasp_points_W, rng)
     demo = scenario.demonstrator
+    plan = DemonstratorPlan(grasp_points_W=np.asarray(layout.edge_grasp_points_W, float), waypoints_W=waypoints,
+                            success_threshold_percentage=WALK_WHOLE_PATH_PERCENTAGE)
     task, result, artifacts, keep = run_random_action_episode(
-        lambda workdir: MakeWrappingDiagram(scenario, params, mesh_dir=workdir, waypoints_W=waypoints),
+        lambda workdir: make_scripted_diagram(scenario, layout, plan, mesh_dir=workdir),
         seed=seed, num_waypoints=waypoints.shape[1], control_period_s=demo.control_period_s,
         status_fn_of=path_status_fn)
     clouds = [artifacts.waypoint_clouds[index] for index in keep]
     poses = artifacts.arm_recorded_tool_poses_W[keep]
-    arm_names = [arm.name for arm in task.arms]
+    arm_names = [arm.name for arm in task.station.arms]
     return DemoRecord(
         task="servo", seed=int(seed),
         initial_object_cloud=artifacts.initial_object_cloud, context_cloud=artifacts.context_cloud,
@@ -258,5 +266,5 @@ def wrapping_servo_record(scenario: Scenario, seed: int) -> DemoRecord:
         success_percentage=float(result.success_percentage), success=True,
         scene_params={**params.to_dict(), "n_tetrahedra": result.n_tetrahedra, "arm_names": arm_names},
         extras={"recorded_tool_poses_W": poses.astype(np.float32),
-                "grasp_points_W": np.array([arm.grasp_point_W for arm in task.arms], np.float32),
+                "grasp_points_W": np.array([arm.grasp_point_W for arm in task.station.arms], np.float32),
                 "final_vertices_W": artifacts.final_vertices_W.astype(np.float32)})

@@ -166,6 +166,14 @@ def AddTaskRobot(plant: MultibodyPlant, scenario) -> TaskRobot:  # pylint: disab
     raise ValueError(f"scenario.robot: expected one of {ROBOT_NAMES}, got {scenario.robot!r}")
 
 
+def task_arm_names(scenario) -> list[str]:
+    """The names of the scenario's arms, in order: ``[""]`` (one unnamed arm) for the
+    single-arm tasks, the ``wrapping.arms`` names for the wrapping task."""
+    if scenario.task != "wrapping":
+        return [""]
+    return [arm.name for arm in scenario.wrapping.arms]
+
+
 def AddTaskRobots(plant: MultibodyPlant, scenario) -> list[TaskRobot]:  # pylint: disable=invalid-name
     """Adds every robot arm of the scenario's task to a plant that is not finalized.
 

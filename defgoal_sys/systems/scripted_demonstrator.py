@@ -94,6 +94,11 @@ class ScriptedDemonstrator(LeafSystem):
                                                 update=self.UpdateStep)
 
     @property
+    def waypoints_W(self) -> np.ndarray:
+        """(A, K, 3) the arms' paths, world frame, metres (A = 1 without ``arm_names``)."""
+        return self._paths.copy()
+
+    @property
     def num_waypoints(self) -> int:
         """Number of waypoints (the step budget)."""
         return self._waypoints.shape[0]

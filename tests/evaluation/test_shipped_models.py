@@ -25,14 +25,13 @@ import pytest
 import torch
 
 from defgoal_sys.constants import TEST_SEED_OFFSET
-from defgoal_sys.diagram import InitializeTaskContext, MakeTaskDiagram
-from defgoal_sys.episode import plan_goal_and_grasp
+from defgoal_sys.episode import plan_goal_and_grasp, sense_initial_clouds
 from defgoal_sys.evaluation.goal import METHODS, METRICS
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.sim import CHECKPOINT_DIR
-from defgoal_sys.tasks.scenes import sample_task_params
+from defgoal_sys.tasks.scenes import make_task_layout, plan_demonstration, sample_task_params
 
 RESULTS = Path(__file__).resolve().parents[2] / "results"
 GOAL_EVALUATIONS = {"retraction": "goal_eval", "wrapping": "wrapping_goal_eval", "hand_retraction": "hand_goal_eval"}
@@ -113,13 +112,9 @@ def test_shipped_hand_defgoalnet_beats_the_nearest_demo_on_its_held_out_configur
 def _held_out_scene(scenario, seed: int, workdir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(current, context, demonstrated grasp points (A, 3))`` of one scene before anything
     moves (tools parked): the sensing pass of the learned loop."""
-    task = MakeTaskDiagram(scenario, sample_task_params(scenario, seed), mesh_dir=workdir, attach_grasp=False)
-    context = task.diagram.CreateDefaultContext()
-    InitializeTaskContext(task, context)
-    extractor_context = task.cloud_extractor.GetMyContextFromRoot(context)
-    clouds = [np.array(task.cloud_extractor.GetOutputPort(port).Eval(extractor_context), np.float32)
-              for port in ("object_cloud_W", "context_cloud_W")]
-    return clouds[0], clouds[1], np.array([arm.grasp_point_W for arm in task.arms])
+    layout = make_task_layout(scenario, sample_task_params(scenario, seed))
+    current, context = sense_initial_clouds(scenario, layout, workdir)
+    return current, context, plan_demonstration(scenario, layout).grasp_points_W
 
 
 @pytest.mark.parametrize("task", ["retraction", "wrapping", "hand_retraction"])

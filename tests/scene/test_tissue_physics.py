@@ -1,6 +1,6 @@
 """Physics of the FEM tissue layer in the real retraction plant: material, anchor, gravity.
 
-Each check builds the plant with :func:`defgoal_sys.diagram.MakeRetractionDiagram` from the
+Each check builds the plant with :func:`defgoal_sys.diagram.MakeTaskDiagram` from the
 retraction scenario file, on a coarse mesh (``tissue.divisions = [6, 5, 1]``, kidney
 resolution 6), scene seed 1, and simulates the untouched layer for 1 s: no grasp (the
 sensing-pass diagram, PSM parked below its remote centre and held there) and no kidney or
@@ -26,10 +26,11 @@ import yaml
 from pydrake.multibody.fem import MaterialModel
 from pydrake.systems.analysis import Simulator
 
-from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram
+from defgoal_sys.diagram import AddScriptedDemonstrator, MakeTaskDiagram, hold_plan
 from defgoal_sys.episode import tissue_vertices
 from defgoal_sys.scenario import DIAGRAMS_DIR, load_scenario
-from defgoal_sys.tasks.retraction import sample_retraction_params
+from defgoal_sys.station import InitializeStation
+from defgoal_sys.tasks.retraction import make_retraction_layout, sample_retraction_params
 
 SCENARIO_ENV = "DEFGOAL_SYS_RETRACTION_SCENARIO"
 SEED = 1
@@ -83,15 +84,19 @@ def file_tissue(scenario_path) -> dict:
 def _simulate(scenario_path: Path, overrides: dict, mesh_dir: Path) -> LayerRun:
     scenario = load_scenario(scenario_path, task="retraction", overrides={**COARSE_HANGING, **overrides})
     params = sample_retraction_params(scenario, seed=SEED)
-    task = MakeRetractionDiagram(scenario, params, mesh_dir=mesh_dir, attach_grasp=False)
+    # Nothing grasped, the tool parked and held still: the layer under its own weight.
+    task = MakeTaskDiagram(scenario, make_retraction_layout(scenario, params), mesh_dir=mesh_dir, grasp_points_W=None,
+                           add_policy=lambda builder, station: AddScriptedDemonstrator(
+                               builder, station, hold_plan(station),
+                               control_period_s=scenario.demonstrator.control_period_s))
     simulator = Simulator(task.diagram)
     context = simulator.get_mutable_context()
-    InitializeTaskContext(task, context)
+    InitializeStation(task.station, context)
     simulator.Initialize()
     simulator.AdvanceTo(SIM_TIME_S)
-    reference = task.tissue.reference_vertices_W
+    reference = task.station.tissue.reference_vertices_W
     motion = tissue_vertices(task, context) - reference
-    behind = (reference - task.layout.anchor_point_W) @ task.layout.anchor_normal_W
+    behind = (reference - task.station.layout.anchor_point_W) @ task.station.layout.anchor_normal_W
     anchored = behind < 0.0
     free = behind >= behind.max() - 1e-6
     return LayerRun(task=task, num_anchored=int(anchored.sum()), num_free=int(free.sum()),
@@ -127,7 +132,7 @@ def runs(scenario_path, file_tissue, tmp_path_factory):
 def test_built_plant_uses_the_scenario_material(runs, file_tissue):
     """The FEM body Drake registered has the file's modulus, Poisson ratio, density, damping and model."""
     task = runs("hanging").task
-    body = task.plant.deformable_model().GetBody(task.tissue.body_id)
+    body = task.station.plant.deformable_model().GetBody(task.station.tissue.body_id)
     config = body.config()
     assert config.youngs_modulus() == float(file_tissue["youngs_modulus_pa"])
     assert config.poissons_ratio() == float(file_tissue["poisson_ratio"])
@@ -135,13 +140,13 @@ def test_built_plant_uses_the_scenario_material(runs, file_tissue):
     assert config.mass_damping_coefficient() == float(file_tissue["mass_damping_1_s"])
     assert config.stiffness_damping_coefficient() == float(file_tissue["stiffness_damping_s"])
     assert config.material_model() == MATERIAL_MODELS[file_tissue["material_model"]]
-    np.testing.assert_array_equal(body.reference_positions().reshape(-1, 3), task.tissue.reference_vertices_W)
+    np.testing.assert_array_equal(body.reference_positions().reshape(-1, 3), task.station.tissue.reference_vertices_W)
 
 
 def test_built_plant_uses_the_scenario_gravity(runs, scenario_path):
     """The plant's gravity field is the file's ``gravity_m_s2``."""
     gravity = yaml.safe_load(scenario_path.read_text())["gravity_m_s2"]
-    np.testing.assert_array_equal(runs("hanging").task.plant.gravity_field().gravity_vector(), gravity)
+    np.testing.assert_array_equal(runs("hanging").task.station.plant.gravity_field().gravity_vector(), gravity)
 
 
 def test_anchored_strip_holds_while_the_free_edge_sags(runs):

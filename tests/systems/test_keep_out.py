@@ -60,11 +60,11 @@ def test_bad_clouds_fail_clearly(cloud: np.ndarray, clearance: float, fragment: 
 def test_fit_on_the_rendered_wrapping_context_cloud(tmp_path: Path) -> None:
     from defgoal_sys.episode import sense_initial_clouds
     from defgoal_sys.scenario import load_scenario
-    from defgoal_sys.tasks.wrapping import sample_wrapping_params
+    from defgoal_sys.tasks.wrapping import make_wrapping_layout, sample_wrapping_params
 
     scenario = load_scenario(task="wrapping", overrides={"tissue.divisions": [4, 8, 1]})
     params = sample_wrapping_params(scenario, 3)
-    _, context_cloud = sense_initial_clouds(scenario, params, tmp_path)
+    _, context_cloud = sense_initial_clouds(scenario, make_wrapping_layout(scenario, params), tmp_path)
     keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=0.0)
     assert abs(keep_out.radius_m - params.cylinder_radius_m) < 1.5e-3  # rendered, downsampled view
     axis = np.array([math.cos(params.yaw_rad), math.sin(params.yaw_rad), 0.0])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform
 
-from defgoal_sys.diagram import MakeRetractionDiagram
+from defgoal_sys.episode import make_demonstration_diagram
 from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
 from defgoal_sys.nets.pipelines import load_pipelines
 from defgoal_sys.scenario import ScenarioError, load_scenario
@@ -28,10 +28,10 @@ def _baxter_limits() -> tuple[np.ndarray, np.ndarray]:
 def test_scenario_picks_the_robot_and_rejects_unknown_ones(tmp_path):
     scenario = load_scenario(task="retraction", overrides=BAXTER_COARSE)
     params = sample_retraction_params(scenario, 2)
-    task = MakeRetractionDiagram(scenario, params, mesh_dir=tmp_path)
-    assert task.robot.name == "baxter" and task.q0.shape == (len(BAXTER_JOINT_NAMES),)
-    assert task.plant.GetModelInstanceName(task.robot.model_instance) == "baxter"
-    assert not task.plant.HasModelInstanceNamed("psm")
+    task = make_demonstration_diagram(scenario, params, mesh_dir=tmp_path)
+    assert task.station.robot.name == "baxter" and task.station.arms[0].q0.shape == (len(BAXTER_JOINT_NAMES),)
+    assert task.station.plant.GetModelInstanceName(task.station.robot.model_instance) == "baxter"
+    assert not task.station.plant.HasModelInstanceNamed("psm")
     assert task.diagram.GetOutputPort("robot_state").size() == 2 * len(BAXTER_JOINT_NAMES)
     with pytest.raises(ScenarioError, match="scenario key 'robot' = 'ur5': expected one of"):
         load_scenario(task="retraction", overrides={"robot": "ur5"})

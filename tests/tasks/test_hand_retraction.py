@@ -169,7 +169,7 @@ def test_turning_the_hand_turns_the_predicted_goal(tmp_path):
         scenario = load_scenario(task="hand_retraction", overrides=_fixed(yaw, 0.0))
         params = sample_hand_retraction_params(scenario, 1)
         layout = make_hand_retraction_layout(scenario, params)
-        current, context = sense_initial_clouds(scenario, params, tmp_path / str(yaw))
+        current, context = sense_initial_clouds(scenario, layout, tmp_path / str(yaw))
         goal = _local(np.asarray(pipeline.predict(current, context), float).reshape(-1, 3), layout)
         lifted[yaw] = goal[goal[:, 0] < 0, 2].mean() - goal[goal[:, 0] > 0, 2].mean()
     assert lifted[20.0] > lifted[-20.0] + 0.002

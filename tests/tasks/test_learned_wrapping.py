@@ -36,7 +36,7 @@ from defgoal_sys.data.servo_pairs import (
     servo_pairs_from_record,
     servo_training_arrays,
 )
-from defgoal_sys.diagram import LearnedPolicyBuilder, MakeWrappingDiagram
+from defgoal_sys.diagram import AddLearnedPolicy, MakeTaskDiagram
 from defgoal_sys.episode import plan_goal_and_grasp, run_learned_wrapping, run_scripted_wrapping
 from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.dense_predictor import GraspPipeline, grasp_labels
@@ -211,12 +211,18 @@ def test_wrong_arm_counts_fail_clearly(tmp_path: Path) -> None:
     scenario = load_scenario(task="wrapping", overrides=COARSE)
     params = sample_wrapping_params(scenario, 0)
     one_arm = load_pipelines("retraction", services=("action",), untrained=True)["action"]
-    builder = LearnedPolicyBuilder(goal_predictor=None, servo=one_arm, servo_config=scenario.servo,
-                                   fixed_goal_W=np.zeros((8, 3), np.float32))
+    layout = make_wrapping_layout(scenario, params)
+
+    def add_policy(builder, station):
+        return AddLearnedPolicy(builder, station, servo=one_arm, servo_config=scenario.servo,
+                                goal_W=np.zeros((8, 3), np.float32))
+
     with pytest.raises(ValueError, match="expected a 2-arm servo policy for arms \\['left', 'right'\\], got a 1-arm"):
-        MakeWrappingDiagram(scenario, params, mesh_dir=tmp_path / "a", policy_builder=builder)
+        MakeTaskDiagram(scenario, layout, mesh_dir=tmp_path / "a", grasp_points_W=layout.edge_grasp_points_W,
+                        add_policy=add_policy)
     with pytest.raises(ValueError, match=r"grasp_points_W: expected finite \(2, 3\) points.*got shape \(1, 3\)"):
-        MakeWrappingDiagram(scenario, params, mesh_dir=tmp_path / "b", grasp_points_W=np.zeros((1, 3)))
+        MakeTaskDiagram(scenario, layout, mesh_dir=tmp_path / "b", grasp_points_W=np.zeros((1, 3)),
+                        add_policy=add_policy)
     cloud = np.random.default_rng(0).uniform(-0.05, 0.05, (300, 3)).astype(np.float32)
     with pytest.raises(ValueError, match=r"expected 2 manipulation point\(s\), shape \(2, 3\).*got shape \(1, 3\)"):
         plan_goal_and_grasp(None, EdgeGrasp(np.zeros((1, 3))), cloud, cloud, fixed_goal_W=cloud, num_arms=2)

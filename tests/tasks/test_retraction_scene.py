@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from defgoal_sys.diagram import InitializeTaskContext, MakeRetractionDiagram
-from defgoal_sys.episode import run_scripted_retraction, tissue_vertices
+from defgoal_sys.episode import make_demonstration_diagram, run_scripted_retraction, tissue_vertices
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.mesh_io import boundary_triangles
+from defgoal_sys.station import InitializeStation
 from defgoal_sys.tasks.retraction import sample_retraction_params, success_percentage
 
 COARSE = {"tissue.divisions": [6, 5, 1], "kidney.resolution": 6}
@@ -25,10 +25,10 @@ def coarse_scenario():
 @pytest.fixture(scope="module")
 def built(coarse_scenario, tmp_path_factory):
     params = sample_retraction_params(coarse_scenario, seed=1)
-    task = MakeRetractionDiagram(coarse_scenario, params, mesh_dir=tmp_path_factory.mktemp("meshes"))
+    task = make_demonstration_diagram(coarse_scenario, params, mesh_dir=tmp_path_factory.mktemp("meshes"))
     simulator = Simulator(task.diagram)
     context = simulator.get_mutable_context()
-    InitializeTaskContext(task, context)
+    InitializeStation(task.station, context)
     simulator.Initialize()
     return task, simulator, context
 
@@ -62,14 +62,14 @@ def test_scene_runs_half_a_second_without_nan(built):
     simulator.AdvanceTo(0.5)
     vertices = tissue_vertices(task, context)
     assert np.all(np.isfinite(vertices))
-    q = task.plant.GetPositions(task.plant.GetMyContextFromRoot(context), task.robot.model_instance)
+    q = task.station.plant.GetPositions(task.station.plant.GetMyContextFromRoot(context), task.station.robot.model_instance)
     assert np.all(np.isfinite(q))
     # The tissue rests: nothing flew off, the anchored edge stayed.
-    assert np.abs(vertices - task.tissue.reference_vertices_W).max() < 0.05
+    assert np.abs(vertices - task.station.tissue.reference_vertices_W).max() < 0.05
     # The diagram exports the clouds, the ground-truth mesh vertices and the PSM state.
     diagram = task.diagram
     configuration = diagram.GetOutputPort("tissue_vertices_W").Eval(context)
-    assert np.allclose(np.asarray(configuration.value(task.tissue.geometry_id)).reshape(-1, 3), vertices)
+    assert np.allclose(np.asarray(configuration.value(task.station.tissue.geometry_id)).reshape(-1, 3), vertices)
     assert diagram.GetOutputPort("robot_state").Eval(context).shape == (14,)
     assert diagram.GetOutputPort("object_cloud_W").Eval(context).shape[1] == 3
     assert diagram.GetOutputPort("context_cloud_W").Eval(context).shape[1] == 3
@@ -77,34 +77,34 @@ def test_scene_runs_half_a_second_without_nan(built):
 
 def test_segmentation_gives_tissue_only_and_unoccluded_kidney_only(coarse_scenario, tmp_path):
     params = sample_retraction_params(coarse_scenario, seed=2)
-    task = MakeRetractionDiagram(coarse_scenario, params, mesh_dir=tmp_path)
+    task = make_demonstration_diagram(coarse_scenario, params, mesh_dir=tmp_path)
     context = task.diagram.CreateDefaultContext()
-    InitializeTaskContext(task, context)
-    extractor_context = task.cloud_extractor.GetMyContextFromRoot(context)
-    tissue_cloud = task.cloud_extractor.GetOutputPort("object_cloud_W").Eval(extractor_context)
-    kidney_cloud = task.cloud_extractor.GetOutputPort("context_cloud_W").Eval(extractor_context)
+    InitializeStation(task.station, context)
+    extractor_context = task.station.cloud_extractor.GetMyContextFromRoot(context)
+    tissue_cloud = task.station.cloud_extractor.GetOutputPort("object_cloud_W").Eval(extractor_context)
+    kidney_cloud = task.station.cloud_extractor.GetOutputPort("context_cloud_W").Eval(extractor_context)
     assert tissue_cloud.shape[1] == 3 and tissue_cloud.dtype == np.float32 and len(tissue_cloud) > 100
     assert len(kidney_cloud) > 50
     # Tissue points lie on the tissue surface: near its boundary triangles' vertices/faces.
-    tissue_vertices_W = task.tissue.reference_vertices_W
-    surface = boundary_triangles(task.layout.tissue_mesh_W.tets, vertices=tissue_vertices_W)
+    tissue_vertices_W = task.station.tissue.reference_vertices_W
+    surface = boundary_triangles(task.station.layout.tissue_mesh_W.tets, vertices=tissue_vertices_W)
     centroids = tissue_vertices_W[surface].mean(axis=1)
     samples = np.concatenate([tissue_vertices_W, centroids])
     nearest = np.min(np.linalg.norm(tissue_cloud[:, None, :] - samples[None], axis=2), axis=1)
     assert nearest.max() < 0.012
     # Kidney points lie on the kidney surface.
-    kidney = task.layout.kidney_mesh
-    kidney_W = kidney.vertices @ task.layout.X_WK.rotation().matrix().T + task.layout.X_WK.translation()
+    kidney = task.station.layout.kidney_mesh
+    kidney_W = kidney.vertices @ task.station.layout.X_WK.rotation().matrix().T + task.station.layout.X_WK.translation()
     kidney_samples = np.concatenate([kidney_W, kidney_W[kidney.surface_triangles].mean(axis=1)])
     nearest_kidney = np.min(np.linalg.norm(kidney_cloud[:, None, :] - kidney_samples[None], axis=2), axis=1)
     assert nearest_kidney.max() < 0.01
     # ... and are unoccluded: the line of sight to the camera crosses no tissue triangle.
-    camera_origin = task.cameras[0].X_WC.translation()
+    camera_origin = task.station.cameras[0].X_WC.translation()
     # A pixel is ~1.3 mm on the kidney: a point within pixel quantisation of the tissue's
     # silhouette may go either way, so a point counts as occluded only if the lines of
     # sight to it and to four neighbours 2 mm away (across the image plane) all cross the
     # tissue surface.
-    R_WC = task.cameras[0].X_WC.rotation().matrix()
+    R_WC = task.station.cameras[0].X_WC.rotation().matrix()
     occluded = np.ones(len(kidney_cloud), bool)
     for shift in ([0, 0], [2e-3, 0], [-2e-3, 0], [0, 2e-3], [0, -2e-3]):
         targets = kidney_cloud.astype(float) + R_WC[:, 0] * shift[0] + R_WC[:, 1] * shift[1]
@@ -112,7 +112,7 @@ def test_segmentation_gives_tissue_only_and_unoccluded_kidney_only(coarse_scenar
     assert occluded.sum() == 0
     # The tissue does occlude part of the kidney: fewer kidney points than with no tissue in
     # front, i.e. some kidney surface points facing the camera are hidden by the tissue.
-    facing = kidney_W[kidney_W[:, 2] > task.layout.X_WK.translation()[2]]
+    facing = kidney_W[kidney_W[:, 2] > task.station.layout.X_WK.translation()[2]]
     hidden = _ray_hits_triangles(camera_origin, facing, tissue_vertices_W, surface)
     assert hidden.any()
 

@@ -16,10 +16,10 @@ from pydrake.multibody.plant import MultibodyPlant
 from defgoal_sys.data.atomic_io import read_jsonl
 from defgoal_sys.data.dataset import REJECTED_LOG, DemoDataset
 from defgoal_sys.data.demo_functions import resolve_demo_function
-from defgoal_sys.diagram import InitializeTaskContext, MakeTaskDiagram, MakeWrappingDiagram, gravity_vector
-from defgoal_sys.episode import path_status_fn, run_episode, run_scripted_wrapping
+from defgoal_sys.episode import make_demonstration_diagram, path_status_fn, run_episode, run_scripted_wrapping
 from defgoal_sys.scenario import ScenarioError, load_scenario, scenario_to_yaml
 from defgoal_sys.scene.robots import AddTaskRobots
+from defgoal_sys.station import InitializeStation, gravity_vector
 from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
 from defgoal_sys.tasks.wrapping import (
     make_wrapping_layout,
@@ -113,13 +113,13 @@ def test_both_rcms_reach_the_edges_and_the_top_with_margin_on_joint_limits(coars
 
 def test_scene_builds_with_two_arms_two_grasps_and_per_arm_ports(coarse_scenario, tmp_path):
     params = sample_wrapping_params(coarse_scenario, 0)
-    task = MakeTaskDiagram(coarse_scenario, params, mesh_dir=tmp_path)
+    task = make_demonstration_diagram(coarse_scenario, params, mesh_dir=tmp_path)
     assert task.diagram.get_name() == "wrapping_diagram"
-    assert [arm.name for arm in task.arms] == ["left", "right"]
-    assert [task.plant.GetModelInstanceName(arm.robot.model_instance) for arm in task.arms] == ["psm_left", "psm_right"]
-    assert all(arm.grasped_vertex_count >= 1 for arm in task.arms)
-    assert task.plant.deformable_model().HasConstraint(task.tissue.body_id)
-    for arm in task.arms:
+    assert [arm.name for arm in task.station.arms] == ["left", "right"]
+    assert [task.station.plant.GetModelInstanceName(arm.robot.model_instance) for arm in task.station.arms] == ["psm_left", "psm_right"]
+    assert all(arm.grasped_vertex_count >= 1 for arm in task.station.arms)
+    assert task.station.plant.deformable_model().HasConstraint(task.station.tissue.body_id)
+    for arm in task.station.arms:
         assert task.diagram.HasSubsystemNamed(f"differential_ik_{arm.name}")
         assert task.diagram.HasSubsystemNamed(f"desired_state_{arm.name}")
         for port in (f"X_WE_desired_{arm.name}", f"robot_state_{arm.name}"):
@@ -127,9 +127,9 @@ def test_scene_builds_with_two_arms_two_grasps_and_per_arm_ports(coarse_scenario
     for port in ("object_cloud_W", "context_cloud_W", "tissue_vertices_W"):
         assert task.diagram.HasOutputPort(port)
     context = task.diagram.CreateDefaultContext()
-    InitializeTaskContext(task, context)
-    plant_context = task.plant.GetMyContextFromRoot(context)
-    for arm, grasp in zip(task.arms, task.layout.edge_grasp_points_W):
+    InitializeStation(task.station, context)
+    plant_context = task.station.plant.GetMyContextFromRoot(context)
+    for arm, grasp in zip(task.station.arms, task.station.layout.edge_grasp_points_W):
         tip = arm.robot.tool_tip_frame.CalcPoseInWorld(plant_context).translation()
         np.testing.assert_allclose(tip, grasp, atol=2e-4)
         pose = task.diagram.GetOutputPort(f"X_WE_desired_{arm.name}").Eval(context)
@@ -138,7 +138,7 @@ def test_scene_builds_with_two_arms_two_grasps_and_per_arm_ports(coarse_scenario
     tissue_cloud = task.diagram.GetOutputPort("object_cloud_W").Eval(context)
     cylinder_cloud = np.asarray(task.diagram.GetOutputPort("context_cloud_W").Eval(context))
     assert len(tissue_cloud) > 100 and len(cylinder_cloud) > 50
-    local = _local(cylinder_cloud, task.layout.X_WC)
+    local = _local(cylinder_cloud, task.station.layout.X_WC)
     on_side = np.abs(np.hypot(local[:, 0], local[:, 1]) - params.cylinder_radius_m) < 2e-3
     on_cap = np.abs(np.abs(local[:, 2]) - 0.5 * params.cylinder_length_m) < 2e-3
     assert np.all(on_side | on_cap) and on_side.mean() > 0.5
@@ -147,8 +147,8 @@ def test_scene_builds_with_two_arms_two_grasps_and_per_arm_ports(coarse_scenario
 def test_gravity_switch_and_scenario_errors(tmp_path):
     off = load_scenario(task="wrapping", overrides={**COARSE, "gravity_enabled": False})
     np.testing.assert_array_equal(gravity_vector(off), np.zeros(3))
-    task = MakeWrappingDiagram(off, sample_wrapping_params(off, 1), mesh_dir=tmp_path)
-    np.testing.assert_array_equal(task.plant.gravity_field().gravity_vector(), np.zeros(3))
+    task = make_demonstration_diagram(off, sample_wrapping_params(off, 1), mesh_dir=tmp_path)
+    np.testing.assert_array_equal(task.station.plant.gravity_field().gravity_vector(), np.zeros(3))
     on = load_scenario(task="wrapping")
     np.testing.assert_array_equal(gravity_vector(on), [0.0, 0.0, -9.81])
     assert "wrapping:" in scenario_to_yaml(on) and "wrapping:" not in scenario_to_yaml(load_scenario())
@@ -164,8 +164,8 @@ def test_gravity_switch_and_scenario_errors(tmp_path):
 
 def test_scripted_steps_raise_coverage_and_the_jaws_hold_the_edges(coarse_scenario, tmp_path):
     params = sample_wrapping_params(coarse_scenario, 0)
-    task = MakeWrappingDiagram(coarse_scenario, params, mesh_dir=tmp_path)
-    initial = wrapping_coverage(task.layout.tissue_mesh_W.vertices, task.layout, coarse_scenario)
+    task = make_demonstration_diagram(coarse_scenario, params, mesh_dir=tmp_path)
+    initial = wrapping_coverage(task.station.layout.tissue_mesh_W.vertices, task.station.layout, coarse_scenario)
     # A few steps: the edges rise, the coverage grows.
     few, _ = run_episode(task, seed=0, policy_name="scripted", max_steps=12, control_period_s=0.05,
                          settle_time_s=0.0, status_fn=path_status_fn(task))
@@ -174,7 +174,7 @@ def test_scripted_steps_raise_coverage_and_the_jaws_hold_the_edges(coarse_scenar
     result, artifacts, _ = run_scripted_wrapping(coarse_scenario, 0)
     assert not result.diverged and result.reason == "path_end"
     # The reported coverage is the final mesh's, recomputed here by the reference implementation.
-    final = reference_coverage(artifacts.final_vertices_W, task.layout, coarse_scenario)
+    final = reference_coverage(artifacts.final_vertices_W, task.station.layout, coarse_scenario)
     assert result.success_percentage == pytest.approx(final, abs=0.2) and final >= 90.0
     assert result.extra["coverage_percentage"] == pytest.approx(final, abs=0.2)
     assert result.success_percentage > few.success_percentage
@@ -185,8 +185,8 @@ def test_scripted_steps_raise_coverage_and_the_jaws_hold_the_edges(coarse_scenar
     assert artifacts.joint_positions.shape[1] == 14
     assert artifacts.context_cloud.shape[0] > 50 and artifacts.final_object_cloud.shape[0] > 100
     # The tissue stays outside the (rigid, hydroelastic) cylinder.
-    local = _local(artifacts.final_vertices_W, task.layout.X_WC)
-    along = np.abs(local[:, 2]) < 0.5 * task.layout.cylinder_length_m
+    local = _local(artifacts.final_vertices_W, task.station.layout.X_WC)
+    along = np.abs(local[:, 2]) < 0.5 * task.station.layout.cylinder_length_m
     assert np.hypot(local[along, 0], local[along, 1]).min() > params.cylinder_radius_m - 1.5e-3
 
 
@@ -249,14 +249,14 @@ def test_meshcat_draws_both_arms_paths_and_manipulation_points(coarse_scenario, 
     from defgoal_sys.visualization import TARGET_PATH_PATH, TARGET_PLANE_PATH, make_meshcat
 
     meshcat = make_meshcat(0)
-    task = MakeWrappingDiagram(coarse_scenario, sample_wrapping_params(coarse_scenario, 0), mesh_dir=tmp_path,
+    task = make_demonstration_diagram(coarse_scenario, sample_wrapping_params(coarse_scenario, 0), mesh_dir=tmp_path,
                                meshcat=meshcat)
     simulator = Simulator(task.diagram)
-    InitializeTaskContext(task, simulator.get_mutable_context())
+    InitializeStation(task.station, simulator.get_mutable_context())
     simulator.Initialize()
     assert meshcat.HasPath(TARGET_PATH_PATH) and meshcat.HasPath(f"{TARGET_PATH_PATH}_1")
     assert not meshcat.HasPath(TARGET_PLANE_PATH)  # no target plane in this task
     overlay = task.diagram.GetSubsystemByName("meshcat_overlay")
     points = np.asarray(overlay.GetInputPort("p_grasp_W").Eval(overlay.GetMyContextFromRoot(
         simulator.get_context()))).reshape(-1, 3)
-    np.testing.assert_allclose(points, task.layout.edge_grasp_points_W, atol=2e-4)
+    np.testing.assert_allclose(points, task.station.layout.edge_grasp_points_W, atol=2e-4)
