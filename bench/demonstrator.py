@@ -7,7 +7,7 @@ Prints one JSON line per episode (the episode result) and a final summary line w
 success-percentage distribution (mesh vertices and camera cloud, percent) and the wall
 seconds per simulated second. ``--task wrapping`` runs the bimanual wrapping demonstrator:
 the summary gives the coverage distribution (percent), the share of demos a collection
-keeps (coverage >= ``wrapping.success_threshold_percentage``) and wall seconds per demo.
+keeps (coverage >= ``task.wrapping.success_threshold_percentage``) and wall seconds per demo.
 """
 
 import argparse
@@ -18,8 +18,8 @@ import sys
 
 import numpy as np
 
-from defgoal_sys.episode import run_scripted_retraction, run_scripted_wrapping
-from defgoal_sys.scenario import load_scenario, parse_overrides
+from defgoal_sys.episode import run_scripted_episode
+from defgoal_sys.scenario import WrappingTask, load_scenario, parse_overrides
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,13 +32,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     scenario = load_scenario(task=args.task, overrides=parse_overrides(args.overrides or []))
-    run = run_scripted_wrapping if args.task == "wrapping" else run_scripted_retraction
     results = []
     for seed in range(args.first_seed, args.first_seed + args.seeds):
-        result, _, _ = run(scenario, seed)
+        result, _, _ = run_scripted_episode(scenario, seed)
         results.append(result)
         print(result.to_json(), flush=True)
-    if args.task == "wrapping":
+    if isinstance(scenario.task, WrappingTask):
         print(json.dumps(_wrapping_summary(args, scenario, results)), flush=True)
         return 0
     mesh = np.array([r.success_percentage for r in results], float)
@@ -58,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _wrapping_summary(args, scenario, results) -> dict:
     coverage = np.array([r.success_percentage for r in results], float)
-    threshold = scenario.wrapping.success_threshold_percentage
+    threshold = scenario.task.wrapping.success_threshold_percentage
     speed = [r.sim_wall_time_s / r.sim_time_s for r in results if r.sim_time_s > 0]
     return {
         "bench": "demonstrator", "task": "wrapping", "seeds": args.seeds, "n_tetrahedra": results[0].n_tetrahedra,

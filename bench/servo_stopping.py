@@ -30,12 +30,7 @@ import numpy as np
 import yaml
 
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
-from defgoal_sys.episode import (
-    run_learned_retraction,
-    run_learned_wrapping,
-    run_scripted_retraction,
-    run_scripted_wrapping,
-)
+from defgoal_sys.episode import run_learned_episode, run_scripted_episode
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.constant_action import ConstantActionPolicy
 from defgoal_sys.nets.pipelines import load_pipelines
@@ -55,11 +50,10 @@ def _grid(items: list[str]) -> list[dict[str, float]]:
 
 
 def _oracle(scenario, seed: int, cache: Path | None) -> np.ndarray:
-    path = None if cache is None else cache / f"{scenario.task}_{seed}.npy"
+    path = None if cache is None else cache / f"{scenario.task_name}_{seed}.npy"
     if path is not None and path.is_file():
         return np.load(path, allow_pickle=False)
-    demonstrate = run_scripted_wrapping if scenario.task == "wrapping" else run_scripted_retraction
-    goal = demonstrate(scenario, seed)[1].final_object_cloud
+    goal = run_scripted_episode(scenario, seed)[1].final_object_cloud
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.save(path, goal, allow_pickle=False)
@@ -97,14 +91,13 @@ def main(argv: list[str] | None = None) -> int:
     goals = {seed: _oracle(scenario, seed, args.cache) for seed in args.seeds}
     given = (goals if args.goal == "oracle"
              else {seed: goals[args.seeds[(i + 1) % len(args.seeds)]] for i, seed in enumerate(args.seeds)})
-    run_learned = run_learned_wrapping if args.task == "wrapping" else run_learned_retraction
     for setting in _grid(args.grid):
         distances = []
         scenario = load_scenario(task=args.task, overrides={**base, **setting})
         for seed in args.seeds:
             policy = (JacobianRefinedServo(servo, switch_distance_m=args.switch_distance, gain=args.gain)
                       if args.refine else servo)
-            result, _, _ = run_learned(
+            result, _, _ = run_learned_episode(
                 scenario, seed, goal_predictor=pipelines["goal"], servo=policy,
                 grasp_selector=pipelines["grasp_point"], oracle_goal_W=given[seed], reference_goal_W=goals[seed])
             row = json.loads(result.to_json())

@@ -180,5 +180,5 @@ def MakeTaskDiagram(scenario: Scenario, layout, *, mesh_dir: Path, grasp_points_
     for arm in station.arms:
         builder.ExportOutput(policy.GetOutputPort(arm.pose_command_name), arm.pose_command_name)
     diagram = builder.Build()
-    diagram.set_name(f"{scenario.task}_diagram")
+    diagram.set_name(f"{scenario.task_name}_diagram")
     return TaskDiagram(diagram=diagram, station=station, policy=policy, meshcat=meshcat)

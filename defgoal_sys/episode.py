@@ -28,7 +28,7 @@ from pydrake.systems.framework import DiagramBuilder
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.diagram import AddLearnedPolicy, AddScriptedDemonstrator, MakeTaskDiagram, TaskDiagram
 from defgoal_sys.models import ModelCallError
-from defgoal_sys.scenario import Scenario
+from defgoal_sys.scenario import HandRetractionTask, Scenario, WrappingTask
 from defgoal_sys.station import AddStation, InitializeStation, StationClouds
 from defgoal_sys.tasks.registry import task_info
 from defgoal_sys.tasks.retraction import RetractionParams
@@ -569,7 +569,7 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
         ``(result, artifacts, task, goal_W (K, 3), p_grasp_W (A, 3))`` with the initial
         clouds, build and wall times filled in.
     """
-    num_arms = task_info(scenario.task).num_arms
+    num_arms = task_info(scenario.task_name).num_arms
     layout = make_task_layout(scenario, params)
     with episode_workdir() as workdir:
         object_cloud, context_cloud = sense_initial_clouds(scenario, layout, workdir / "sensing")
@@ -641,7 +641,7 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     report_final_to_goal(result, artifacts.final_object_cloud, goal)
     if reference_goal_W is not None:
         report_reference(result, goal, artifacts.final_object_cloud, reference_goal_W)
-        if scenario.task == "hand_retraction" and len(artifacts.final_object_cloud):
+        if isinstance(scenario.task, HandRetractionTask) and len(artifacts.final_object_cloud):
             from defgoal_sys.tasks.hand_retraction import GOAL_REACHED_MEAN_NN_M
 
             result.extra["goal_reached"] = bool(
@@ -690,8 +690,8 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     """
     from defgoal_sys.tasks.wrapping import sample_wrapping_params
 
-    if scenario.task != "wrapping":
-        raise ValueError(f"run_learned_wrapping: expected a wrapping scenario, got task {scenario.task!r}")
+    if not isinstance(scenario.task, WrappingTask):
+        raise ValueError(f"run_learned_wrapping: expected a wrapping scenario, got task {scenario.task_name!r}")
     start = time.perf_counter()
     params = sample_wrapping_params(scenario, seed)
     result, artifacts, task, goal, p_grasp = _run_learned(
@@ -707,3 +707,19 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
         report_reference(result, goal, artifacts.final_object_cloud, reference_goal_W)
     artifacts.goal_cloud_W = goal
     return result, artifacts, params
+
+
+def run_scripted_episode(scenario: Scenario, seed: int, **kwargs) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
+    """The scripted episode of the scenario's task: :func:`run_scripted_wrapping` for a
+    :class:`~defgoal_sys.scenario.WrappingTask`, else :func:`run_scripted_retraction`
+    (keyword arguments passed on)."""
+    run = run_scripted_wrapping if isinstance(scenario.task, WrappingTask) else run_scripted_retraction
+    return run(scenario, seed, **kwargs)
+
+
+def run_learned_episode(scenario: Scenario, seed: int, **kwargs) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
+    """The learned episode of the scenario's task: :func:`run_learned_wrapping` for a
+    :class:`~defgoal_sys.scenario.WrappingTask`, else :func:`run_learned_retraction`
+    (keyword arguments passed on)."""
+    run = run_learned_wrapping if isinstance(scenario.task, WrappingTask) else run_learned_retraction
+    return run(scenario, seed, **kwargs)

@@ -1,10 +1,14 @@
 """Typed scenario files (``diagrams/<task>.yaml``) and their validation.
 
-A scenario describes the distribution of scenes of one task: simulation settings, kidney
-and tissue size/pose ranges, tissue material and mesh resolution, how the tissue is
-anchored, the PSM base pose, the cameras, and the demonstrator. It is loaded with Drake's
-``yaml_load_typed`` into the dataclasses below (unknown keys are rejected), then checked
-by :func:`validate_scenario`, which names the key, the value and what was expected.
+A scenario describes the distribution of scenes of one task: simulation settings, the
+task's own block, tissue material and mesh resolution, how the tissue is anchored, the
+rigid contact, the robot's placement, the cameras, and the demonstrator. The task block
+is a tagged union (:data:`TaskConfig`): ``task: !RetractionTask {kidney: ...}``,
+``task: !HandRetractionTask {hand_scene: ...}`` or ``task: !WrappingTask {wrapping: ...}``,
+so a scenario holds only its own task's settings (overrides reach them as, e.g.,
+``task.kidney.resolution``). It is loaded with Drake's ``yaml_load_typed`` into the
+dataclasses below (unknown keys are rejected), then checked by :func:`validate_scenario`,
+which names the key, the value and what was expected.
 
 Units are SI and in the field names: ``_m`` metres, ``_deg`` degrees, ``_s`` seconds,
 ``_pa`` pascal, ``_kg_m3`` kg/m^3.
@@ -15,6 +19,7 @@ import dataclasses
 import math
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import yaml
@@ -56,8 +61,20 @@ class UniformRange:
 
 
 @dataclasses.dataclass
+class RigidContactConfig:
+    """Compliant-hydroelastic contact of the rigid base (and the kidney), and the tissue's
+    friction against them."""
+
+    hydroelastic_modulus_pa: float = 1.0e7
+    hunt_crossley_dissipation_s_m: float = 5.0
+    friction: float = 0.5
+    margin_m: float = 2.0e-4
+
+
+@dataclasses.dataclass
 class KidneyConfig:
-    """Kidney size (adult human ranges), pose and contact properties."""
+    """Kidney size (adult human ranges), pose and mesh resolution (its contact:
+    :class:`RigidContactConfig`)."""
 
     length_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.10, 0.13))
     width_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.05, 0.07))
@@ -68,10 +85,6 @@ class KidneyConfig:
     # Share of the kidney's thickness sunk below the base surface (it lies in a bed of fat).
     embed_fraction: float = 0.25
     resolution: int = 8
-    hydroelastic_modulus_pa: float = 1.0e7
-    hunt_crossley_dissipation_s_m: float = 5.0
-    friction: float = 0.5
-    margin_m: float = 2.0e-4
 
 
 @dataclasses.dataclass
@@ -120,11 +133,11 @@ class PsmConfig:
 
 @dataclasses.dataclass
 class HandSceneConfig:
-    """Hand-conditioned retraction (``task: hand_retraction``): flap and hand placement.
+    """Hand-conditioned retraction (:class:`HandRetractionTask`): flap and hand placement.
 
     The flap's width, thickness, material, mesh and anchoring come from ``tissue``; the
     rule constants (``clear_depth_m``, ``anchor_margin_m``) are documented in
-    :mod:`defgoal_sys.tasks.hand_retraction`. Unused by the other tasks.
+    :mod:`defgoal_sys.tasks.hand_retraction`.
     """
 
     tissue_length_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.10, 0.13))
@@ -162,13 +175,12 @@ def _default_wrapping_arms() -> list[WrappingArmConfig]:
 
 @dataclasses.dataclass
 class WrappingConfig:
-    """Tissue wrapping (``task: wrapping``, paper Sec. V-B-2): a layer wrapped round a tube.
+    """Tissue wrapping (:class:`WrappingTask`, paper Sec. V-B-2): a layer wrapped round a tube.
 
     The tissue lies flat on the base; the rigid cylinder lies across its middle, axis along
     the tissue's width (``tissue_width_m`` = the cylinder's length); two PSMs grasp the
     middles of the two far edges (parallel to the axis) and carry them up and over the
-    tube. Material, mesh resolution and damping come from the ``tissue`` block. Unused by
-    the other tasks.
+    tube. Material, mesh resolution and damping come from the ``tissue`` block.
     """
 
     cylinder_radius_m: UniformRange = dataclasses.field(default_factory=lambda: UniformRange(0.010, 0.015))
@@ -287,10 +299,40 @@ class ServoConfig:
 
 
 @dataclasses.dataclass
+class RetractionTask:
+    """Task ``retraction`` (YAML tag ``!RetractionTask``): a tissue layer lifted off a kidney."""
+
+    name: ClassVar[str] = "retraction"
+    kidney: KidneyConfig = dataclasses.field(default_factory=KidneyConfig)
+
+
+@dataclasses.dataclass
+class HandRetractionTask:
+    """Task ``hand_retraction`` (YAML tag ``!HandRetractionTask``): a flap turned back
+    until it clears the space in front of a hand."""
+
+    name: ClassVar[str] = "hand_retraction"
+    hand_scene: HandSceneConfig = dataclasses.field(default_factory=HandSceneConfig)
+
+
+@dataclasses.dataclass
+class WrappingTask:
+    """Task ``wrapping`` (YAML tag ``!WrappingTask``): two PSMs wrap a layer round a tube."""
+
+    name: ClassVar[str] = "wrapping"
+    wrapping: WrappingConfig = dataclasses.field(default_factory=WrappingConfig)
+
+
+# The task block of a scenario: one of the tasks of defgoal_sys.tasks.registry.TASK_NAMES.
+TaskConfig = RetractionTask | HandRetractionTask | WrappingTask
+TASK_CONFIGS: tuple[type, ...] = (RetractionTask, HandRetractionTask, WrappingTask)
+
+
+@dataclasses.dataclass
 class Scenario:
     """One task's scene distribution and simulation settings."""
 
-    task: str = "retraction"
+    task: TaskConfig = dataclasses.field(default_factory=RetractionTask)
     time_step_s: float = 0.01
     discrete_contact_approximation: str = "sap"
     gravity_m_s2: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, -9.81])
@@ -301,17 +343,20 @@ class Scenario:
     contact: bool = True
     # Threads for the FEM solve of the tissue (1 when several episodes run in parallel).
     fem_threads: int = 1
-    kidney: KidneyConfig = dataclasses.field(default_factory=KidneyConfig)
+    rigid_contact: RigidContactConfig = dataclasses.field(default_factory=RigidContactConfig)
     tissue: TissueConfig = dataclasses.field(default_factory=TissueConfig)
     # The robot holding the tool: "psm" (dVRK PSM) or "baxter" (right arm, laparoscopic tool).
     robot: str = "psm"
     psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
     baxter: BaxterConfig = dataclasses.field(default_factory=BaxterConfig)
-    hand_scene: HandSceneConfig = dataclasses.field(default_factory=HandSceneConfig)
-    wrapping: WrappingConfig = dataclasses.field(default_factory=WrappingConfig)
     cameras: list[CameraConfig] = dataclasses.field(default_factory=lambda: [CameraConfig()])
     demonstrator: DemonstratorConfig = dataclasses.field(default_factory=DemonstratorConfig)
     servo: ServoConfig = dataclasses.field(default_factory=ServoConfig)
+
+    @property
+    def task_name(self) -> str:
+        """The task's name (``retraction``, ``hand_retraction`` or ``wrapping``)."""
+        return self.task.name
 
 
 def _fail(key: str, value: object, expected: str) -> None:
@@ -343,22 +388,23 @@ def _check_vector(key: str, value: Sequence[float], size: int) -> None:
 
 
 def _validate_kidney(kidney: KidneyConfig) -> None:
+    key = "task.kidney"
     for name in ("length_m", "width_m", "thickness_m"):
-        _check_range(f"kidney.{name}", getattr(kidney, name), positive=True)
-    _check_range("kidney.yaw_deg", kidney.yaw_deg, lower=-180.0, upper=180.0)
-    _check_range("kidney.offset_x_m", kidney.offset_x_m)
-    _check_range("kidney.offset_y_m", kidney.offset_y_m)
+        _check_range(f"{key}.{name}", getattr(kidney, name), positive=True)
+    _check_range(f"{key}.yaw_deg", kidney.yaw_deg, lower=-180.0, upper=180.0)
+    _check_range(f"{key}.offset_x_m", kidney.offset_x_m)
+    _check_range(f"{key}.offset_y_m", kidney.offset_y_m)
     if not 0.0 <= kidney.embed_fraction < 0.5:
-        _fail("kidney.embed_fraction", kidney.embed_fraction, "a value in [0, 0.5)")
+        _fail(f"{key}.embed_fraction", kidney.embed_fraction, "a value in [0, 0.5)")
     if kidney.resolution < 2:
-        _fail("kidney.resolution", kidney.resolution, "an integer >= 2")
-    _check_positive("kidney.hydroelastic_modulus_pa", kidney.hydroelastic_modulus_pa)
-    if kidney.hunt_crossley_dissipation_s_m < 0:
-        _fail("kidney.hunt_crossley_dissipation_s_m", kidney.hunt_crossley_dissipation_s_m, ">= 0")
-    if kidney.friction < 0:
-        _fail("kidney.friction", kidney.friction, ">= 0")
-    if kidney.margin_m < 0:
-        _fail("kidney.margin_m", kidney.margin_m, ">= 0")
+        _fail(f"{key}.resolution", kidney.resolution, "an integer >= 2")
+
+
+def _validate_rigid_contact(contact: RigidContactConfig) -> None:
+    _check_positive("rigid_contact.hydroelastic_modulus_pa", contact.hydroelastic_modulus_pa)
+    for name in ("hunt_crossley_dissipation_s_m", "friction", "margin_m"):
+        if not getattr(contact, name) >= 0:
+            _fail(f"rigid_contact.{name}", getattr(contact, name), ">= 0")
 
 
 def _validate_tissue(tissue: TissueConfig) -> None:
@@ -407,16 +453,17 @@ def _validate_camera(index: int, camera: CameraConfig, scenario: Scenario) -> No
 
 
 def _context_extreme_centres(scenario: Scenario) -> list[np.ndarray]:
-    if scenario.task == "hand_retraction":
-        hand = scenario.hand_scene
+    task = scenario.task
+    if isinstance(task, HandRetractionTask):
+        hand = task.hand_scene
         return [np.array([x, y, 0.0]) for x in (hand.offset_x_m.min, hand.offset_x_m.max)
                 for y in (hand.offset_y_m.min, hand.offset_y_m.max)]
-    if scenario.task == "wrapping":
-        wrap = scenario.wrapping
+    if isinstance(task, WrappingTask):
+        wrap = task.wrapping
         z = wrap.tissue_thickness_m.max + wrap.cylinder_radius_m.max
         return [np.array([x, y, z]) for x in (wrap.offset_x_m.min, wrap.offset_x_m.max)
                 for y in (wrap.offset_y_m.min, wrap.offset_y_m.max)]
-    return _kidney_extreme_centres(scenario.kidney)
+    return _kidney_extreme_centres(task.kidney)
 
 
 def _kidney_extreme_centres(kidney: KidneyConfig) -> list[np.ndarray]:
@@ -478,8 +525,8 @@ def validate_scenario(scenario: Scenario) -> Scenario:
     Returns:
         The same scenario, for chaining.
     """
-    if scenario.task not in TASK_NAMES:
-        _fail("task", scenario.task, ", ".join(map(repr, TASK_NAMES[:-1])) + f" or {TASK_NAMES[-1]!r}")
+    if not isinstance(scenario.task, TASK_CONFIGS) or scenario.task_name not in TASK_NAMES:
+        _fail("task", scenario.task, _TASK_EXPECTATION)
     _check_positive("time_step_s", scenario.time_step_s)
     if scenario.discrete_contact_approximation not in CONTACT_APPROXIMATIONS:
         _fail("discrete_contact_approximation", scenario.discrete_contact_approximation,
@@ -489,7 +536,8 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("fem_threads", scenario.fem_threads, "an integer in [1, 64]")
     if scenario.cloud_max_points < 16:
         _fail("cloud_max_points", scenario.cloud_max_points, "an integer >= 16")
-    _validate_kidney(scenario.kidney)
+    task = scenario.task
+    _validate_rigid_contact(scenario.rigid_contact)
     _validate_tissue(scenario.tissue)
     _check_vector("psm.rcm_xyz_m", scenario.psm.rcm_xyz_m, 3)
     _check_vector("psm.rcm_rpy_deg", scenario.psm.rcm_rpy_deg, 3)
@@ -498,11 +546,15 @@ def validate_scenario(scenario: Scenario) -> Scenario:
     _check_positive("psm.grasp_radius_m", scenario.psm.grasp_radius_m)
     if scenario.robot not in ROBOT_NAMES:
         _fail("robot", scenario.robot, f"one of {ROBOT_NAMES}")
-    if scenario.task == "wrapping" and scenario.robot != "psm":
-        _fail("robot", scenario.robot, "'psm' for the wrapping task (two dVRK PSMs, placed by wrapping.arms)")
+    if isinstance(task, WrappingTask) and scenario.robot != "psm":
+        _fail("robot", scenario.robot, "'psm' for the wrapping task (two dVRK PSMs, placed by task.wrapping.arms)")
     _validate_baxter(scenario.baxter)
-    _validate_hand_scene(scenario.hand_scene)
-    _validate_wrapping(scenario.wrapping)
+    if isinstance(task, RetractionTask):
+        _validate_kidney(task.kidney)
+    elif isinstance(task, HandRetractionTask):
+        _validate_hand_scene(task.hand_scene)
+    else:
+        _validate_wrapping(task.wrapping)
     if not scenario.cameras:
         _fail("cameras", scenario.cameras, "at least one camera")
     names = [camera.name for camera in scenario.cameras]
@@ -549,7 +601,7 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.refine_switch_distance_m", servo.refine_switch_distance_m, "a distance > 0")
     if not (math.isfinite(servo.refine_gain) and 0 < servo.refine_gain <= 1):
         _fail("servo.refine_gain", servo.refine_gain, "a share in (0, 1]")
-    if servo.keep_out and scenario.task != "wrapping":
+    if servo.keep_out and not isinstance(task, WrappingTask):
         _fail("servo.keep_out", servo.keep_out, "false outside the wrapping task (it fits the tube)")
     return scenario
 
@@ -590,62 +642,113 @@ def parse_overrides(items: Iterable[str]) -> dict[str, object]:
     return overrides
 
 
-def _load_typed(text: str, origin: str) -> Scenario:
+_TASK_EXPECTATION = (
+    "a task block tagged with its kind, one of " + ", ".join(f"!{kind.__name__}" for kind in TASK_CONFIGS)
+    + " (tasks " + ", ".join(map(repr, TASK_NAMES[:-1])) + f" or {TASK_NAMES[-1]!r}), e.g. "
+    "'task: !RetractionTask {kidney: {resolution: 8}}'")
+
+
+class _TaggedMapping(dict):
+    """A YAML mapping with its tag (``!WrappingTask``), kept through overrides."""
+
+    def __init__(self, tag: str, items: dict) -> None:
+        super().__init__(items)
+        self.tag = tag
+
+
+class _TagLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, keeping ``!Tag`` mappings as :class:`_TaggedMapping`."""
+
+
+class _TagDumper(yaml.SafeDumper):
+    """PyYAML's safe dumper, writing :class:`_TaggedMapping` back with its tag."""
+
+
+def _construct_tagged(loader: yaml.SafeLoader, suffix: str, node: yaml.Node) -> _TaggedMapping:
+    if not isinstance(node, yaml.MappingNode):
+        raise yaml.constructor.ConstructorError(None, None, f"tag !{suffix}: expected a mapping", node.start_mark)
+    return _TaggedMapping(f"!{suffix}", loader.construct_mapping(node, deep=True))
+
+
+_TagLoader.add_multi_constructor("!", _construct_tagged)
+_TagDumper.add_representer(_TaggedMapping, lambda dumper, data: dumper.represent_mapping(data.tag, dict(data)))
+
+
+def parse_scenario_tree(text: str):
+    """The plain YAML tree of a scenario file's text, its ``!Tag`` mappings kept (they
+    are ``dict`` subclasses, written back by :func:`dump_scenario_tree`).
+
+    Raises:
+        yaml.YAMLError: If ``text`` is not valid YAML.
+    """
+    return yaml.load(text, Loader=_TagLoader)  # noqa: S506 (a safe loader, tags kept as mappings)
+
+
+def dump_scenario_tree(tree: dict) -> str:
+    """YAML text of a tree read by :func:`parse_scenario_tree` (tags written back)."""
+    return yaml.dump(tree, Dumper=_TagDumper, sort_keys=False)
+
+
+def _load_typed(tree: dict, origin: str) -> Scenario:
+    """The typed scenario of a YAML tree (tags kept), or :class:`ScenarioError` naming ``origin``."""
+    task = tree.get("task", None)
+    if "task" in tree and not isinstance(task, dict):  # An untagged mapping is the first kind's.
+        _fail("task", task, _TASK_EXPECTATION)
     try:
-        return yaml_load_typed(schema=Scenario, data=text)
+        return yaml_load_typed(schema=Scenario, data=dump_scenario_tree(tree))
     except (RuntimeError, TypeError, ValueError, AssertionError) as error:
         raise ScenarioError(f"{origin}: {error}") from error
 
 
 def _validate_hand_scene(hand: HandSceneConfig) -> None:
-    _check_range("hand_scene.tissue_length_m", hand.tissue_length_m, positive=True)
-    _check_range("hand_scene.offset_x_m", hand.offset_x_m)
-    _check_range("hand_scene.offset_y_m", hand.offset_y_m)
-    _check_range("hand_scene.lateral_fraction", hand.lateral_fraction, lower=-0.5, upper=0.5)
-    _check_range("hand_scene.gap_m", hand.gap_m, lower=0.0)
-    _check_range("hand_scene.yaw_deg", hand.yaw_deg, lower=-60.0, upper=60.0)
+    _check_range("task.hand_scene.tissue_length_m", hand.tissue_length_m, positive=True)
+    _check_range("task.hand_scene.offset_x_m", hand.offset_x_m)
+    _check_range("task.hand_scene.offset_y_m", hand.offset_y_m)
+    _check_range("task.hand_scene.lateral_fraction", hand.lateral_fraction, lower=-0.5, upper=0.5)
+    _check_range("task.hand_scene.gap_m", hand.gap_m, lower=0.0)
+    _check_range("task.hand_scene.yaw_deg", hand.yaw_deg, lower=-60.0, upper=60.0)
     for key in ("curl", "spread", "thumb_abduction"):
-        _check_range(f"hand_scene.{key}", getattr(hand, key), lower=0.0, upper=1.0)
-    _check_positive("hand_scene.clear_depth_m", hand.clear_depth_m)
-    _check_positive("hand_scene.anchor_margin_m", hand.anchor_margin_m)
+        _check_range(f"task.hand_scene.{key}", getattr(hand, key), lower=0.0, upper=1.0)
+    _check_positive("task.hand_scene.clear_depth_m", hand.clear_depth_m)
+    _check_positive("task.hand_scene.anchor_margin_m", hand.anchor_margin_m)
 
 
 def _validate_wrapping(wrap: WrappingConfig) -> None:
     for name in ("cylinder_radius_m", "tissue_width_m", "tissue_length_m", "tissue_thickness_m"):
-        _check_range(f"wrapping.{name}", getattr(wrap, name), positive=True)
-    _check_range("wrapping.yaw_deg", wrap.yaw_deg, lower=-90.0, upper=90.0)
-    _check_range("wrapping.offset_x_m", wrap.offset_x_m)
-    _check_range("wrapping.offset_y_m", wrap.offset_y_m)
+        _check_range(f"task.wrapping.{name}", getattr(wrap, name), positive=True)
+    _check_range("task.wrapping.yaw_deg", wrap.yaw_deg, lower=-90.0, upper=90.0)
+    _check_range("task.wrapping.offset_x_m", wrap.offset_x_m)
+    _check_range("task.wrapping.offset_y_m", wrap.offset_y_m)
     if wrap.tissue_length_m.min <= 4.0 * wrap.cylinder_radius_m.max:
-        _fail("wrapping.tissue_length_m.min", wrap.tissue_length_m.min,
-              f"> 4 x wrapping.cylinder_radius_m.max ({4.0 * wrap.cylinder_radius_m.max:.4g} m): each flap must "
+        _fail("task.wrapping.tissue_length_m.min", wrap.tissue_length_m.min,
+              f"> 4 x task.wrapping.cylinder_radius_m.max ({4.0 * wrap.cylinder_radius_m.max:.4g} m): each flap must "
               "reach round the tube")
     for name in ("hydroelastic_modulus_pa", "resolution_hint_m", "step_m"):
-        _check_positive(f"wrapping.{name}", getattr(wrap, name))
+        _check_positive(f"task.wrapping.{name}", getattr(wrap, name))
     for name in ("cylinder_clearance_m", "hunt_crossley_dissipation_s_m", "friction", "margin_m",
                  "final_clearance_m"):
         value = getattr(wrap, name)
         if not (math.isfinite(value) and value >= 0):
-            _fail(f"wrapping.{name}", value, "a finite value >= 0")
+            _fail(f"task.wrapping.{name}", value, "a finite value >= 0")
     names = [arm.name for arm in wrap.arms]
     if len(wrap.arms) != 2 or len(set(names)) != 2:
-        _fail("wrapping.arms[*].name", names, "two arms with distinct names")
+        _fail("task.wrapping.arms[*].name", names, "two arms with distinct names")
     for index, arm in enumerate(wrap.arms):
         if not arm.name or not arm.name.replace("_", "").isalnum() or not arm.name[0].isalpha():
-            _fail(f"wrapping.arms[{index}].name", arm.name, "a snake_case name starting with a letter")
-        _check_vector(f"wrapping.arms[{index}].rcm_xyz_m", arm.rcm_xyz_m, 3)
-        _check_vector(f"wrapping.arms[{index}].rcm_rpy_deg", arm.rcm_rpy_deg, 3)
+            _fail(f"task.wrapping.arms[{index}].name", arm.name, "a snake_case name starting with a letter")
+        _check_vector(f"task.wrapping.arms[{index}].rcm_xyz_m", arm.rcm_xyz_m, 3)
+        _check_vector(f"task.wrapping.arms[{index}].rcm_rpy_deg", arm.rcm_rpy_deg, 3)
     if wrap.coverage_num_axial < 1 or wrap.coverage_num_around < 1:
-        _fail("wrapping.coverage_num_axial/coverage_num_around", (wrap.coverage_num_axial, wrap.coverage_num_around),
+        _fail("task.wrapping.coverage_num_axial/coverage_num_around", (wrap.coverage_num_axial, wrap.coverage_num_around),
               "integers >= 1")
     if not 0.0 < wrap.coverage_middle_fraction <= 1.0:
-        _fail("wrapping.coverage_middle_fraction", wrap.coverage_middle_fraction, "a share in (0, 1]")
+        _fail("task.wrapping.coverage_middle_fraction", wrap.coverage_middle_fraction, "a share in (0, 1]")
     if not 0.0 < wrap.success_threshold_percentage <= 100.0:
-        _fail("wrapping.success_threshold_percentage", wrap.success_threshold_percentage, "(0, 100]")
+        _fail("task.wrapping.success_threshold_percentage", wrap.success_threshold_percentage, "(0, 100]")
     if not 0.0 <= wrap.overlap_deg <= 60.0:
-        _fail("wrapping.overlap_deg", wrap.overlap_deg, "an angle in [0, 60] degrees")
+        _fail("task.wrapping.overlap_deg", wrap.overlap_deg, "an angle in [0, 60] degrees")
     if wrap.max_steps < 2:
-        _fail("wrapping.max_steps", wrap.max_steps, "an integer >= 2")
+        _fail("task.wrapping.max_steps", wrap.max_steps, "an integer >= 2")
 
 
 def _validate_baxter(baxter: BaxterConfig) -> None:
@@ -679,7 +782,7 @@ def load_scenario(path: str | Path | None = None, *, task: str = "retraction",
     if not path.is_file():
         raise ScenarioError(f"scenario file {str(path)!r} does not exist")
     try:
-        tree = yaml.safe_load(path.read_text()) or {}
+        tree = parse_scenario_tree(path.read_text()) or {}
     except yaml.YAMLError as error:
         raise ScenarioError(f"{path}: not valid YAML ({error})") from error
     if not isinstance(tree, dict):
@@ -687,26 +790,12 @@ def load_scenario(path: str | Path | None = None, *, task: str = "retraction",
     tree = copy.deepcopy(tree)
     for key, value in (overrides or {}).items():
         _set_nested(tree, key, value)
-    scenario = _load_typed(yaml.safe_dump(tree), str(path))
+    scenario = _load_typed(tree, str(path))
     return validate_scenario(scenario)
 
 
 def scenario_to_yaml(scenario: Scenario) -> str:
-    """Serialises a scenario (for logs and for datasets' provenance).
-
-    Keys added after datasets and evaluations were recorded are left out where they do
-    not apply (the ``wrapping`` block outside the wrapping task, ``gravity_enabled``
-    while true), so a kidney or hand scenario serialises exactly as before: its digest
-    (e.g. the closed-loop evaluation's resume fingerprint) stays the same.
-    """
-    text = yaml_dump_typed(scenario)
-    kept: list[str] = []
-    skipping = False
-    for line in text.splitlines(keepends=True):
-        top_level = not line[:1].isspace()
-        if top_level:
-            skipping = ((line.startswith("wrapping:") and scenario.task != "wrapping")
-                        or (line.startswith("gravity_enabled:") and scenario.gravity_enabled))
-        if not skipping:
-            kept.append(line)
-    return "".join(kept)
+    """Serialises a scenario (for logs, datasets' provenance and the closed-loop
+    evaluation's resume fingerprint); :func:`load_scenario` reads it back (Drake writes the
+    task block untagged when it is the union's first kind, :class:`RetractionTask`)."""
+    return yaml_dump_typed(scenario)

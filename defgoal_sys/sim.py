@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
+from defgoal_sys.scenario import HandRetractionTask, ScenarioError, WrappingTask, load_scenario, parse_overrides
 from defgoal_sys.tasks.registry import TASK_NAMES
 
 LOGGER = logging.getLogger("defgoal_sys.sim")
@@ -214,13 +214,13 @@ def _run(args, scenario, policy: str, meshcat, progress, goal_file_W: np.ndarray
     """Runs the episode -> ``(result, artifacts)``; ``goal_file_W``: the ``--goal PATH`` cloud or None."""
     from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
 
-    if args.task == "wrapping":
+    if isinstance(scenario.task, WrappingTask):
         return _run_wrapping(args, scenario, policy, meshcat, progress, goal_file_W)
     if policy == "scripted":
         return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[:2]
     oracle, reference = goal_file_W, None
     # The hand task's success is measured against the demonstrated goal of the scene.
-    if args.goal == "oracle" or args.task == "hand_retraction":
+    if args.goal == "oracle" or isinstance(scenario.task, HandRetractionTask):
         LOGGER.info("running the demonstrator on seed %d first (its final shape: %s)", args.seed,
                     "the oracle goal" if args.goal == "oracle" else "the demonstrated goal")
         reference = run_scripted_retraction(scenario, args.seed)[1].final_object_cloud
@@ -367,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
         result.extra["clouds_dir"] = str(args.save_clouds)
-    if args.task == "wrapping":
+    if isinstance(scenario.task, WrappingTask):
         LOGGER.info("seed %d: coverage %.1f%%, %s, sim %.2f s in %.2f s wall", result.seed,
                     result.success_percentage, result.reason, result.sim_time_s, result.wall_time_s)
     else:

@@ -191,7 +191,7 @@ def _add_context_object(plant: MultibodyPlant, scenario: Scenario, layout, paths
     if isinstance(layout, HandRetractionLayout):
         return (LABEL_HAND,), AddHand(plant, shape=layout.hand_shape, X_W_palm=layout.X_W_palm, label=LABEL_HAND)
     if isinstance(layout, WrappingLayout):
-        w = scenario.wrapping
+        w = scenario.task.wrapping
         cylinder_properties = compliant_properties(
             hydroelastic_modulus_pa=w.hydroelastic_modulus_pa, dissipation_s_m=w.hunt_crossley_dissipation_s_m,
             friction=w.friction, margin_m=w.margin_m, resolution_hint_m=w.resolution_hint_m) \
@@ -302,7 +302,7 @@ def AddStation(builder: DiagramBuilder, scenario: Scenario, layout, *, mesh_dir:
         time_step=scenario.time_step_s,
         discrete_contact_approximation=scenario.discrete_contact_approximation), builder)
     plant.mutable_gravity_field().set_gravity_vector(gravity_vector(scenario))
-    k = scenario.kidney
+    k = scenario.rigid_contact
     base_properties = compliant_properties(
         hydroelastic_modulus_pa=k.hydroelastic_modulus_pa, dissipation_s_m=k.hunt_crossley_dissipation_s_m,
         friction=k.friction, margin_m=k.margin_m) if scenario.contact else None

@@ -3,28 +3,28 @@
 # its anchored edge until it clears the space in front of the hand's fingertips (the
 # clearance plane; rule in defgoal_sys/tasks/hand_retraction.py). Context = the hand's
 # partial-view cloud. Loaded by defgoal_sys.scenario.load_scenario; unknown keys are
-# rejected. Units are in the key names (m, deg, s, Pa, kg/m^3). The kidney block is unused.
-task: hand_retraction
+# rejected. Units are in the key names (m, deg, s, Pa, kg/m^3).
 time_step_s: 0.02
 discrete_contact_approximation: sap
 gravity_m_s2: [0.0, 0.0, -9.81]
 cloud_max_points: 2048
 robot: baxter                 # the paper's physical experiments: Baxter with a laparoscopic tool
 
-hand_scene:
-  tissue_length_m: {min: 0.10, max: 0.13}   # along the anchored edge
-  offset_x_m: {min: -0.01, max: 0.01}
-  offset_y_m: {min: -0.01, max: 0.01}
-  lateral_fraction: {min: -0.35, max: 0.35} # fingertip along the free edge, share of the length
-  gap_m: {min: 0.005, max: 0.02}            # fingertip beyond the free edge
-  yaw_deg: {min: -25.0, max: 25.0}          # heading relative to pointing at the anchored edge
-  curl: {min: 0.0, max: 0.6}                # 0 flat .. 1 fist
-  spread: {min: 0.0, max: 1.0}
-  thumb_abduction: {min: 0.0, max: 1.0}
-  clear_depth_m: 0.05                       # space cleared in front of the fingertips
-  anchor_margin_m: 0.012                    # the anchored strip stays this far beyond the plane
+task: !HandRetractionTask
+  hand_scene:
+    tissue_length_m: {min: 0.10, max: 0.13}   # along the anchored edge
+    offset_x_m: {min: -0.01, max: 0.01}
+    offset_y_m: {min: -0.01, max: 0.01}
+    lateral_fraction: {min: -0.35, max: 0.35} # fingertip along the free edge, share of the length
+    gap_m: {min: 0.005, max: 0.02}            # fingertip beyond the free edge
+    yaw_deg: {min: -25.0, max: 25.0}          # heading relative to pointing at the anchored edge
+    curl: {min: 0.0, max: 0.6}                # 0 flat .. 1 fist
+    spread: {min: 0.0, max: 1.0}
+    thumb_abduction: {min: 0.0, max: 1.0}
+    clear_depth_m: 0.05                       # space cleared in front of the fingertips
+    anchor_margin_m: 0.012                    # the anchored strip stays this far beyond the plane
 
-tissue:                       # thin flap; the length comes from hand_scene.tissue_length_m
+tissue:                       # thin flap; the length comes from task.hand_scene.tissue_length_m
   width_m: {min: 0.08, max: 0.10}           # from the anchored edge to the free edge
   thickness_m: {min: 0.004, max: 0.006}
   yaw_deg: {min: -20.0, max: 20.0}          # the flap's heading on the base
@@ -39,7 +39,7 @@ tissue:                       # thin flap; the length comes from hand_scene.tiss
   anchor_width_m: 0.01
   drape_clearance_m: 5.0e-4
 
-kidney:                       # unused by this task (the base's contact settings are read from it)
+rigid_contact:                # the base (compliant hydroelastic); tissue friction
   hydroelastic_modulus_pa: 1.0e7
   hunt_crossley_dissipation_s_m: 5.0
   friction: 0.5

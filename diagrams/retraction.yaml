@@ -2,21 +2,23 @@
 # tissue point has passed the target plane that bisects the kidney along its long axis.
 # Loaded by defgoal_sys.scenario.load_scenario into defgoal_sys.scenario.Scenario;
 # unknown keys are rejected. Units are in the key names (m, deg, s, Pa, kg/m^3).
-task: retraction
 time_step_s: 0.02
 discrete_contact_approximation: sap
 gravity_m_s2: [0.0, 0.0, -9.81]
 cloud_max_points: 2048
 
-kidney:                       # adult human kidney ranges
-  length_m: {min: 0.10, max: 0.13}
-  width_m: {min: 0.05, max: 0.07}
-  thickness_m: {min: 0.03, max: 0.04}
-  yaw_deg: {min: -40.0, max: 40.0}
-  offset_x_m: {min: -0.01, max: 0.01}
-  offset_y_m: {min: -0.01, max: 0.01}
-  embed_fraction: 0.25        # share of the thickness below the base surface
-  resolution: 8
+task: !RetractionTask
+  kidney:                       # adult human kidney ranges
+    length_m: {min: 0.10, max: 0.13}
+    width_m: {min: 0.05, max: 0.07}
+    thickness_m: {min: 0.03, max: 0.04}
+    yaw_deg: {min: -40.0, max: 40.0}
+    offset_x_m: {min: -0.01, max: 0.01}
+    offset_y_m: {min: -0.01, max: 0.01}
+    embed_fraction: 0.25        # share of the thickness below the base surface
+    resolution: 8
+
+rigid_contact:                # the base and the kidney (compliant hydroelastic); tissue friction
   hydroelastic_modulus_pa: 1.0e7
   hunt_crossley_dissipation_s_m: 5.0
   friction: 0.5

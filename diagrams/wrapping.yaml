@@ -6,45 +6,45 @@
 # middle 70 % of the tube's surface that hit the tissue (defgoal_sys/tasks/coverage.py).
 # Context = the cylinder's partial-view cloud. Loaded by defgoal_sys.scenario.load_scenario;
 # unknown keys are rejected. Units are in the key names (m, deg, s, Pa, kg/m^3).
-task: wrapping
 time_step_s: 0.02
 discrete_contact_approximation: sap
 gravity_m_s2: [0.0, 0.0, -9.81]
 gravity_enabled: true          # false: simulate without gravity (gravity_m_s2 ignored)
 cloud_max_points: 2048
-robot: psm                     # two PSMs, placed by wrapping.arms
+robot: psm                     # two PSMs, placed by task.wrapping.arms
 
-wrapping:
-  cylinder_radius_m: {min: 0.010, max: 0.015}
-  tissue_width_m: {min: 0.10, max: 0.20}      # along the axis = the cylinder's length
-  tissue_length_m: {min: 0.13, max: 0.15}     # across the axis, far edge to far edge
-  tissue_thickness_m: {min: 0.014, max: 0.016}
-  yaw_deg: {min: -30.0, max: 30.0}            # the cylinder's axis from world x
-  offset_x_m: {min: -0.01, max: 0.01}
-  offset_y_m: {min: -0.01, max: 0.01}
-  cylinder_clearance_m: 5.0e-4                # tissue top face to the cylinder at rest
-  hydroelastic_modulus_pa: 1.0e7              # compliant hydroelastic cylinder (needed for contact)
-  hunt_crossley_dissipation_s_m: 5.0
-  friction: 0.3
-  margin_m: 2.0e-4
-  resolution_hint_m: 0.004
-  arms:                                       # PSM remote centres of motion (world)
-    - name: left                              # holds the far edge on the -y side
-      rcm_xyz_m: [0.0, -0.06, 0.19]
-      rcm_rpy_deg: [0.0, 0.0, 0.0]
-    - name: right                             # holds the +y edge
-      rcm_xyz_m: [0.0, 0.06, 0.19]
-      rcm_rpy_deg: [0.0, 0.0, 0.0]
-  coverage_num_axial: 32                      # 32 x 32 = 1024 rays
-  coverage_num_around: 32
-  coverage_middle_fraction: 0.7
-  success_threshold_percentage: 95.0          # collect keeps demos at or above (the paper's rule)
-  step_m: 0.004                               # demonstrator: arc length per control period
-  overlap_deg: 40.0                           #   each edge goes this far past the top (20: 18 of 20 demos >= 95 %)
-  final_clearance_m: 0.003                    #   edge path radius over the tube (+ thickness for the 2nd arm)
-  max_steps: 200
+task: !WrappingTask
+  wrapping:
+    cylinder_radius_m: {min: 0.010, max: 0.015}
+    tissue_width_m: {min: 0.10, max: 0.20}      # along the axis = the cylinder's length
+    tissue_length_m: {min: 0.13, max: 0.15}     # across the axis, far edge to far edge
+    tissue_thickness_m: {min: 0.014, max: 0.016}
+    yaw_deg: {min: -30.0, max: 30.0}            # the cylinder's axis from world x
+    offset_x_m: {min: -0.01, max: 0.01}
+    offset_y_m: {min: -0.01, max: 0.01}
+    cylinder_clearance_m: 5.0e-4                # tissue top face to the cylinder at rest
+    hydroelastic_modulus_pa: 1.0e7              # compliant hydroelastic cylinder (needed for contact)
+    hunt_crossley_dissipation_s_m: 5.0
+    friction: 0.3
+    margin_m: 2.0e-4
+    resolution_hint_m: 0.004
+    arms:                                       # PSM remote centres of motion (world)
+      - name: left                              # holds the far edge on the -y side
+        rcm_xyz_m: [0.0, -0.06, 0.19]
+        rcm_rpy_deg: [0.0, 0.0, 0.0]
+      - name: right                             # holds the +y edge
+        rcm_xyz_m: [0.0, 0.06, 0.19]
+        rcm_rpy_deg: [0.0, 0.0, 0.0]
+    coverage_num_axial: 32                      # 32 x 32 = 1024 rays
+    coverage_num_around: 32
+    coverage_middle_fraction: 0.7
+    success_threshold_percentage: 95.0          # collect keeps demos at or above (the paper's rule)
+    step_m: 0.004                               # demonstrator: arc length per control period
+    overlap_deg: 40.0                           #   each edge goes this far past the top (20: 18 of 20 demos >= 95 %)
+    final_clearance_m: 0.003                    #   edge path radius over the tube (+ thickness for the 2nd arm)
+    max_steps: 200
 
-tissue:                        # material and mesh of the layer (sizes come from wrapping)
+tissue:                        # material and mesh of the layer (sizes come from task.wrapping)
   divisions: [6, 12, 2]        # along the axis, across, through: 6 * nx * ny * nz tetrahedra (864)
   youngs_modulus_pa: 3.0e3     # public material: E 3 kPa, Poisson 0.3, 100 kg/m^3
   poisson_ratio: 0.3
@@ -54,7 +54,7 @@ tissue:                        # material and mesh of the layer (sizes come from
   stiffness_damping_s: 0.01
   drape_clearance_m: 5.0e-4    # bottom face above the base at rest
 
-kidney:                        # no kidney here: the base's contact settings are read from this block
+rigid_contact:                 # the base (compliant hydroelastic); tissue friction
   hydroelastic_modulus_pa: 1.0e6 # softer than the kidney scenes' 1e7 and less friction: with the
   hunt_crossley_dissipation_s_m: 5.0
   friction: 0.2                  #   3 kPa, 1.5 cm layer on the base, 1e7 / 0.5 diverged at dt 0.02

@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import yaml
+from defgoal_sys.scenario import dump_scenario_tree, parse_scenario_tree
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 SCENARIO_ENV = "DEFGOAL_SYS_RETRACTION_SCENARIO"
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout-s", type=float, default=900.0, help="limit per pytest run, seconds")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(name)s: %(message)s")
-    tree = yaml.safe_load(args.scenario.read_text())
+    tree = parse_scenario_tree(args.scenario.read_text())
     names = args.mutation or list(MUTATIONS)
     start = time.monotonic()
     _LOGGER.info("baseline: %s on %s", " ".join(args.tests), args.scenario)
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             mutated = copy.deepcopy(tree)
             MUTATIONS[name](mutated)
             path = Path(directory) / f"retraction_{name}.yaml"
-            path.write_text(yaml.safe_dump(mutated, sort_keys=False))
+            path.write_text(dump_scenario_tree(mutated))
             _LOGGER.info("mutation %s: %s", name, path)
             code, failed = run_tests(path, args.tests, args.timeout_s)
             # Exit code 1 = some tests failed; others (collection error, no tests) catch nothing.

@@ -47,8 +47,8 @@ from defgoal_sys.visualization import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-COARSE = {"tissue.divisions": [6, 5, 1], "kidney.resolution": 6}
-COARSE_CLI = ["--set", "tissue.divisions=[6,5,1]", "--set", "kidney.resolution=6"]
+COARSE = {"tissue.divisions": [6, 5, 1], "task.kidney.resolution": 6}
+COARSE_CLI = ["--set", "tissue.divisions=[6,5,1]", "--set", "task.kidney.resolution=6"]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed "
                                     "(bash scripts/setup.sh --test installs Debian's chromium)")

@@ -4,23 +4,33 @@ import textwrap
 
 import pytest
 
-from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides, project_point
+from defgoal_sys.scenario import (
+    TASK_CONFIGS,
+    RetractionTask,
+    ScenarioError,
+    load_scenario,
+    parse_overrides,
+    project_point,
+    scenario_to_yaml,
+)
 from defgoal_sys.tasks.registry import TASK_NAMES, task_info
 from defgoal_sys.tasks.scenes import SCENE_RULES
 
 
 def test_default_retraction_scenario_loads():
     scenario = load_scenario(task="retraction")
-    assert scenario.task == "retraction"
+    assert isinstance(scenario.task, RetractionTask) and scenario.task_name == "retraction"
     assert scenario.discrete_contact_approximation == "sap"
     assert scenario.tissue.divisions == [10, 8, 2]
     assert 0 < scenario.tissue.poisson_ratio < 0.5
-    assert scenario.kidney.length_m.min == pytest.approx(0.10)
+    assert scenario.task.kidney.length_m.min == pytest.approx(0.10)
 
 
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_every_registered_task_has_a_scenario_and_scene_rules(task):
-    assert load_scenario(task=task).task == task and task in SCENE_RULES
+    scenario = load_scenario(task=task)
+    assert scenario.task_name == task and task in SCENE_RULES
+    assert task in [kind.name for kind in TASK_CONFIGS]
     assert task_info(task).num_arms in (1, 2)
     assert task_info(task).shares_policy_with in (None, *TASK_NAMES)
 
@@ -36,7 +46,7 @@ def test_an_unregistered_task_is_refused_with_the_list():
 @pytest.mark.parametrize(
     ("overrides", "key", "fragment"),
     [
-        ({"kidney.length_m": {"min": -0.1, "max": 0.12}}, "kidney.length_m.min", "positive"),
+        ({"task.kidney.length_m": {"min": -0.1, "max": 0.12}}, "task.kidney.length_m.min", "positive"),
         ({"tissue.width_m": {"min": 0.12, "max": 0.10}}, "tissue.width_m", "min <= max"),
         ({"tissue.poisson_ratio": 0.5}, "tissue.poisson_ratio", "[0, 0.5)"),
         ({"tissue.poisson_ratio": 0.7}, "tissue.poisson_ratio", "[0, 0.5)"),
@@ -63,7 +73,7 @@ def test_invalid_values_name_key_value_and_expectation(overrides, key, fragment)
 def test_unknown_key_is_rejected(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text(textwrap.dedent("""
-        task: retraction
+        task: !RetractionTask {}
         tissue:
           youngs_modulus_pa: 3.0e4
           stiffnes: 2
@@ -89,7 +99,7 @@ def test_overrides_parse_yaml_values():
     assert parsed == {"tissue.divisions": [4, 3, 1], "time_step_s": 0.01, "task": "retraction"}
     with pytest.raises(ScenarioError, match="key=value"):
         parse_overrides(["tissue.divisions"])
-    scenario = load_scenario(task="retraction", overrides=parsed)
+    scenario = load_scenario(task="retraction", overrides={key: parsed[key] for key in ("tissue.divisions", "time_step_s")})
     assert scenario.tissue.divisions == [4, 3, 1]
     assert scenario.time_step_s == 0.01
 
@@ -100,3 +110,23 @@ def test_default_camera_sees_the_kidney_centre():
     pixel, depth = project_point(camera, [0.0, 0.0, 0.01])
     assert depth > 0
     assert 0 <= pixel[0] < camera.width and 0 <= pixel[1] < camera.height
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_the_task_block_is_a_tagged_union_that_round_trips(task, tmp_path):
+    scenario = load_scenario(task=task)
+    path = tmp_path / "round_trip.yaml"
+    path.write_text(scenario_to_yaml(scenario))
+    assert load_scenario(path) == scenario
+
+
+def test_a_task_block_of_another_kind_or_an_old_flat_file_is_refused(tmp_path):
+    path = tmp_path / "flat.yaml"
+    path.write_text("task: retraction\n")
+    with pytest.raises(ScenarioError, match=r"'task' = 'retraction': expected a task block tagged with its kind"):
+        load_scenario(path)
+    path.write_text("task: !FoldingTask {}\n")
+    with pytest.raises(ScenarioError, match="FoldingTask"):
+        load_scenario(path)
+    with pytest.raises(ScenarioError, match=r"hand_scene.*unknown"):
+        load_scenario(task="retraction", overrides={"task.hand_scene.gap_m": {"min": 0.0, "max": 0.01}})

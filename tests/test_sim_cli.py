@@ -16,7 +16,7 @@ import pytest
 from defgoal_sys.sim import CHECKPOINT_DIR, main, shipped_checkpoints_exist
 
 REPO = Path(__file__).resolve().parents[1]
-COARSE_CLI = ["--set", "tissue.divisions=[6,5,1]", "--set", "kidney.resolution=6"]
+COARSE_CLI = ["--set", "tissue.divisions=[6,5,1]", "--set", "task.kidney.resolution=6"]
 CLOUDS = ("initial.npy", "context.npy", "final.npy")
 # A goal away from any real shape: 200 points in a 3 cm blob 5 cm above the scene's origin.
 SYNTHETIC_GOAL = (np.array([0.0, 0.0, 0.05]) + 0.03 * np.random.default_rng(0).standard_normal((200, 3))

@@ -38,7 +38,7 @@ from defgoal_sys.episode import (
     run_scripted_wrapping,
     scripted_status_fn,
 )
-from defgoal_sys.scenario import Scenario, load_scenario, scenario_to_yaml
+from defgoal_sys.scenario import Scenario, WrappingTask, load_scenario, scenario_to_yaml
 from defgoal_sys.tasks.retraction import (
     farthest_point_from_plane,
     random_servo_waypoints,
@@ -77,7 +77,7 @@ def run_hand_retraction_demonstration(
 
 
 def retraction_demonstration_record(scenario: Scenario, seed: int) -> DemoRecord:
-    """The scripted demonstrator's record of one scene of ``scenario.task``.
+    """The scripted demonstrator's record of one scene of the scenario's task.
 
     Shared by the kidney and the hand-conditioned retraction (same demonstrator, same
     record layout; the context cloud is the kidney's or the hand's).
@@ -87,7 +87,7 @@ def retraction_demonstration_record(scenario: Scenario, seed: int) -> DemoRecord
         seed: Scene seed.
 
     Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord` of task ``scenario.task``.
+        A :class:`defgoal_sys.data.record.DemoRecord` of task ``scenario.task_name``.
 
     Raises:
         RuntimeError: If the simulation diverged or the final tissue cloud is empty.
@@ -98,7 +98,7 @@ def retraction_demonstration_record(scenario: Scenario, seed: int) -> DemoRecord
         hidden_why="the tissue is hidden from every camera at the end, e.g. behind the robot")
     threshold = scenario.demonstrator.success_threshold_percentage
     return DemoRecord(
-        task=scenario.task, seed=int(seed),
+        task=scenario.task_name, seed=int(seed),
         initial_object_cloud=artifacts.initial_object_cloud,
         context_cloud=artifacts.context_cloud,
         final_object_cloud=artifacts.final_object_cloud,
@@ -158,7 +158,7 @@ def run_servo_demonstration(
     # Any retraction-task scenario: the kidney scene by default, or e.g.
     # diagrams/hand_retraction.yaml for the hand task's servo data.
     scenario = load_scenario(scenario_path, task="retraction", overrides=overrides)
-    if scenario.task == "wrapping":  # diagrams/wrapping.yaml: both arms, random bimanual paths.
+    if isinstance(scenario.task, WrappingTask):  # diagrams/wrapping.yaml: both arms, random bimanual paths.
         return wrapping_servo_record(scenario, seed)
     params = sample_task_params(scenario, seed)
     layout = make_task_layout(scenario, params)
@@ -194,7 +194,7 @@ def run_wrapping_demonstration(
 
     Initial, final and waypoint tissue clouds, the cylinder's partial-view (context) cloud,
     the scene parameters, ``success_percentage`` = the final coverage percentage and
-    ``success`` = coverage >= ``wrapping.success_threshold_percentage``; ``extras`` hold
+    ``success`` = coverage >= ``task.wrapping.success_threshold_percentage``; ``extras`` hold
     each arm's manipulation point and tool-tip path (arm order in
     ``scene_params["arm_names"]``).
 
@@ -213,7 +213,7 @@ def run_wrapping_demonstration(
         final_object_cloud=artifacts.final_object_cloud,
         waypoint_clouds=tuple(artifacts.waypoint_clouds),
         success_percentage=float(result.success_percentage),
-        success=bool(result.success_percentage >= scenario.wrapping.success_threshold_percentage),
+        success=bool(result.success_percentage >= scenario.task.wrapping.success_threshold_percentage),
         scene_params=scene,
         extras={"final_vertices_W": artifacts.final_vertices_W.astype(np.float32),
                 "grasp_points_W": np.array([artifacts.arm_grasp_points_W[name] for name in arm_names], np.float32),
@@ -238,8 +238,8 @@ def run_wrapping_servo_demonstration(
         ValueError: If the scenario is not a wrapping one.
     """
     scenario = load_scenario(scenario_path, task="wrapping", overrides=overrides)
-    if scenario.task != "wrapping":
-        raise ValueError(f"wrapping servo data: expected a wrapping scenario, got task {scenario.task!r}")
+    if not isinstance(scenario.task, WrappingTask):
+        raise ValueError(f"wrapping servo data: expected a wrapping scenario, got task {scenario.task_name!r}")
     return wrapping_servo_record(scenario, seed)
 
 

@@ -75,7 +75,7 @@ import numpy as np
 from tqdm import tqdm
 
 from defgoal_sys.constants import TEST_SEED_OFFSET
-from defgoal_sys.scenario import load_scenario, parse_overrides, scenario_to_yaml
+from defgoal_sys.scenario import WrappingTask, load_scenario, parse_overrides, scenario_to_yaml
 
 LOGGER = logging.getLogger("defgoal_sys.evaluate.retraction")
 CHECKPOINT_DIR = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
@@ -591,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
     args.servo_data = args.servo_data or Path(f"data/{args.task}_servo_train")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(asctime)s %(levelname)s %(message)s")
     from defgoal_sys.data.dataset import DemoDataset
-    from defgoal_sys.episode import run_learned_retraction, run_learned_wrapping
+    from defgoal_sys.episode import run_learned_episode
     from defgoal_sys.nets.deformernet import ServoPipeline
     from defgoal_sys.nets.dense_predictor import GraspPipeline
     from defgoal_sys.nets.pipelines import checkpoint_path
@@ -647,7 +647,6 @@ def main(argv: list[str] | None = None) -> int:
     todo = [pair for pair in plan if pair not in done]
     LOGGER.info("%d episodes done, %d to run (%d variants x %d seeds)", len(done), len(todo), len(variants), len(seeds))
     goal_pipelines = {}
-    run_learned = run_learned_wrapping if args.task == "wrapping" else run_learned_retraction
     for variant, seed in tqdm(todo, desc=f"evaluate {args.task}", unit="episode"):
         record = test.get(seed)
         reference = np.asarray(record.final_object_cloud, np.float32)
@@ -673,7 +672,8 @@ def main(argv: list[str] | None = None) -> int:
                 inputs["servo"] = constant
                 extra["constant_action"] = {"delta_p_W_m": constant.delta_p_W.tolist(),
                                             "delta_R_W": constant.delta_R_W.tolist(), "source": constant.source}
-            result, _, _ = run_learned(scenario, seed, grasp_selector=grasp, reference_goal_W=reference, **inputs)
+            result, _, _ = run_learned_episode(scenario, seed, grasp_selector=grasp, reference_goal_W=reference,
+                                               **inputs)
             row = {"variant": variant, **json.loads(result.to_json()), **extra}
         row["models"] = fingerprints[variant]
         _append(episodes_path, row)
@@ -692,6 +692,6 @@ def main(argv: list[str] | None = None) -> int:
     plot(plot_rows, plot_names, args.out / "final_to_reference_violin.png",
          ylabel="final cloud to demonstrated shape\n(mean nearest-neighbour distance, mm)",
          title=title.replace(" on ", ": distance to the demonstrated shape on ", 1), key=REFERENCE_KEY, ylim=None)
-    command = "wrapping" if args.task == "wrapping" else "retraction"
+    command = "wrapping" if isinstance(scenario.task, WrappingTask) else "retraction"
     print(json.dumps({"evaluate": command, "out": str(args.out), "summary": summary}))
     return 0

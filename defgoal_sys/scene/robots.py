@@ -29,6 +29,7 @@ from pydrake.multibody.tree import Frame, ModelInstanceIndex
 from pydrake.solvers import Solve
 
 from defgoal_sys.constants import ROBOT_NAMES
+from defgoal_sys.scenario import WrappingTask
 from defgoal_sys.scene.baxter import (
     BAXTER_RIGHT_ARM_JOINT_NAMES,
     AddBaxter,
@@ -168,17 +169,17 @@ def AddTaskRobot(plant: MultibodyPlant, scenario) -> TaskRobot:  # pylint: disab
 
 def task_arm_names(scenario) -> list[str]:
     """The names of the scenario's arms, in order: ``[""]`` (one unnamed arm) for the
-    single-arm tasks, the ``wrapping.arms`` names for the wrapping task."""
-    if scenario.task != "wrapping":
+    single-arm tasks, the ``task.wrapping.arms`` names for the wrapping task."""
+    if not isinstance(scenario.task, WrappingTask):
         return [""]
-    return [arm.name for arm in scenario.wrapping.arms]
+    return [arm.name for arm in scenario.task.wrapping.arms]
 
 
 def AddTaskRobots(plant: MultibodyPlant, scenario) -> list[TaskRobot]:  # pylint: disable=invalid-name
     """Adds every robot arm of the scenario's task to a plant that is not finalized.
 
     The single-arm tasks get ``[AddTaskRobot(plant, scenario)]``. The wrapping task gets
-    one PSM per ``scenario.wrapping.arms`` entry, model instance ``psm_<name>`` at that
+    one PSM per ``scenario.task.wrapping.arms`` entry, model instance ``psm_<name>`` at that
     entry's remote centre of motion, with the ``psm`` block's gains and grasp radius.
 
     Args:
@@ -191,9 +192,9 @@ def AddTaskRobots(plant: MultibodyPlant, scenario) -> list[TaskRobot]:  # pylint
     Raises:
         ValueError: If the wrapping task names a robot other than ``psm``.
     """
-    if scenario.task != "wrapping":
+    if not isinstance(scenario.task, WrappingTask):
         return [AddTaskRobot(plant, scenario)]
     if scenario.robot != "psm":
         raise ValueError(f"scenario.robot: the wrapping task expects 'psm' (two dVRK PSMs), got {scenario.robot!r}")
     return [_add_psm(plant, scenario.psm, model_name=f"psm_{arm.name}", rcm_xyz_m=arm.rcm_xyz_m,
-                     rcm_rpy_deg=arm.rcm_rpy_deg) for arm in scenario.wrapping.arms]
+                     rcm_rpy_deg=arm.rcm_rpy_deg) for arm in scenario.task.wrapping.arms]

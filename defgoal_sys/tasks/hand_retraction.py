@@ -12,8 +12,8 @@ base), a yaw about world z plus an offset.
 space in front of its fingertips cleared. Let ``d`` be the hand's pointing direction in
 the base plane (wrist -> middle MCP, :func:`defgoal_sys.scene.hand.hand_direction_W`) and
 ``p_tip`` its middle fingertip. The **clearance plane** has normal ``d`` and passes through
-``p_tip + c d`` (``c`` = ``hand_scene.clear_depth_m``), pulled back if needed so the anchored
-strip lies beyond it by ``hand_scene.anchor_margin_m`` (the anchored tissue cannot move).
+``p_tip + c d`` (``c`` = ``task.hand_scene.clear_depth_m``), pulled back if needed so the anchored
+strip lies beyond it by ``task.hand_scene.anchor_margin_m`` (the anchored tissue cannot move).
 The tissue is retracted until every tissue point lies beyond that plane (the flap is
 turned back over its anchored edge, away from the hand). So the hand's lateral position,
 heading and distance all change the goal: which part of the free edge is grasped (the point
@@ -96,7 +96,7 @@ def sample_hand_retraction_params(scenario: Scenario, seed: int) -> HandRetracti
         The parameters.
     """
     rng = np.random.default_rng([int(seed), _SEED_TAG])
-    h = scenario.hand_scene
+    h = scenario.task.hand_scene
     t = scenario.tissue
     length = h.tissue_length_m.sample(rng)
     size = (length, t.width_m.sample(rng), t.thickness_m.sample(rng))
@@ -200,7 +200,7 @@ def make_hand_retraction_layout(scenario: Scenario, params: HandRetractionParams
     tip_W = hand_keypoints_W(params.hand_shape, params.hand_pose, X_W_palm)["middle_tip"]
     direction_W = hand_direction_W(params.hand_shape, X_W_palm)
     anchored = vertices_W[(mesh_T.vertices[:, 1] <= -0.5 * width + t.anchor_width_m + 1e-9)]
-    h = scenario.hand_scene
+    h = scenario.task.hand_scene
     plane_point = clearance_plane(tip_W, direction_W, anchored, clear_depth_m=h.clear_depth_m,
                                   anchor_margin_m=h.anchor_margin_m)
     return HandRetractionLayout(

@@ -1,7 +1,8 @@
 """The tasks, listed once: their names and the facts other packages need about each.
 
-A task's name is ``scenario.task``, the ``<task>`` of the service keys, the prefix of its
-checkpoint files and the task argument of the command lines. Its scene rules
+A task's name is ``scenario.task_name`` (the name of its scenario's task block, e.g.
+``!RetractionTask``), the ``<task>`` of the service keys, the prefix of its checkpoint
+files and the task argument of the command lines. Its scene rules
 (parameters, layout, demonstrator waypoints, success metric) are in its own module
 (:mod:`~defgoal_sys.tasks.retraction`, :mod:`~defgoal_sys.tasks.hand_retraction`,
 :mod:`~defgoal_sys.tasks.wrapping`), picked by name in :mod:`defgoal_sys.tasks.scenes`;

@@ -75,7 +75,7 @@ def sample_retraction_params(scenario: Scenario, seed: int) -> RetractionParams:
         The parameters.
     """
     rng = np.random.default_rng([int(seed), 20240611])
-    k = scenario.kidney
+    k = scenario.task.kidney
     length, width, thickness = k.length_m.sample(rng), k.width_m.sample(rng), k.thickness_m.sample(rng)
     # Hilum depth, bend and surface detail from the kidney model's own distribution,
     # scaled to the scenario's size ranges.
@@ -172,8 +172,8 @@ def make_retraction_layout(scenario: Scenario, params: RetractionParams) -> Retr
     Returns:
         The layout.
     """
-    kidney_mesh = make_kidney_mesh(params.kidney, resolution=scenario.kidney.resolution)
-    z_k = 0.5 * params.kidney.thickness_m - scenario.kidney.embed_fraction * params.kidney.thickness_m
+    kidney_mesh = make_kidney_mesh(params.kidney, resolution=scenario.task.kidney.resolution)
+    z_k = 0.5 * params.kidney.thickness_m - scenario.task.kidney.embed_fraction * params.kidney.thickness_m
     X_WK = RigidTransform(RollPitchYaw(0.0, 0.0, params.kidney_yaw_rad),
                           [params.kidney_xy_m[0], params.kidney_xy_m[1], z_k])
     length, width, thickness = params.tissue_size_m

@@ -6,7 +6,7 @@ demonstrator and the success metric; they differ in what is sampled, where the t
 lies and what the contextual object is (kidney or hand). The tissue wrapping
 (:mod:`defgoal_sys.tasks.wrapping`) has its own layout (a cylinder, two arms) and metric
 (coverage). Every task of :data:`defgoal_sys.tasks.registry.TASK_NAMES` has an entry in
-:data:`SCENE_RULES`, picked by ``scenario.task``.
+:data:`SCENE_RULES`, picked by the scenario's task name.
 """
 
 from __future__ import annotations
@@ -118,14 +118,14 @@ SCENE_RULES: dict[str, SceneRules] = {
 
 
 def scene_rules(scenario: Scenario) -> SceneRules:
-    """The scene rules of ``scenario.task``.
+    """The scene rules of the scenario's task.
 
     Raises:
         ValueError: If the task is not one of :data:`defgoal_sys.tasks.registry.TASK_NAMES`.
     """
-    if scenario.task not in SCENE_RULES:
-        raise ValueError(f"scenario.task: expected one of {TASK_NAMES}, got {scenario.task!r}")
-    return SCENE_RULES[scenario.task]
+    if scenario.task_name not in SCENE_RULES:
+        raise ValueError(f"scenario.task: expected one of {TASK_NAMES}, got {scenario.task_name!r}")
+    return SCENE_RULES[scenario.task_name]
 
 
 def sample_task_params(scenario: Scenario, seed: int):

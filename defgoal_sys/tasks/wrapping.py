@@ -84,7 +84,7 @@ def sample_wrapping_params(scenario: Scenario, seed: int) -> WrappingParams:
         The parameters.
     """
     rng = np.random.default_rng([int(seed), _SEED_TAG])
-    w = scenario.wrapping
+    w = scenario.task.wrapping
     radius = w.cylinder_radius_m.sample(rng)
     size = (w.tissue_width_m.sample(rng), w.tissue_length_m.sample(rng), w.tissue_thickness_m.sample(rng))
     return WrappingParams(seed=int(seed), cylinder_radius_m=radius, tissue_size_m=size,
@@ -137,7 +137,7 @@ def make_wrapping_layout(scenario: Scenario, params: WrappingParams) -> Wrapping
     R_WS = X_WS.rotation().matrix()
     vertices_W = mesh_S.vertices @ R_WS.T + X_WS.translation()
     radius = params.cylinder_radius_m
-    z_axis = t.drape_clearance_m + thickness + scenario.wrapping.cylinder_clearance_m + radius
+    z_axis = t.drape_clearance_m + thickness + scenario.task.wrapping.cylinder_clearance_m + radius
     # z_C along x_S: a rotation of +90 deg about y_S takes z to x.
     X_SC = RigidTransform(RotationMatrix.MakeYRotation(0.5 * math.pi), [0.0, 0.0, z_axis])
     X_WC = X_WS @ X_SC
@@ -165,7 +165,7 @@ def wrapping_coverage(vertices_W: np.ndarray, layout: WrappingLayout, scenario: 
     Returns:
         Percentage in [0, 100].
     """
-    w = scenario.wrapping
+    w = scenario.task.wrapping
     return coverage_percentage(vertices_W, layout.surface_triangles, X_WC=layout.X_WC,
                                radius_m=layout.cylinder_radius_m, length_m=layout.cylinder_length_m,
                                num_axial=w.coverage_num_axial, num_around=w.coverage_num_around,
@@ -242,7 +242,7 @@ def wrapping_waypoints(layout: WrappingLayout, scenario: Scenario, grasp_points_
     Returns:
         (2, K, 3) waypoints, world frame, each starting at its grasp point.
     """
-    w = scenario.wrapping
+    w = scenario.task.wrapping
     thickness = float(np.ptp(layout.tissue_mesh_W.vertices @ layout.X_WS.rotation().matrix()[:, 2]))
     end = 0.5 * math.pi + math.radians(w.overlap_deg)
     paths = []
@@ -278,7 +278,7 @@ def random_wrapping_waypoints(layout: WrappingLayout, scenario: Scenario, grasp_
     Returns:
         (2, K, 3) waypoints, world frame, each starting at its grasp point.
     """
-    w = scenario.wrapping
+    w = scenario.task.wrapping
     grasp_points_W = np.asarray(grasp_points_W, float)
     thickness = float(np.ptp(layout.tissue_mesh_W.vertices @ layout.X_WS.rotation().matrix()[:, 2]))
     end = 0.5 * math.pi + math.radians(w.overlap_deg)

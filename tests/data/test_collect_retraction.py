@@ -13,7 +13,7 @@ from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.data.demonstrations import run_retraction_demonstration
 from tests.data.collect_helpers import REPO_ROOT, cli_env, summary_of
 
-COARSE = {"tissue.divisions": [4, 3, 1], "kidney.resolution": 4}
+COARSE = {"tissue.divisions": [4, 3, 1], "task.kidney.resolution": 4}
 # Wall-clock measurements inside the episode summary differ between runs of one seed.
 _TIMING_KEYS = {"build_time_s", "sim_wall_time_s", "wall_time_s"}
 
@@ -27,7 +27,7 @@ def test_collect_two_real_retraction_demos(tmp_path: Path) -> None:
     out = tmp_path / "retraction"
     command = [sys.executable, "-m", "defgoal_sys.collect", "retraction", "--demos", "2",
                "--workers", "2", "--out", str(out), "--no-progress",
-               "--set", "tissue.divisions=[4, 3, 1]", "--set", "kidney.resolution=4"]
+               "--set", "tissue.divisions=[4, 3, 1]", "--set", "task.kidney.resolution=4"]
     result = subprocess.run(command, cwd=REPO_ROOT, env=cli_env(), capture_output=True,
                             text=True, timeout=300, check=False)
     assert result.returncode == 0, result.stderr[-4000:]

@@ -15,7 +15,7 @@ import pytest
 from defgoal_sys.evaluation.closed_loop import CHECKPOINT_DIR, _read_done, main, variant_fingerprints
 from tests.train_eval_data import write_goal_dataset
 
-COARSE = ["--set", "tissue.divisions=[6,5,1]", "--set", "kidney.resolution=6", "--set", "servo.max_steps=3"]
+COARSE = ["--set", "tissue.divisions=[6,5,1]", "--set", "task.kidney.resolution=6", "--set", "servo.max_steps=3"]
 TEST_SEED = 1_000_000
 
 

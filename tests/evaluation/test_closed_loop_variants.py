@@ -32,7 +32,7 @@ from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.constant_action import LABEL_MEAN_TRANSLATION_KEY, ConstantActionPolicy
 from tests.train_eval_data import write_goal_dataset, write_servo_dataset
 
-COARSE = ["--set", "tissue.divisions=[6,5,1]", "--set", "kidney.resolution=6", "--set", "servo.max_steps=3"]
+COARSE = ["--set", "tissue.divisions=[6,5,1]", "--set", "task.kidney.resolution=6", "--set", "servo.max_steps=3"]
 TEST_SEEDS = [1_000_000, 1_000_001]
 SIMULATED = ["oracle", "mean_goal", "nearest_demo", "wrong_context", "constant_push"]
 

@@ -22,20 +22,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from pydrake.multibody.fem import MaterialModel
 from pydrake.systems.analysis import Simulator
 
 from defgoal_sys.diagram import AddScriptedDemonstrator, MakeTaskDiagram, hold_plan
 from defgoal_sys.episode import tissue_vertices
-from defgoal_sys.scenario import DIAGRAMS_DIR, load_scenario
+from defgoal_sys.scenario import DIAGRAMS_DIR, load_scenario, parse_scenario_tree
 from defgoal_sys.station import InitializeStation
 from defgoal_sys.tasks.retraction import make_retraction_layout, sample_retraction_params
 
 SCENARIO_ENV = "DEFGOAL_SYS_RETRACTION_SCENARIO"
 SEED = 1
 SIM_TIME_S = 1.0
-COARSE_HANGING = {"tissue.divisions": [6, 5, 1], "kidney.resolution": 6, "contact": False}
+COARSE_HANGING = {"tissue.divisions": [6, 5, 1], "task.kidney.resolution": 6, "contact": False}
 MATERIAL_MODELS = {
     "linear_corotated": MaterialModel.kLinearCorotated,
     "corotated": MaterialModel.kCorotated,
@@ -78,7 +77,7 @@ def scenario_path() -> Path:
 @pytest.fixture(scope="module")
 def file_tissue(scenario_path) -> dict:
     """The ``tissue`` block as written in the scenario file (read without the loader)."""
-    return yaml.safe_load(scenario_path.read_text())["tissue"]
+    return parse_scenario_tree(scenario_path.read_text())["tissue"]
 
 
 def _simulate(scenario_path: Path, overrides: dict, mesh_dir: Path) -> LayerRun:
@@ -145,7 +144,7 @@ def test_built_plant_uses_the_scenario_material(runs, file_tissue):
 
 def test_built_plant_uses_the_scenario_gravity(runs, scenario_path):
     """The plant's gravity field is the file's ``gravity_m_s2``."""
-    gravity = yaml.safe_load(scenario_path.read_text())["gravity_m_s2"]
+    gravity = parse_scenario_tree(scenario_path.read_text())["gravity_m_s2"]
     np.testing.assert_array_equal(runs("hanging").task.station.plant.gravity_field().gravity_vector(), gravity)
 
 

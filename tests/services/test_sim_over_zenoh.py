@@ -45,7 +45,7 @@ def service_endpoint():
 def test_sim_runs_the_loop_with_goals_and_actions_from_the_services(service_endpoint):
     command = [sys.executable, "-m", "defgoal_sys.sim", "retraction", "--policy", "zenoh", "--seed", "2",
                "--zenoh-connect", service_endpoint, "--json", "--no-progress",
-               "--set", "tissue.divisions=[6,5,1]", "--set", "kidney.resolution=6", "--set", "servo.max_steps=3"]
+               "--set", "tissue.divisions=[6,5,1]", "--set", "task.kidney.resolution=6", "--set", "servo.max_steps=3"]
     start = time.monotonic()
     completed = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
     assert completed.returncode == 0, completed.stderr[-3000:]

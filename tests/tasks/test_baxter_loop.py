@@ -17,7 +17,7 @@ from defgoal_sys.scene.baxter import BAXTER_JOINT_NAMES, BAXTER_LEFT_ARM_JOINT_N
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 from defgoal_sys.tasks.retraction import sample_retraction_params
 
-BAXTER_COARSE = {"tissue.divisions": [6, 5, 1], "kidney.resolution": 6, "robot": "baxter"}
+BAXTER_COARSE = {"tissue.divisions": [6, 5, 1], "task.kidney.resolution": 6, "robot": "baxter"}
 
 
 def _baxter_limits() -> tuple[np.ndarray, np.ndarray]:

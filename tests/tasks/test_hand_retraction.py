@@ -30,8 +30,8 @@ COARSE = {"tissue.divisions": [6, 5, 1]}
 
 
 def _fixed(yaw_deg: float, lateral: float) -> dict:
-    return {**COARSE, "hand_scene.yaw_deg": {"min": yaw_deg, "max": yaw_deg},
-            "hand_scene.lateral_fraction": {"min": lateral, "max": lateral},
+    return {**COARSE, "task.hand_scene.yaw_deg": {"min": yaw_deg, "max": yaw_deg},
+            "task.hand_scene.lateral_fraction": {"min": lateral, "max": lateral},
             "tissue.yaw_deg": {"min": 0.0, "max": 0.0}}
 
 
@@ -75,10 +75,10 @@ def test_clearance_plane_follows_the_hand():
         # The plane is at most clear_depth_m in front of the fingertip, and the anchored
         # strip (which cannot move) lies beyond it by the margin.
         depth = (layout.plane_point_W - tip) @ direction
-        assert depth <= scenario.hand_scene.clear_depth_m + 1e-9
+        assert depth <= scenario.task.hand_scene.clear_depth_m + 1e-9
         anchored = _local(layout.tissue_mesh_W.vertices, layout)[:, 1] <= -0.5 * params.tissue_size_m[1] + 0.01 + 1e-9
         beyond = (layout.tissue_mesh_W.vertices[anchored] - layout.plane_point_W) @ direction
-        assert beyond.min() >= scenario.hand_scene.anchor_margin_m - 1e-9
+        assert beyond.min() >= scenario.task.hand_scene.anchor_margin_m - 1e-9
         # Before retraction part of the flap is in front of the hand (the task is not done).
         assert success_percentage(layout.tissue_mesh_W.vertices, layout) < 99.0
         # The fingertip lies beyond the free edge by the sampled gap (flat-pose target).
@@ -121,9 +121,9 @@ def test_demonstration_record_has_the_hand_as_context():
 
 def test_bad_hand_scene_values_are_rejected():
     with pytest.raises(ScenarioError, match="hand_scene.curl.max"):
-        load_scenario(task="hand_retraction", overrides={"hand_scene.curl": {"min": 0.0, "max": 1.5}})
+        load_scenario(task="hand_retraction", overrides={"task.hand_scene.curl": {"min": 0.0, "max": 1.5}})
     with pytest.raises(ScenarioError, match="hand_scene.clear_depth_m"):
-        load_scenario(task="hand_retraction", overrides={"hand_scene.clear_depth_m": -0.01})
+        load_scenario(task="hand_retraction", overrides={"task.hand_scene.clear_depth_m": -0.01})
 
 
 @pytest.mark.skipif(not shipped_checkpoints_exist("hand_retraction", CHECKPOINT_DIR),

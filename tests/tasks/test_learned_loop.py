@@ -1,4 +1,4 @@
-"""The learned closed loop (GoalPredictor -> GraspSelector -> ShapeServo -> diff IK) in Drake."""
+"""The learned closed loop (goal and grasp planned, then ShapeServo -> diff IK) in Drake."""
 
 import dataclasses
 
@@ -13,7 +13,7 @@ from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.psm import PSM_JOINT_LIMITS, PSM_JOINT_NAMES
 from defgoal_sys.sim import CHECKPOINT_DIR, shipped_checkpoints_exist
 
-COARSE = {"tissue.divisions": [6, 5, 1], "kidney.resolution": 6}
+COARSE = {"tissue.divisions": [6, 5, 1], "task.kidney.resolution": 6}
 
 
 def _limits():

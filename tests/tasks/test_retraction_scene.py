@@ -14,7 +14,7 @@ from defgoal_sys.scene.mesh_io import boundary_triangles
 from defgoal_sys.station import InitializeStation
 from defgoal_sys.tasks.retraction import sample_retraction_params, success_percentage
 
-COARSE = {"tissue.divisions": [6, 5, 1], "kidney.resolution": 6}
+COARSE = {"tissue.divisions": [6, 5, 1], "task.kidney.resolution": 6}
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +142,7 @@ def test_divergence_is_reported_not_raised():
 
 def test_cli_json_line_and_bad_scenario():
     command = [sys.executable, "-m", "defgoal_sys.sim", "retraction", "--policy", "scripted", "--seed", "7",
-               "--json", "--no-progress", "--set", "tissue.divisions=[6,5,1]", "--set", "kidney.resolution=6"]
+               "--json", "--no-progress", "--set", "tissue.divisions=[6,5,1]", "--set", "task.kidney.resolution=6"]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
     assert completed.returncode == 0, completed.stderr[-2000:]
     result = json.loads(completed.stdout.strip().splitlines()[-1])

@@ -44,7 +44,7 @@ def _local(points_W: np.ndarray, X: RigidTransform) -> np.ndarray:
 
 
 def test_parameter_sampling_is_deterministic_per_seed_and_within_ranges(coarse_scenario):
-    w = coarse_scenario.wrapping
+    w = coarse_scenario.task.wrapping
     seen = set()
     for seed in range(20):
         params = sample_wrapping_params(coarse_scenario, seed)
@@ -153,11 +153,11 @@ def test_gravity_switch_and_scenario_errors(tmp_path):
     np.testing.assert_array_equal(gravity_vector(on), [0.0, 0.0, -9.81])
     assert "wrapping:" in scenario_to_yaml(on) and "wrapping:" not in scenario_to_yaml(load_scenario())
     with pytest.raises(ScenarioError, match=r"wrapping.cylinder_radius_m.min' = 0.0: expected a positive"):
-        load_scenario(task="wrapping", overrides={"wrapping.cylinder_radius_m": {"min": 0.0, "max": 0.01}})
+        load_scenario(task="wrapping", overrides={"task.wrapping.cylinder_radius_m": {"min": 0.0, "max": 0.01}})
     with pytest.raises(ScenarioError, match=r"wrapping.tissue_length_m.min' = 0.05: expected > 4 x"):
-        load_scenario(task="wrapping", overrides={"wrapping.tissue_length_m": {"min": 0.05, "max": 0.15}})
+        load_scenario(task="wrapping", overrides={"task.wrapping.tissue_length_m": {"min": 0.05, "max": 0.15}})
     with pytest.raises(ScenarioError, match=r"wrapping.arms\[\*\].name' = \['left'\]: expected two arms"):
-        load_scenario(task="wrapping", overrides={"wrapping.arms": [{"name": "left"}]})
+        load_scenario(task="wrapping", overrides={"task.wrapping.arms": [{"name": "left"}]})
     with pytest.raises(ScenarioError, match=r"'robot' = 'baxter': expected 'psm' for the wrapping task"):
         load_scenario(task="wrapping", overrides={"robot": "baxter"})
 
@@ -236,7 +236,7 @@ def test_collect_keeps_covered_demos_and_logs_rejected_ones(tmp_path):
     strict = tmp_path / "strict"
     command = [sys.executable, "-m", "defgoal_sys.collect", "wrapping", "--demos", "1", "--out", str(strict),
                "--no-progress", "--set", "tissue.divisions=[4, 8, 1]", "--set",
-               "wrapping.success_threshold_percentage=100.0", "--set", "wrapping.max_steps=4", "--max-attempts", "1"]
+               "task.wrapping.success_threshold_percentage=100.0", "--set", "task.wrapping.max_steps=4", "--max-attempts", "1"]
     result = subprocess.run(command, cwd=REPO_ROOT, env=cli_env(), capture_output=True, text=True, timeout=300)
     assert result.returncode == 3, result.stderr[-4000:]
     rejected = read_jsonl(strict / REJECTED_LOG)

@@ -19,7 +19,7 @@ def flat_coverage(scenario: Scenario, seed: int) -> float:
 
 def reference_coverage(vertices_W: np.ndarray, layout: WrappingLayout, scenario: Scenario) -> float:
     """Coverage (%) of the tissue at ``vertices_W``, one Python loop per ray and triangle."""
-    w = scenario.wrapping
+    w = scenario.task.wrapping
     return coverage_percentage_reference(
         vertices_W, layout.surface_triangles, X_WC=layout.X_WC, radius_m=layout.cylinder_radius_m,
         length_m=layout.cylinder_length_m, num_axial=w.coverage_num_axial, num_around=w.coverage_num_around,
