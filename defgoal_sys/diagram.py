@@ -47,13 +47,11 @@ class TaskDiagram:
             ``X_WE_desired[_<arm>]``.
         station: The :class:`defgoal_sys.station.Station`.
         policy: The system writing ``X_WE_desired[_<arm>]`` and ``status``.
-        meshcat: The Meshcat instance, if visualised.
     """
 
     diagram: Diagram
     station: Station
     policy: LeafSystem
-    meshcat: Meshcat | None = None
 
 
 def hold_plan(station: Station) -> DemonstratorPlan:
@@ -181,4 +179,4 @@ def MakeTaskDiagram(scenario: Scenario, layout, *, mesh_dir: Path, grasp_points_
         builder.ExportOutput(policy.GetOutputPort(arm.pose_command_name), arm.pose_command_name)
     diagram = builder.Build()
     diagram.set_name(f"{scenario.task_name}_diagram")
-    return TaskDiagram(diagram=diagram, station=station, policy=policy, meshcat=meshcat)
+    return TaskDiagram(diagram=diagram, station=station, policy=policy)

@@ -127,10 +127,6 @@ class ScriptedDemonstrator(LeafSystem):
         discrete_state.get_mutable_vector(self._state_index).SetFromVector([step, done, success, overshoot])
         return EventStatus.Succeeded()
 
-    def CalcDesiredPose(self, context, output) -> None:
-        """Writes the current waypoint's pose (the first arm's)."""
-        self._calc_arm_pose(context, output, 0)
-
     def _calc_arm_pose(self, context, output, arm: int) -> None:
         step = int(context.get_discrete_state(self._state_index).value()[_STEP])
         step = min(step, self.num_waypoints - 1)
