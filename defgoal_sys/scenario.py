@@ -648,6 +648,10 @@ _TASK_EXPECTATION = (
     "'task: !RetractionTask {kidney: {resolution: 8}}'")
 
 
+# Each task's own block, by its key inside the task block.
+_TASK_BLOCKS = {"kidney": RetractionTask, "hand_scene": HandRetractionTask, "wrapping": WrappingTask}
+
+
 class _TaggedMapping(dict):
     """A YAML mapping with its tag (``!WrappingTask``), kept through overrides."""
 
@@ -694,6 +698,10 @@ def _load_typed(tree: dict, origin: str) -> Scenario:
     task = tree.get("task", None)
     if "task" in tree and not isinstance(task, dict):  # An untagged mapping is the first kind's.
         _fail("task", task, _TASK_EXPECTATION)
+    for key, kind in _TASK_BLOCKS.items():
+        if key in tree:
+            _fail(key, "...", f"the block under its task, 'task: !{kind.__name__} {{{key}: ...}}' "
+                  f"(overrides: task.{key}.KEY=VALUE)")
     try:
         return yaml_load_typed(schema=Scenario, data=dump_scenario_tree(tree))
     except (RuntimeError, TypeError, ValueError, AssertionError) as error:

@@ -128,5 +128,7 @@ def test_a_task_block_of_another_kind_or_an_old_flat_file_is_refused(tmp_path):
     path.write_text("task: !FoldingTask {}\n")
     with pytest.raises(ScenarioError, match="FoldingTask"):
         load_scenario(path)
+    with pytest.raises(ScenarioError, match=r"'kidney' = '...': expected the block under its task, 'task: !RetractionTask"):
+        load_scenario(task="retraction", overrides={"kidney.resolution": 6})
     with pytest.raises(ScenarioError, match=r"hand_scene.*unknown"):
         load_scenario(task="retraction", overrides={"task.hand_scene.gap_m": {"min": 0.0, "max": 0.01}})
