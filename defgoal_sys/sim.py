@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from defgoal_sys.scenario import ScenarioError, load_scenario, parse_overrides
+from defgoal_sys.scenario import HandRetractionTask, ScenarioError, WrappingTask, load_scenario, parse_overrides
 from defgoal_sys.tasks.registry import TASK_NAMES
 
 LOGGER = logging.getLogger("defgoal_sys.sim")
@@ -33,8 +33,6 @@ POLICIES = ("learned", "scripted", "zenoh")
 GOAL_KEYWORDS = ("predicted", "oracle")
 # ``--save-clouds`` file names (each (N, 3) float32, world metres).
 CLOUD_FILES = {"initial": "initial.npy", "context": "context.npy", "final": "final.npy", "goal": "goal.npy"}
-# Tasks without a learned pipeline yet: only ``--policy scripted`` runs.
-SCRIPTED_ONLY_TASKS: tuple[str, ...] = ()
 # Tasks whose default policy is the learned one even without checkpoints (a missing
 # checkpoint is an error, not a silent fall-back to the demonstrator).
 LEARNED_DEFAULT_TASKS = ("wrapping",)
@@ -216,13 +214,13 @@ def _run(args, scenario, policy: str, meshcat, progress, goal_file_W: np.ndarray
     """Runs the episode -> ``(result, artifacts)``; ``goal_file_W``: the ``--goal PATH`` cloud or None."""
     from defgoal_sys.episode import run_learned_retraction, run_scripted_retraction
 
-    if args.task == "wrapping":
+    if isinstance(scenario.task, WrappingTask):
         return _run_wrapping(args, scenario, policy, meshcat, progress, goal_file_W)
     if policy == "scripted":
         return run_scripted_retraction(scenario, args.seed, meshcat=meshcat, progress=progress)[:2]
     oracle, reference = goal_file_W, None
     # The hand task's success is measured against the demonstrated goal of the scene.
-    if args.goal == "oracle" or args.task == "hand_retraction":
+    if args.goal == "oracle" or isinstance(scenario.task, HandRetractionTask):
         LOGGER.info("running the demonstrator on seed %d first (its final shape: %s)", args.seed,
                     "the oracle goal" if args.goal == "oracle" else "the demonstrated goal")
         reference = run_scripted_retraction(scenario, args.seed)[1].final_object_cloud
@@ -322,11 +320,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.record is not None and args.record.suffix.lower() not in (".html", ".htm"):
         print(f"error: --record expects a FILE.html path, got {str(args.record)!r}", file=sys.stderr)
         return 2
-    if args.task in SCRIPTED_ONLY_TASKS and args.policy != "scripted":
-        print(f"error: task {args.task!r}: the learned policy (DefGoalNet + DeformerNet) for this task does not "
-              f"exist yet; got --policy {args.policy or '(default: learned)'}, expected --policy scripted",
-              file=sys.stderr)
-        return 2
     try:
         goal_file_W = load_goal_file(args.goal)
         prepare_clouds_dir(args.save_clouds)
@@ -374,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
             return 2
         result.extra["clouds_dir"] = str(args.save_clouds)
-    if args.task == "wrapping":
+    if isinstance(scenario.task, WrappingTask):
         LOGGER.info("seed %d: coverage %.1f%%, %s, sim %.2f s in %.2f s wall", result.seed,
                     result.success_percentage, result.reason, result.sim_time_s, result.wall_time_s)
     else:

@@ -30,21 +30,26 @@ import json
 import numpy as np
 
 from defgoal_sys.data.record import DemoRecord
-from defgoal_sys.diagram import MakeRetractionDiagram, MakeWrappingDiagram
 from defgoal_sys.episode import (
+    make_scripted_diagram,
     path_status_fn,
     run_random_action_episode,
     run_scripted_retraction,
     run_scripted_wrapping,
     scripted_status_fn,
 )
-from defgoal_sys.scenario import Scenario, load_scenario, scenario_to_yaml
+from defgoal_sys.scenario import Scenario, WrappingTask, load_scenario, scenario_to_yaml
 from defgoal_sys.tasks.retraction import (
     farthest_point_from_plane,
     random_servo_waypoints,
     top_surface_vertices,
 )
-from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
+from defgoal_sys.tasks.scenes import (
+    WALK_WHOLE_PATH_PERCENTAGE,
+    DemonstratorPlan,
+    make_task_layout,
+    sample_task_params,
+)
 from defgoal_sys.tasks.wrapping import make_wrapping_layout, random_wrapping_waypoints, sample_wrapping_params
 
 
@@ -72,7 +77,7 @@ def run_hand_retraction_demonstration(
 
 
 def retraction_demonstration_record(scenario: Scenario, seed: int) -> DemoRecord:
-    """The scripted demonstrator's record of one scene of ``scenario.task``.
+    """The scripted demonstrator's record of one scene of the scenario's task.
 
     Shared by the kidney and the hand-conditioned retraction (same demonstrator, same
     record layout; the context cloud is the kidney's or the hand's).
@@ -82,7 +87,7 @@ def retraction_demonstration_record(scenario: Scenario, seed: int) -> DemoRecord
         seed: Scene seed.
 
     Returns:
-        A :class:`defgoal_sys.data.record.DemoRecord` of task ``scenario.task``.
+        A :class:`defgoal_sys.data.record.DemoRecord` of task ``scenario.task_name``.
 
     Raises:
         RuntimeError: If the simulation diverged or the final tissue cloud is empty.
@@ -93,7 +98,7 @@ def retraction_demonstration_record(scenario: Scenario, seed: int) -> DemoRecord
         hidden_why="the tissue is hidden from every camera at the end, e.g. behind the robot")
     threshold = scenario.demonstrator.success_threshold_percentage
     return DemoRecord(
-        task=scenario.task, seed=int(seed),
+        task=scenario.task_name, seed=int(seed),
         initial_object_cloud=artifacts.initial_object_cloud,
         context_cloud=artifacts.context_cloud,
         final_object_cloud=artifacts.final_object_cloud,
@@ -153,7 +158,7 @@ def run_servo_demonstration(
     # Any retraction-task scenario: the kidney scene by default, or e.g.
     # diagrams/hand_retraction.yaml for the hand task's servo data.
     scenario = load_scenario(scenario_path, task="retraction", overrides=overrides)
-    if scenario.task == "wrapping":  # diagrams/wrapping.yaml: both arms, random bimanual paths.
+    if isinstance(scenario.task, WrappingTask):  # diagrams/wrapping.yaml: both arms, random bimanual paths.
         return wrapping_servo_record(scenario, seed)
     params = sample_task_params(scenario, seed)
     layout = make_task_layout(scenario, params)
@@ -163,9 +168,10 @@ def run_servo_demonstration(
     demo = scenario.demonstrator
     waypoints = random_servo_waypoints(layout, p_grasp, rng, step_m=demo.step_m, max_steps=demo.max_steps,
                                        drift_m=demo.servo_drift_m, lift_m=demo.servo_lift_m)
+    plan = DemonstratorPlan(grasp_points_W=np.asarray(p_grasp, float)[None], waypoints_W=np.asarray(waypoints)[None],
+                            success_threshold_percentage=WALK_WHOLE_PATH_PERCENTAGE)
     _, result, artifacts, keep = run_random_action_episode(
-        lambda workdir: MakeRetractionDiagram(scenario, params, mesh_dir=workdir, grasp_point_W=p_grasp,
-                                              demonstrator_waypoints_W=waypoints),
+        lambda workdir: make_scripted_diagram(scenario, layout, plan, mesh_dir=workdir),
         seed=seed, num_waypoints=len(waypoints), control_period_s=demo.control_period_s,
         status_fn_of=scripted_status_fn)
     clouds = [artifacts.waypoint_clouds[index] for index in keep]
@@ -188,7 +194,7 @@ def run_wrapping_demonstration(
 
     Initial, final and waypoint tissue clouds, the cylinder's partial-view (context) cloud,
     the scene parameters, ``success_percentage`` = the final coverage percentage and
-    ``success`` = coverage >= ``wrapping.success_threshold_percentage``; ``extras`` hold
+    ``success`` = coverage >= ``task.wrapping.success_threshold_percentage``; ``extras`` hold
     each arm's manipulation point and tool-tip path (arm order in
     ``scene_params["arm_names"]``).
 
@@ -207,7 +213,7 @@ def run_wrapping_demonstration(
         final_object_cloud=artifacts.final_object_cloud,
         waypoint_clouds=tuple(artifacts.waypoint_clouds),
         success_percentage=float(result.success_percentage),
-        success=bool(result.success_percentage >= scenario.wrapping.success_threshold_percentage),
+        success=bool(result.success_percentage >= scenario.task.wrapping.success_threshold_percentage),
         scene_params=scene,
         extras={"final_vertices_W": artifacts.final_vertices_W.astype(np.float32),
                 "grasp_points_W": np.array([artifacts.arm_grasp_points_W[name] for name in arm_names], np.float32),
@@ -232,8 +238,8 @@ def run_wrapping_servo_demonstration(
         ValueError: If the scenario is not a wrapping one.
     """
     scenario = load_scenario(scenario_path, task="wrapping", overrides=overrides)
-    if scenario.task != "wrapping":
-        raise ValueError(f"wrapping servo data: expected a wrapping scenario, got task {scenario.task!r}")
+    if not isinstance(scenario.task, WrappingTask):
+        raise ValueError(f"wrapping servo data: expected a wrapping scenario, got task {scenario.task_name!r}")
     return wrapping_servo_record(scenario, seed)
 
 
@@ -244,13 +250,15 @@ def wrapping_servo_record(scenario: Scenario, seed: int) -> DemoRecord:
     rng = np.random.default_rng([int(seed), 7002])
     waypoints = random_wrapping_waypoints(layout, scenario, layout.edge_grasp_points_W, rng)
     demo = scenario.demonstrator
+    plan = DemonstratorPlan(grasp_points_W=np.asarray(layout.edge_grasp_points_W, float), waypoints_W=waypoints,
+                            success_threshold_percentage=WALK_WHOLE_PATH_PERCENTAGE)
     task, result, artifacts, keep = run_random_action_episode(
-        lambda workdir: MakeWrappingDiagram(scenario, params, mesh_dir=workdir, waypoints_W=waypoints),
+        lambda workdir: make_scripted_diagram(scenario, layout, plan, mesh_dir=workdir),
         seed=seed, num_waypoints=waypoints.shape[1], control_period_s=demo.control_period_s,
         status_fn_of=path_status_fn)
     clouds = [artifacts.waypoint_clouds[index] for index in keep]
     poses = artifacts.arm_recorded_tool_poses_W[keep]
-    arm_names = [arm.name for arm in task.arms]
+    arm_names = [arm.name for arm in task.station.arms]
     return DemoRecord(
         task="servo", seed=int(seed),
         initial_object_cloud=artifacts.initial_object_cloud, context_cloud=artifacts.context_cloud,
@@ -258,5 +266,5 @@ def wrapping_servo_record(scenario: Scenario, seed: int) -> DemoRecord:
         success_percentage=float(result.success_percentage), success=True,
         scene_params={**params.to_dict(), "n_tetrahedra": result.n_tetrahedra, "arm_names": arm_names},
         extras={"recorded_tool_poses_W": poses.astype(np.float32),
-                "grasp_points_W": np.array([arm.grasp_point_W for arm in task.arms], np.float32),
+                "grasp_points_W": np.array([arm.grasp_point_W for arm in task.station.arms], np.float32),
                 "final_vertices_W": artifacts.final_vertices_W.astype(np.float32)})

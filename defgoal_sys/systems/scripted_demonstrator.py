@@ -94,6 +94,11 @@ class ScriptedDemonstrator(LeafSystem):
                                                 update=self.UpdateStep)
 
     @property
+    def waypoints_W(self) -> np.ndarray:
+        """(A, K, 3) the arms' paths, world frame, metres (A = 1 without ``arm_names``)."""
+        return self._paths.copy()
+
+    @property
     def num_waypoints(self) -> int:
         """Number of waypoints (the step budget)."""
         return self._waypoints.shape[0]
@@ -121,10 +126,6 @@ class ScriptedDemonstrator(LeafSystem):
                 overshoot += 1.0 if reached else 0.0
         discrete_state.get_mutable_vector(self._state_index).SetFromVector([step, done, success, overshoot])
         return EventStatus.Succeeded()
-
-    def CalcDesiredPose(self, context, output) -> None:
-        """Writes the current waypoint's pose (the first arm's)."""
-        self._calc_arm_pose(context, output, 0)
 
     def _calc_arm_pose(self, context, output, arm: int) -> None:
         step = int(context.get_discrete_state(self._state_index).value()[_STEP])
