@@ -80,5 +80,6 @@ demonstrator:
 
 servo:                         # the learned bimanual loop (other keys: ServoConfig defaults)
   max_step_m: 0.004            # per arm and 0.1 s period; at 0.01 m, 1 of 6 oracle episodes diverged
-  keep_out: false              # true: keep the tool tips out of the tube fitted to the context cloud
+  keep_out: true               # keep the tool tips out of the tube fitted to the context cloud (off: 1 of 4
+                               #   validation episodes diverged, the tool dragging the layer into the tube)
   keep_out_clearance_m: 0.003
