@@ -9,10 +9,9 @@ normalisation excluded). The options:
 * ``reference``: the batched torch implementation
   (:func:`defgoal_sys.nets.pointconv.reference_inference`), what training runs;
 * ``torch_fast``: the per-sample torch fast path, compiled kernels off;
-* ``compiled_native``: the fast path with the C kernels built with ``-march=native``
-  (as they were built on first use before the install-time build);
-* ``compiled_fixed``: the same C kernels built with fixed ISA flags (``x86-64-v3``: AVX2 +
-  FMA, what the install-time build selects on an AVX2 CPU);
+* ``compiled``: the fast path with the C kernels of :mod:`defgoal_sys.nets.native`, the
+  library of the fixed ISA level this CPU loads (built at install time; the ``what:
+  machine`` line names it as ``kernel_variant``);
 * ``onnxruntime``: the reference model's feature graph exported to ONNX
   (``torch.onnx.export``) and run by ONNX Runtime (one thread), the geometry (FPS by
   ``fpsample``, kNN, densities) computed by the torch fast path per call; only when
@@ -36,7 +35,7 @@ import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -49,25 +48,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from defgoalnet import load_pipeline, raw_scene  # noqa: E402  (a sibling benchmark module)
 
 from defgoal_sys.constants import CLOUD_SIZE  # noqa: E402
-
-FIXED_FLAGS = ("-O3", "-march=x86-64-v3", "-fPIC", "-shared")
-NATIVE_FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared")
-
-
-@contextlib.contextmanager
-def compiled_kernels(flags: tuple[str, ...]) -> Iterator[None]:
-    """Loads the C kernels built with ``flags`` for the duration of the block."""
-    saved = native.FLAGS
-    native.FLAGS = flags
-    native._library.cache_clear()  # noqa: SLF001  (the benchmark swaps builds in one process)
-    try:
-        if not native.available():
-            raise RuntimeError(f"the C kernels did not build with {flags}")
-        yield
-    finally:
-        native.FLAGS = saved
-        native._library.cache_clear()  # noqa: SLF001
-
 
 def _flat(geometries: list[LayerGeometry]) -> list[torch.Tensor]:
     tensors = []
@@ -147,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--untrained", action="store_true", help="random weights even if a checkpoint ships")
     args = parser.parse_args(argv)
+    if not native.available():
+        parser.error("the compiled kernels are not built (scripts/setup.sh builds them)")
     torch.set_num_threads(args.threads)
     print(json.dumps({"bench": "inference_options", "what": "machine", **native.cpu_description(),
                       "torch": torch.__version__, "threads": args.threads}), flush=True)
@@ -164,8 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     options: dict[str, Callable[[], np.ndarray]] = {
         "reference": net(lambda: reference_inference(model)),
         "torch_fast": net(lambda: native_kernels(model, False)),
-        "compiled_native": net(lambda: compiled_kernels(NATIVE_FLAGS)),
-        "compiled_fixed": net(lambda: compiled_kernels(FIXED_FLAGS)),
+        "compiled": net(lambda: native_kernels(model, True)),
     }
     with tempfile.TemporaryDirectory() as workdir:
         onnx = onnxruntime_option(model, current, context, Path(workdir))

@@ -61,8 +61,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
   .venv/bin/python -m pip install -q -e ".${extras}"
   echo "$digest" > "$stamp"
 fi
-# 4. The compiled PointConv kernels (cached per source and CPU; the networks fall back to
-#    their torch code, with a warning, if this fails).
+# 4. The compiled PointConv kernels, one library per fixed ISA level (x86-64-v3, x86-64-v4;
+#    the loader picks the CPU's at run time and never compiles). If this fails the networks
+#    keep their torch code, with a warning.
 if ! .venv/bin/python -m defgoal_sys.nets.native >/dev/null; then
   log "warning: building the PointConv kernels failed; inference uses the slower torch path"
 fi

@@ -24,9 +24,9 @@ from defgoal_sys.nets.layers import materialise_and_initialise, meta_constructio
 from defgoal_sys.nets.pointconv import (
     PointConvEncoder,
     PointConvSetAbstraction,
-    inverse_kernel_density,
     native_kernels,
 )
+from defgoal_sys.ops.kernel_density import inverse_kernel_density
 from defgoal_sys.ops.farthest_point_sample import _fps_batched_numpy
 from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
@@ -64,11 +64,31 @@ def _native_weights(layer: PointConvSetAbstraction, relative: torch.Tensor, dens
 
 
 def test_kernels_build_on_this_machine():
-    assert native.available(), "the C kernels did not build (is a C compiler installed? see scripts/setup.sh)"
+    assert native.available(), "the C kernels are not built (scripts/setup.sh builds them with the system C compiler)"
     assert native.compiled_lanes() == native.cpu_description()["native_lanes"]
-    path = native.build()
-    assert path.exists() and path.parent == native.cache_dir()
-    assert native.build() == path  # cached: same file, not rebuilt
+    paths = native.build()
+    assert [path.name.split("_")[2] for path in paths] == list(native.VARIANTS)
+    assert native.library_path(native.cpu_variant()) in paths
+    assert all(path.exists() and path.parent == native.cache_dir() for path in paths)
+    modified = [path.stat().st_mtime_ns for path in paths]
+    assert native.build() == paths  # cached: the same files, not rebuilt
+    assert [path.stat().st_mtime_ns for path in paths] == modified
+
+
+def test_kernels_are_built_with_fixed_isa_flags_only():
+    for variant in native.VARIANTS:
+        flags = native.variant_flags(variant)
+        assert f"-march={variant}" in flags and not any("native" in flag for flag in flags)
+
+
+def test_loader_never_compiles(tmp_path):
+    # An empty cache: the kernels are unavailable and nothing is built at run time.
+    code = "import json\nfrom defgoal_sys.nets import native\nprint(json.dumps(native.available()))\n"
+    result = _run(code, DEFGOAL_SYS_NATIVE_CACHE=str(tmp_path / "cache"))
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1]) is False
+    assert "not built" in result.stderr and "using the torch path" in result.stderr
+    assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())
 
 
 @pytest.mark.parametrize("length", [16, 4096, 16384])
@@ -487,12 +507,22 @@ def test_failed_build_reports_the_compiler_and_falls_back(tmp_path):
     assert "using the torch path" in result.stderr
 
 
+def test_kernel_variant_follows_the_cpu_flags():
+    flags = set(native._cpu_flags().split())
+    expected = ("x86-64-v4" if {"avx512f", "avx512bw", "avx512dq", "avx512vl"} <= flags
+                else "x86-64-v3" if {"avx2", "fma"} <= flags else None)
+    assert native.cpu_variant() == expected
+
+
 def test_kernels_built_with_the_other_lane_count_pass_the_same_checks(tmp_path):
     # The variant this CPU does not pick, forced: 16 float lanes on AVX2 machines (GCC
     # emulates the wide vectors there), 8 on AVX-512 ones (the generic partition and sort
     # instead of the AVX-512 compress and rank code), so both are checked wherever the suite runs.
     other = "8" if native.compiled_lanes() == 16 else "16"
     environment = {**os.environ, native.LANES_VARIABLE: other, "DEFGOAL_SYS_NATIVE_CACHE": str(tmp_path / "cache")}
+    built = subprocess.run([sys.executable, "-m", "defgoal_sys.nets.native"], capture_output=True, text=True,
+                           cwd=REPO, env=environment, timeout=300, check=False)  # the install step
+    assert built.returncode == 0, built.stderr
     checks = ("match_torch or full_sort or numpy_loop or bit_identical or ties or same_with_and_without or accurate"
               " or member_order or match_the or parameter_updates or bit_identical_to_forward_levels")
     result = subprocess.run(

@@ -1,4 +1,4 @@
-"""Compiled PointConv inner loops (``pointconv_kernels.c``), built on first use and cached.
+"""Compiled PointConv inner loops (``pointconv_kernels.c``), built at install time.
 
 The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls six fused entry points
 through ``ctypes`` when they are available, and its torch/NumPy implementation otherwise.
@@ -36,17 +36,20 @@ the path: the closed form costs less):
 * :func:`group_geometry` -- each group's coordinates relative to its centroid and its
   densities over the group maximum (bit-identical to the torch code).
 
-Build: the C file is compiled with the system C compiler (``$CC``, else ``cc``) as
-``-O3 -march=native -mprefer-vector-width=512 -fPIC -shared`` into a cache directory
+Build: at install time (``scripts/setup.sh`` runs ``python -m defgoal_sys.nets.native``)
+the C file is compiled with the system C compiler (``$CC``, else ``cc``) once per fixed ISA
+level of :data:`VARIANTS` (``-O3 -march=x86-64-v4 -mprefer-vector-width=512`` and
+``-O3 -march=x86-64-v3``, never ``-march=native``), so the code, and the float results, do
+not depend on the host that built it. The libraries go to a cache directory
 (``$DEFGOAL_SYS_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/defgoal_sys/native``, else
-``~/.cache/defgoal_sys/native``). The file name carries a digest of the source, the flags,
-the compiler version and the CPU's feature flags, so a changed source or machine builds
-anew; the library is written to a temporary name and renamed, so concurrent processes never
-load a half-written file. Nothing is downloaded. ``scripts/setup.sh`` builds it once
-(``python -m defgoal_sys.nets.native``); a process that finds no compiler logs one warning
-and keeps the torch path. ``DEFGOAL_SYS_NATIVE=0`` turns the kernels off;
-``DEFGOAL_SYS_NATIVE_LANES=8|16`` forces the C code's vector width (the tests build the
-16-lane variant on AVX2 CPUs too).
+``~/.cache/defgoal_sys/native``), named by variant and by a digest of the source and the
+flags; each is written to a temporary name and renamed, so concurrent processes never load
+a half-written file. At run time the loader picks the best variant the CPU supports
+(:func:`cpu_variant`, from ``/proc/cpuinfo``) and only loads it: nothing is compiled or
+downloaded then. A process that finds no built library for its CPU (or a CPU below
+x86-64-v3) logs one warning and keeps the torch path. ``DEFGOAL_SYS_NATIVE=0`` turns the
+kernels off; ``DEFGOAL_SYS_NATIVE_LANES=8|16`` forces the C code's vector width in the
+libraries built and loaded (the tests build the 16-lane code on AVX2 CPUs too).
 
 The kernels take contiguous CPU buffers of one cloud and check sizes; callers (the fast
 path) have validated values (no NaN) already. They compute what the torch path computes,
@@ -73,9 +76,19 @@ import torch
 LOGGER = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("pointconv_kernels.c")
-FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-fPIC", "-shared")
+COMMON_FLAGS = ("-O3", "-fPIC", "-shared")
+# The fixed ISA levels the kernels are built for (x86-64 micro-architecture levels), best
+# first, each with its compiler flags and the CPU flags (``/proc/cpuinfo``) it needs; the
+# loader picks the first the CPU supports. A CPU below x86-64-v3, or another
+# architecture, keeps the torch path.
+_V3_CPU_FLAGS = frozenset({"avx", "avx2", "bmi1", "bmi2", "f16c", "fma", "abm", "movbe", "xsave"})
+VARIANTS: dict[str, tuple[tuple[str, ...], frozenset[str]]] = {
+    "x86-64-v4": (("-march=x86-64-v4", "-mprefer-vector-width=512"),
+                  _V3_CPU_FLAGS | {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"}),
+    "x86-64-v3": (("-march=x86-64-v3",), _V3_CPU_FLAGS),
+}
 ENABLE_VARIABLE = "DEFGOAL_SYS_NATIVE"
-# Forces the C code's vector width (8 or 16 float lanes) instead of the CPU's (tests).
+# Forces the C code's vector width (8 or 16 float lanes) instead of the variant's (tests).
 LANES_VARIABLE = "DEFGOAL_SYS_NATIVE_LANES"
 CACHE_VARIABLE = "DEFGOAL_SYS_NATIVE_CACHE"
 # Sizes the C code supports (see pointconv_kernels.c). LANES is the multiple the callers
@@ -119,10 +132,23 @@ def _forced_lanes() -> int | None:
     return int(value)
 
 
-def _flags() -> tuple[str, ...]:
-    """The compiler flags: :data:`FLAGS`, plus the forced lane count if one is set."""
+def _is_x86_64() -> bool:
+    return platform.machine().lower() in ("x86_64", "amd64")
+
+
+def cpu_variant() -> str | None:
+    """The best :data:`VARIANTS` entry this CPU runs, or ``None`` (the torch path)."""
+    if not _is_x86_64():
+        return None
+    flags = set(_cpu_flags().split())
+    return next((name for name, (_, needed) in VARIANTS.items() if needed <= flags), None)
+
+
+def variant_flags(variant: str) -> tuple[str, ...]:
+    """The compiler flags of ``variant``, plus the forced lane count if one is set."""
     lanes = _forced_lanes()
-    return FLAGS if lanes is None else (*FLAGS, f"-DPOINTCONV_LANES={lanes}")
+    flags = (*COMMON_FLAGS, *VARIANTS[variant][0])
+    return flags if lanes is None else (*flags, f"-DPOINTCONV_LANES={lanes}")
 
 
 def cache_dir() -> Path:
@@ -133,41 +159,52 @@ def cache_dir() -> Path:
     return base / "defgoal_sys" / "native"
 
 
-def library_path(compiler: str) -> Path:
-    """Where the library for this source, compiler and CPU lives in :func:`cache_dir`."""
-    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=False).stdout
+def library_path(variant: str) -> Path:
+    """Where the library of ``variant`` built from this source lives in :func:`cache_dir`."""
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(_flags()).encode(), version.encode(), _cpu_flags().encode()):
+    for part in (SOURCE.read_bytes(), " ".join(variant_flags(variant)).encode()):
         digest.update(part)
         digest.update(b"\0")
-    return cache_dir() / f"pointconv_kernels_{digest.hexdigest()[:16]}.so"
+    return cache_dir() / f"pointconv_kernels_{variant}_{digest.hexdigest()[:16]}.so"
 
 
-def build(force: bool = False) -> Path:
-    """Compiles the kernels into the cache (if not there yet) and returns the library path.
+def build(force: bool = False) -> list[Path]:
+    """Compiles every variant into the cache (those not there yet); returns their paths.
+
+    Run at install time (``scripts/setup.sh``, ``python -m defgoal_sys.nets.native``);
+    the loader never compiles.
 
     Args:
-        force: Rebuild even if the cached library exists.
+        force: Rebuild even where the cached library exists.
 
     Raises:
-        NativeKernelError: No C compiler, or the compiler failed (its output is included).
+        NativeKernelError: Not an x86-64 machine, no C compiler, or the compiler failed
+            (its output is included).
     """
+    if not _is_x86_64():
+        raise NativeKernelError(f"the kernels are built for x86-64 only, not {platform.machine()}")
     compiler = _compiler()
     if compiler is None:
         raise NativeKernelError(f"no C compiler found (tried ${{CC}} or 'cc' on PATH) to build {SOURCE.name}")
-    target = library_path(compiler)
+    return [_build_variant(compiler, variant, force) for variant in VARIANTS]
+
+
+def _build_variant(compiler: str, variant: str, force: bool) -> Path:
+    """Compiles one variant (unless cached) into :func:`library_path` (see :func:`build`)."""
+    target = library_path(variant)
     if target.exists() and not force:
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
         temporary = Path(scratch) / target.name
         result = subprocess.run(
-            [compiler, *_flags(), "-o", str(temporary), str(SOURCE), "-lm"],
+            [compiler, *variant_flags(variant), "-o", str(temporary), str(SOURCE), "-lm"],
             capture_output=True, text=True, check=False,
         )
         if result.returncode != 0:
             raise NativeKernelError(
-                f"building {SOURCE.name} failed ({compiler}, exit {result.returncode}):\n{result.stderr.strip()}"
+                f"building {SOURCE.name} ({variant}) failed ({compiler}, exit {result.returncode}):\n"
+                f"{result.stderr.strip()}"
             )
         os.replace(temporary, target)
     LOGGER.info("built %s", target)
@@ -188,9 +225,22 @@ def _library() -> ctypes.CDLL | None:
     if os.environ.get(ENABLE_VARIABLE, "1") == "0":
         LOGGER.info("compiled PointConv kernels disabled by %s=0", ENABLE_VARIABLE)
         return None
+    variant = cpu_variant()
+    if variant is None:
+        LOGGER.info("no compiled PointConv kernels for this CPU (%s), using the torch path", platform.machine())
+        return None
     try:
-        library = ctypes.CDLL(str(build()))
-    except (NativeKernelError, OSError) as error:
+        path = library_path(variant)
+    except NativeKernelError as error:
+        LOGGER.warning("compiled PointConv kernels unavailable, using the torch path: %s", error)
+        return None
+    if not path.exists():
+        LOGGER.warning("compiled PointConv kernels not built (no %s; scripts/setup.sh or "
+                       "python -m defgoal_sys.nets.native builds them), using the torch path", path)
+        return None
+    try:
+        library = ctypes.CDLL(str(path))
+    except OSError as error:
         LOGGER.warning("compiled PointConv kernels unavailable, using the torch path: %s", error)
         return None
     library.vector_lanes.argtypes = []
@@ -247,8 +297,8 @@ def cpu_description() -> dict[str, object]:
 
     Returns:
         ``{"cpu_model": str, "vector_isa": "avx512" | "avx2" | "other", "native_lanes": 16 | 8}``
-        (``native_lanes`` is what the C code compiles to with ``-march=native`` here, or
-        what ``$DEFGOAL_SYS_NATIVE_LANES`` forces).
+        (``native_lanes`` is what the C code compiles to in the variant this CPU loads,
+        :func:`cpu_variant`, or what ``$DEFGOAL_SYS_NATIVE_LANES`` forces).
     """
     model = _cpuinfo_value("model name") or platform.processor() or "unknown"
     flags = set(_cpu_flags().split())
@@ -258,8 +308,8 @@ def cpu_description() -> dict[str, object]:
     except NativeKernelError:
         lanes = None
     if lanes is None:
-        lanes = 16 if isa == "avx512" else 8
-    return {"cpu_model": model, "vector_isa": isa, "native_lanes": lanes}
+        lanes = 16 if cpu_variant() == "x86-64-v4" else 8
+    return {"cpu_model": model, "vector_isa": isa, "native_lanes": lanes, "kernel_variant": cpu_variant()}
 
 
 def _pointer(tensor: torch.Tensor, dtype: torch.dtype, name: str) -> int:
@@ -490,7 +540,7 @@ def group_statistics(points: torch.Tensor, offsets: torch.Tensor, index: torch.T
 def inverse_density(sq_distances: torch.Tensor, bandwidth: float, out: torch.Tensor | None = None) -> torch.Tensor:
     """``1 / mean_j exp(max(-d_ij / (2 h^2), -80))`` for every row of squared distances.
 
-    The same function as :func:`defgoal_sys.nets.pointconv.inverse_kernel_density` (its
+    The same function as :func:`defgoal_sys.ops.kernel_density.inverse_kernel_density` (its
     clamp included), to a few float32 ulp: the kernel's ``exp`` is a polynomial, not
     libm's.
 
