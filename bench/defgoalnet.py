@@ -89,12 +89,12 @@ from defgoal_sys.nets.defgoalnet import DefGoalNet, DefGoalNetConfig, defgoalnet
 from defgoal_sys.nets import matrix_products, native
 from defgoal_sys.nets.pointconv import (
     WEIGHT_NET_OUT,
-    _inverse_kernel_density_chunked,
     native_kernels,
     reference_inference,
 )
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.nets.synthetic import box_surface_points
+from defgoal_sys.ops.kernel_density import inverse_kernel_density
 from defgoal_sys.ops.knn import smallest_k_indices
 from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
@@ -426,7 +426,7 @@ def bench_native_parts(repeats: int, rng: np.random.Generator, untrained: bool) 
             "combine": (lambda: native.combine(points, shift, index, neighbour_weights, combined), torch_combine),
             "inverse_density": (
                 lambda: native.inverse_density(rows, layer.config.bandwidth),
-                lambda: _inverse_kernel_density_chunked(rows[None], layer.config.bandwidth),
+                lambda: inverse_kernel_density(rows[None], layer.config.bandwidth, blocked=True),
             ),
             "sq_distances": (
                 lambda: native.sq_distances((current_n[0] - current_n[0].mean(dim=0)).contiguous()),

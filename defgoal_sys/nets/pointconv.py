@@ -95,58 +95,18 @@ from defgoal_sys.nets import native
 from defgoal_sys.nets.config import PointConvLayerConfig
 from defgoal_sys.nets.layers import GroupNorm1, LinearNormReLU, PointwiseMLP, mlp_stack
 from defgoal_sys.nets.matrix_products import linear_product
-from defgoal_sys.ops.farthest_point_sample import farthest_point_sample, farthest_point_sample_numpy
+from defgoal_sys.ops.farthest_point_sample import farthest_point_sample
+from defgoal_sys.ops.kernel_density import inverse_kernel_density, workspace_entries
 from defgoal_sys.ops.knn import smallest_k_indices
 from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 WEIGHT_NET_HIDDEN = (8, 8)
 WEIGHT_NET_OUT = 16
 DENSITY_NET_HIDDEN = (16, 8)
-# exp() arguments are clamped here: exp(-80) ~ 1.8e-35 is still a normal float32, and
-# denormal results (exp below ~-87) are over 30x slower on x86 CPUs.
-_MIN_EXP_ARGUMENT = -80.0
 # Entries of one chunk of per-neighbour activations in the inference path (1 MiB float32).
 _CHUNK_ENTRIES = 1 << 18
 # The same for the per-sample fast path (see PointConvSetAbstraction._forward_fast).
 _FAST_CHUNK_ENTRIES = 1 << 18
-# Entries per block of rows in the chunked density helper (512 KiB float32).
-_GEOMETRY_CHUNK_ENTRIES = 1 << 17
-
-
-def inverse_kernel_density(sq_distances: torch.Tensor, bandwidth: float) -> torch.Tensor:
-    """Inverse Gaussian kernel density at every point (unnormalised kernel).
-
-    Args:
-        sq_distances: ``(B, N, N)`` squared pairwise distances of the cloud.
-        bandwidth: Kernel bandwidth ``h`` (units of the coordinates).
-
-    Returns:
-        ``(B, N)`` values ``1 / mean_j exp(-|x_i - x_j|^2 / (2 h^2))``, in ``[1, N]``.
-    """
-    exponent = (sq_distances * (-0.5 / (bandwidth * bandwidth))).clamp_min_(_MIN_EXP_ARGUMENT)
-    return exponent.exp_().mean(-1).reciprocal()
-
-
-def _inverse_kernel_density_chunked(sq_distances: torch.Tensor, bandwidth: float) -> torch.Tensor:
-    """:func:`inverse_kernel_density` in cache-sized blocks of rows (inference; same values).
-
-    Args:
-        sq_distances: ``(B, N, M)`` squared distances.
-        bandwidth: Kernel bandwidth ``h``.
-
-    Returns:
-        ``(B, N)`` inverse densities.
-    """
-    factor = -0.5 / (bandwidth * bandwidth)
-    batch_size, num_rows, num_columns = sq_distances.shape
-    result = sq_distances.new_empty(batch_size, num_rows)
-    rows = max(1, _GEOMETRY_CHUNK_ENTRIES // max(1, batch_size * num_columns))
-    scratch = _scratch("density_block", (batch_size, min(rows, num_rows), num_columns))
-    for start in range(0, num_rows, rows):
-        stop = min(start + rows, num_rows)
-        block = torch.mul(sq_distances[:, start:stop], factor, out=scratch[:, : stop - start])
-        torch.mean(block.clamp_min_(_MIN_EXP_ARGUMENT).exp_(), -1, out=result[:, start:stop])
-    return result.reciprocal_()
 
 
 def index_rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -165,28 +125,6 @@ def index_rows(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     flat = (index + offsets.view(-1, *([1] * (index.ndim - 1)))).reshape(-1)
     rows = values.reshape(batch_size * num_rows, channels).index_select(0, flat)
     return rows.view(*index.shape, channels)
-
-
-def farthest_point_indices(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
-    """Farthest point sampling of every cloud, starting at index 0 (the layers' centroids).
-
-    On the CPU each cloud goes through the op's NumPy front-end
-    (:func:`~defgoal_sys.ops.farthest_point_sample.farthest_point_sample_numpy`, float32),
-    which picks its kernel by the cloud's own size (compiled FPS for these sizes, several
-    times faster than a batched Python loop); the op's torch front-end would pick by the
-    batch's total size and keep float64, so it serves only accelerator tensors here.
-
-    Args:
-        xyz: ``(B, N, 3)`` coordinates (no gradient needed).
-        npoint: Samples per cloud, ``1 <= npoint <= N``.
-
-    Returns:
-        ``(B, npoint)`` int64 indices on ``xyz.device``.
-    """
-    if xyz.device.type != "cpu":
-        return farthest_point_sample(xyz, npoint)
-    coords = xyz.detach().float().numpy()
-    return torch.from_numpy(np.stack([farthest_point_sample_numpy(c, npoint) for c in coords]))
 
 
 _WORKSPACE = threading.local()
@@ -448,7 +386,7 @@ class PointConvSetAbstraction(nn.Module):
             centroid_index = None
             new_xyz, centroid_rows, next_sq = xyz, sq_distances, sq_distances
             if self.config.npoint < xyz.shape[1]:
-                centroid_index = farthest_point_indices(xyz, self.config.npoint)
+                centroid_index = farthest_point_sample(xyz, self.config.npoint)
                 new_xyz = index_rows(xyz, centroid_index)
                 centroid_rows = index_rows(sq_distances, centroid_index)  # (B, S, N)
                 next_sq = torch.gather(
@@ -487,7 +425,8 @@ class PointConvSetAbstraction(nn.Module):
         kernels the densities come from :func:`~defgoal_sys.nets.native.inverse_density`,
         equal to a few float32 ulp), FPS runs per cloud (the compiled
         :func:`~defgoal_sys.nets.native.farthest_point_sample`, the same indices as the NumPy
-        loop, or else :func:`farthest_point_indices` like the reference path), and the
+        loop, or else :func:`~defgoal_sys.ops.farthest_point_sample.farthest_point_sample`
+        like the reference path), and the
         centroid rows and sub-matrix are gathered into reused buffers (:func:`_scratch`). The
         returned distance matrix is such a buffer, valid until the next fast-path layer of
         that size runs; the encoder only hands it to the next layer.
@@ -518,12 +457,14 @@ class PointConvSetAbstraction(nn.Module):
             if sq_distances is None:
                 buffer = _scratch(distance_buffer or f"sq_{num_points}", (batch_size, num_points, num_points))
                 sq_distances = pairwise_sq_distances(xyz, xyz, blocked=True, out=buffer)
-            inverse_density = _inverse_kernel_density_chunked(sq_distances, self.config.bandwidth)
+            inverse_density = inverse_kernel_density(
+                sq_distances, self.config.bandwidth, blocked=True,
+                workspace=_scratch("density_block", (workspace_entries(*sq_distances.shape),)))
             centroid_index = None
             new_xyz, centroid_rows, next_sq = xyz, sq_distances, sq_distances
             npoint = self.config.npoint
             if npoint < num_points:
-                centroid_index = farthest_point_indices(xyz, npoint)
+                centroid_index = farthest_point_sample(xyz, npoint)
                 new_xyz = index_rows(xyz, centroid_index)
                 centroid_rows = _scratch("centroid_rows", (batch_size, npoint, num_points))
                 # Named by size: never the buffer of this layer's input (npoint < N).

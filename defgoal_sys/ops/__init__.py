@@ -6,6 +6,8 @@ One op per module, each with its shapes and units in its docstring:
   matrix of two clouds (the PointConv layers' geometry);
 * :mod:`~defgoal_sys.ops.farthest_point_sample` -- FPS indices (torch and NumPy
   front-ends, and a faster one whose start point the kernel picks);
+* :mod:`~defgoal_sys.ops.kernel_density` -- each point's inverse Gaussian kernel density
+  from the cloud's squared distances (the PointConv density weighting);
 * :mod:`~defgoal_sys.ops.knn` -- the ``k`` nearest neighbours, their features, and the
   selection of the ``k`` smallest entries every kNN here uses;
 * :mod:`~defgoal_sys.ops.chamfer` -- Chamfer distance (and a NumPy front-end for the
@@ -34,6 +36,7 @@ from defgoal_sys.ops.farthest_point_sample import (
     farthest_point_sample_any_start,
     farthest_point_sample_numpy,
 )
+from defgoal_sys.ops.kernel_density import inverse_kernel_density
 from defgoal_sys.ops.knn import KnnResult, knn_gather, knn_points, smallest_k_indices
 from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
@@ -48,6 +51,7 @@ __all__ = [
     "farthest_point_sample",
     "farthest_point_sample_any_start",
     "farthest_point_sample_numpy",
+    "inverse_kernel_density",
     "knn_gather",
     "knn_points",
     "matched_mean_distance",

@@ -81,6 +81,26 @@ def pairwise_sq_distances_dense(a: torch.Tensor, b: torch.Tensor) -> torch.Tenso
     return ((a[:, :, None, :] - b[:, None, :, :]) ** 2).sum(dim=-1)
 
 
+def inverse_kernel_density_naive(points: np.ndarray, bandwidth: float) -> np.ndarray:
+    """Inverse Gaussian kernel density of every point by a double loop, in float64.
+
+    Args:
+        points: ``(N, 3)`` coordinates.
+        bandwidth: Kernel bandwidth ``h`` (units of the coordinates).
+
+    Returns:
+        ``(N,)`` values ``1 / mean_j exp(-|x_i - x_j|^2 / (2 h^2))`` (no clamp).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    result = np.empty(len(points))
+    for i, point in enumerate(points):
+        total = 0.0
+        for other in points:
+            total += math.exp(-float(np.sum((point - other) ** 2)) / (2.0 * bandwidth * bandwidth))
+        result[i] = len(points) / total
+    return result
+
+
 def smallest_k_indices_naive(values: torch.Tensor, k: int) -> torch.Tensor:
     """Indices of the ``k`` smallest entries along the last dimension, by a full stable sort.
 

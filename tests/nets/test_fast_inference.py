@@ -21,11 +21,9 @@ from defgoal_sys.nets.layers import PointwiseMLP, materialise_and_initialise, me
 from defgoal_sys.nets.pointconv import (
     PointConvEncoder,
     PointConvSetAbstraction,
-    inverse_kernel_density,
     reference_inference,
 )
 from defgoal_sys.nets.synthetic import box_surface_points
-from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "models" / "checkpoints"
 TOLERANCE_M = 1e-5
@@ -59,25 +57,6 @@ def _encoder(layers, in_channels: int = 0, seed: int = 0) -> PointConvEncoder:
     materialise_and_initialise(encoder, seed)
     _randomise_norms(encoder, seed + 1)
     return encoder
-
-
-@pytest.mark.parametrize(
-    ("points", "columns", "batch", "offset"),
-    [(512, 512, 1, 0.0), (1024, 1024, 1, 0.0), (300, 700, 2, 0.0), (257, 257, 3, 100.0)],
-)
-def test_chunked_densities_match(monkeypatch, points, columns, batch, offset):
-    # The blocked distances' bit-identity: tests/ops/test_pairwise_sq_distances.py.
-    first = _cloud(batch, points, seed=1, scale=0.05, offset=offset)
-    second = _cloud(batch, columns, seed=2, scale=0.05, offset=offset)
-    expected = pairwise_sq_distances(first, second)
-    monkeypatch.setattr(pointconv, "_GEOMETRY_CHUNK_ENTRIES", 3000)  # many blocks, the last ragged
-    for bandwidth in (0.1, 0.4):
-        torch.testing.assert_close(
-            pointconv._inverse_kernel_density_chunked(expected, bandwidth),
-            inverse_kernel_density(expected, bandwidth),
-            rtol=1e-6,
-            atol=0,
-        )
 
 
 @pytest.mark.parametrize(

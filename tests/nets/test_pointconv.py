@@ -17,8 +17,8 @@ from defgoal_sys.nets.pointconv import (
     PointConvEncoder,
     PointConvSetAbstraction,
     index_rows,
-    inverse_kernel_density,
 )
+from defgoal_sys.ops.kernel_density import inverse_kernel_density
 from defgoal_sys.ops.pairwise_sq_distances import pairwise_sq_distances
 
 
