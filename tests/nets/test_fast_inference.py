@@ -15,12 +15,14 @@ import pytest
 import torch
 from torch import nn
 
-import defgoal_sys.nets.pointconv as pointconv
+import defgoal_sys.nets.pointconv_fast as pointconv_fast
 from defgoal_sys.nets.config import PointConvLayerConfig, default_encoder_layers
 from defgoal_sys.nets.layers import PointwiseMLP, materialise_and_initialise, meta_construction
+from defgoal_sys.nets import native
 from defgoal_sys.nets.pointconv import (
     PointConvEncoder,
     PointConvSetAbstraction,
+    native_kernels,
     reference_inference,
 )
 from defgoal_sys.nets.synthetic import box_surface_points
@@ -106,7 +108,7 @@ def test_small_net_blocks_match_the_channels_first_mlp(in_width, widths):
         expected = mlp(features)[0]
         hidden = features[0]
         for linear, norm in zip(mlp.linears, mlp.norms, strict=True):
-            hidden = pointconv._linear_group_norm_relu(hidden, linear, norm)
+            hidden = pointconv_fast._linear_group_norm_relu(hidden, linear, norm)
     torch.testing.assert_close(hidden, expected, rtol=1e-5, atol=1e-5)
 
 
@@ -128,7 +130,7 @@ def test_fast_layer_matches_the_reference_layer(monkeypatch, config, in_channels
         with reference_inference(layer):
             expected = layer(xyz, features, geometry)[1]
         fast = layer(xyz, features, geometry)[1]
-        monkeypatch.setattr(pointconv, "_FAST_CHUNK_ENTRIES", 5000)  # many centroid chunks
+        monkeypatch.setattr(pointconv_fast, "_FAST_CHUNK_ENTRIES", 5000)  # many centroid chunks
         chunked = layer(xyz, features, geometry)[1]
     torch.testing.assert_close(fast, expected, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(chunked, expected, rtol=1e-5, atol=1e-5)
@@ -160,6 +162,43 @@ def test_layers_with_deeper_mlps_fall_back_to_the_reference_path():
         with reference_inference(layer):
             expected = layer(xyz, xyz)[1]
     assert torch.equal(fast, expected)
+
+
+def test_one_dispatch_point_names_each_path():
+    config = PointConvLayerConfig(npoint=32, k=16, mlp=(16,), bandwidth=0.2)
+    encoder = _encoder([config, PointConvLayerConfig(npoint=None, k=None, mlp=(32,), bandwidth=0.4, group_all=True)])
+    layer = encoder.layers[0]
+    xyz = _cloud(1, 64, seed=3)
+    assert layer.inference_path(xyz) == "reference"  # autograd on: training's path
+    with torch.inference_mode():
+        assert layer.inference_path(xyz) == ("compiled" if native.available() else "torch")
+        assert layer.inference_path(xyz.double()) == "reference"
+        with native_kernels(encoder, False):
+            assert layer.inference_path(xyz) == "torch"
+            torch_path = encoder(xyz)
+        with reference_inference(encoder):
+            assert layer.inference_path(xyz) == "reference"
+            expected = encoder(xyz)
+        got = encoder(xyz)
+    torch.testing.assert_close(torch_path, expected, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+# The state-dict names of one layer, as the shipped checkpoints store them.
+LAYER_KEYS = {
+    f"{module}.{name}"
+    for module in ("aggregate.linear", "aggregate.norm", "density_net.hidden.linears.0",
+                   "density_net.hidden.linears.1", "density_net.hidden.norms.0", "density_net.hidden.norms.1",
+                   "density_net.out", "first_linear", "first_norm", "weight_net.linears.0", "weight_net.linears.1",
+                   "weight_net.linears.2", "weight_net.norms.0", "weight_net.norms.1", "weight_net.norms.2")
+    for name in ("weight", "bias")
+}
+
+
+def test_the_inference_mixins_add_no_state():
+    encoder = _encoder(default_encoder_layers())
+    assert set(encoder.state_dict()) == {
+        f"layers.{number}.{key}" for number in range(len(encoder.layers)) for key in LAYER_KEYS}
 
 
 # ---- Shipped checkpoints: pipeline outputs in metres ------------------------------------------

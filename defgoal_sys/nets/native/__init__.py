@@ -407,7 +407,7 @@ def mlp_parameters(module: torch.nn.Module, linears: Sequence[torch.nn.Linear],
     """:class:`MlpParameters` of ``module``, cached until one of its parameters changes.
 
     The cache key is every parameter's identity and version counter (optimiser steps and
-    ``load_state_dict`` bump it), as for :func:`defgoal_sys.nets.pointconv._float64_parameters`.
+    ``load_state_dict`` bump it), as for :func:`defgoal_sys.nets.pointconv_fast._float64_parameters`.
     """
     tensors = [p for layer in (*linears, *norms) for p in (layer.weight, layer.bias)]
     key = tuple((id(t), t._version) for t in tensors)
@@ -701,7 +701,7 @@ class LayerParameters:
     updates show at once), copies of the rest (listed in :attr:`copied`, with the density
     net's output bias, held by value). Built from the modules by the caller, which rebuilds
     it when a parameter is replaced or a copied one changes (see
-    ``PointConvSetAbstraction._native_parameters``).
+    ``FastLayerInference._native_parameters``).
 
     Args:
         weight_net: The weight net's ``(linears, norms)`` (3 -> ... -> 16).
