@@ -21,7 +21,8 @@ that way, with ``ratio_p50_vs_fast``; ``servo_max_abs_diff_m`` is the largest di
 between the two paths' translations (metres; the paths see different FPS subsets of the
 same cloud, so it is not zero). The servo lines also carry ``cpu_p50_ms`` (thread CPU
 time, less disturbed by other jobs and by the renderer's threads). The shipped checkpoints are used when present.
-The first line (``what: machine``) names the CPU and its vector extension.
+The first line (``what: machine``) names the CPU and its vector extension, and whether the
+compiled kernels run (``DEFGOAL_SYS_NATIVE=0`` times the fast path on its torch code).
 """
 
 import argparse
@@ -63,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     compare = not args.no_reference
     torch.set_num_threads(args.threads)
     print(json.dumps({"bench": "control_loop", "what": "machine", **native.cpu_description(),
-                      "torch": torch.__version__, "threads": args.threads}), flush=True)
+                      "compiled_kernels": native.available(), "torch": torch.__version__,
+                      "threads": args.threads}), flush=True)
     trained = shipped_checkpoints_exist("retraction") and not args.untrained
     pipelines = load_pipelines("retraction", CHECKPOINT_DIR, untrained=not trained)
     scenario = load_scenario(task="retraction")
