@@ -15,7 +15,9 @@ normalisation excluded). The options:
 * ``onnxruntime``: the reference model's feature graph exported to ONNX
   (``torch.onnx.export``) and run by ONNX Runtime (one thread), the geometry (FPS by
   ``fpsample``, kNN, densities) computed by the torch fast path per call; only when
-  ``onnxruntime`` and ``onnx`` import.
+  ``onnxruntime`` and ``onnx`` import (they are not dependencies of the package: install
+  them beside it, e.g. ``pip install --target DIR onnxruntime onnx`` and ``PYTHONPATH=DIR``,
+  to time this option).
 
 Options are timed in rounds; in each round every option runs ``--block`` calls, in an order
 rotated from round to round, so all see the same load. Each line is JSON: ``p50_ms`` over
