@@ -2,7 +2,7 @@
 not trained on (test-split seeds, from ``TEST_SEED_OFFSET`` on).
 
 DefGoalNet: the recorded goal evaluations in ``results/*goal_eval/`` (100 held-out
-configurations for retraction and wrapping, 5 for the hand task). Their data sets
+configurations for retraction and wrapping, 20 for the hand task). Their data sets
 (``data/``) are not shipped, so the evaluations are read, not rerun: each entry is tied to
 the shipped file by its training seeds and training step, the default checkpoint is
 byte-identical to one evaluated file, and the verdict is recomputed from the per-sample
@@ -98,15 +98,15 @@ def test_recorded_verdicts_match_their_per_sample_values() -> None:
 
 
 def test_shipped_hand_defgoalnet_beats_the_nearest_demo_on_its_held_out_configurations() -> None:
-    """Only 5 test configurations were recorded for the hand task, and there the shipped
-    (100-demo) model does not beat the mean training goal on Chamfer; it beats the nearest
-    demonstration on every metric and the mean goal on EMD."""
+    """On the hand task's 20 test configurations the shipped (100-demo) model beats the
+    nearest demonstration on every metric and the mean training goal on Chamfer (m^2) and
+    EMD, but not on the mean nearest-neighbour distance (5.49 against 5.27 mm median)."""
     summary, values = _evaluation("hand_retraction")
     key = _shipped_default("hand_retraction", summary)
-    _check_held_out(summary, values, key, 5)
+    _check_held_out(summary, values, key, 20)
     lower = _lower_medians(values[key])
     assert all(lower[(metric, "nn_demo")] for metric in METRICS), lower
-    assert lower[("emd_mm", "mean_goal")]
+    assert lower[("emd_mm", "mean_goal")] and lower[("chamfer_m2", "mean_goal")], lower
 
 
 def _held_out_scene(scenario, seed: int, workdir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
