@@ -17,8 +17,10 @@ DONE_SHAPE_REACHED = 2.0
 DONE_STEP_BUDGET = 3.0
 DONE_STALLED = 4.0
 DONE_OVERSHOOT = 5.0
+DONE_OBJECT_NOT_VISIBLE = 6.0
 REASONS = {RUNNING: "running", DONE_SMALL_STEP: "small_step", DONE_SHAPE_REACHED: "shape_reached",
-           DONE_STEP_BUDGET: "step_budget", DONE_STALLED: "stalled", DONE_OVERSHOOT: "overshoot"}
+           DONE_STEP_BUDGET: "step_budget", DONE_STALLED: "stalled", DONE_OVERSHOOT: "overshoot",
+           DONE_OBJECT_NOT_VISIBLE: "object_not_visible"}
 
 
 class ShapeServo(LeafSystem):
@@ -47,7 +49,8 @@ class ShapeServo(LeafSystem):
     ``stall_tolerance_m`` for ``stall_steps`` steps, when it has risen more than
     ``overshoot_tolerance_m`` above the best distance seen after that best had come
     ``overshoot_tolerance_m`` below the first distance (the tool approached the goal shape
-    and went past it), or after ``max_steps``; then it holds the pose, or, with ``return_to_best``,
+    and went past it), or after ``max_steps``, or at once when the object cloud is empty (the object hidden from
+    every camera, reason ``object_not_visible``); then it holds the pose, or, with ``return_to_best``,
     goes back to the measured tool pose at which the goal distance was smallest.
     ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
 
@@ -203,7 +206,9 @@ class ShapeServo(LeafSystem):
                 state.get_mutable_abstract_state(int(best_index)).set_value(RigidTransform(X_WE))
         was_done = bool(done)
         if not done:
-            if error < self._tolerance:
+            if not len(current):
+                done, reason = 1.0, DONE_OBJECT_NOT_VISIBLE
+            elif error < self._tolerance:
                 done, reason = 1.0, DONE_SHAPE_REACHED
             elif self._stall_steps > 0 and steps - best_step >= self._stall_steps:
                 done, reason = 1.0, DONE_STALLED

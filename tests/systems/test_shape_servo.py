@@ -13,7 +13,13 @@ from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
-from defgoal_sys.systems.shape_servo import DONE_OVERSHOOT, DONE_STALLED, REASONS, ShapeServo
+from defgoal_sys.systems.shape_servo import (
+    DONE_OBJECT_NOT_VISIBLE,
+    DONE_OVERSHOOT,
+    DONE_STALLED,
+    REASONS,
+    ShapeServo,
+)
 
 BASE = np.array([[x, y, 0.0] for x in (0.0, 0.5) for y in (0.0, 0.5)], np.float32)  # 0.5 m apart
 GOAL_OFFSET_X = 0.0535
@@ -54,11 +60,11 @@ class AwayThenPush:
         return np.array([[-0.01 if self.calls <= 3 else 0.01, 0.0, 0.0]]), np.eye(3)[None]
 
 
-def _run(policy=None, **options) -> tuple[float, str]:
+def _run(policy=None, world=None, **options) -> tuple[float, str]:
     builder = DiagramBuilder()
     servo = builder.AddSystem(ShapeServo(policy or ConstantPush(), control_period_s=0.1, max_step_m=0.01, small_step_m=0.001,
                                          shape_tolerance_m=0.002, max_steps=30, min_steps=1, **options))
-    world = builder.AddSystem(CarriedCloud())
+    world = builder.AddSystem(world or CarriedCloud())
     builder.Connect(servo.GetOutputPort("X_WE_desired"), world.get_input_port(0))
     builder.Connect(world.GetOutputPort("X_WE_measured"), servo.GetInputPort("X_WE_measured"))
     builder.Connect(world.GetOutputPort("object_cloud_W"), servo.GetInputPort("object_cloud_W"))
@@ -98,6 +104,31 @@ def test_without_return_the_servo_holds_where_it_stopped():
 def test_a_rise_before_any_approach_is_not_an_overshoot():
     x_final, reason = _run(AwayThenPush(), overshoot_tolerance_m=0.004, return_to_best=True)
     assert reason == REASONS[DONE_OVERSHOOT] and x_final == pytest.approx(0.05, abs=1e-9)
+
+
+class HiddenPastX(CarriedCloud):
+    """The carried cloud, hidden from the camera (empty) once the tool is past x = 3 cm."""
+
+    def CalcCloud(self, context, output) -> None:
+        x = self.get_input_port(0).Eval(context).translation()[0]
+        output.set_value(np.zeros((0, 3), np.float32) if x >= 0.03 else
+                         (BASE + [x, 0.0, 0.0]).astype(np.float32))
+
+
+class RefusesEmptyClouds(ConstantPush):
+    """The constant push, raising as DeformerNet's input check does on an empty cloud."""
+
+    def predict(self, current_W, goal_W, p_manip_W):
+        if not len(current_W):
+            raise ValueError("current_W: expected at least 1 point, got 0")
+        return super().predict(current_W, goal_W, p_manip_W)
+
+
+def test_an_object_hidden_from_the_camera_ends_the_servo_without_calling_the_policy():
+    x_final, reason = _run(RefusesEmptyClouds(), world=HiddenPastX())
+    # Steps to x = 1, 2, 3 cm; at 3 cm the cloud is empty: stop there and hold.
+    assert reason == REASONS[DONE_OBJECT_NOT_VISIBLE]
+    assert x_final == pytest.approx(0.03, abs=1e-9)
 
 
 class _PassThrough(LeafSystem):
