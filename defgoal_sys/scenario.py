@@ -23,7 +23,10 @@ from typing import ClassVar
 
 import numpy as np
 import yaml
+from pydrake.common.schema import Transform
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.sensors import CameraConfig, CameraInfo
 
 from defgoal_sys.constants import ROBOT_NAMES
 from defgoal_sys.tasks.registry import TASK_NAMES
@@ -236,17 +239,47 @@ class BaxterConfig:
     park_xyz_m: list[float] = dataclasses.field(default_factory=lambda: [-0.3, 0.0, 0.35])
 
 
-@dataclasses.dataclass
-class CameraConfig:
-    """A depth + label camera looking from ``xyz_m`` at ``target_xyz_m`` (world frame)."""
+# The renderer every scenario camera names (``renderer_name``); the station adds it once.
+RENDERER_NAME = "vtk"
 
-    name: str = "overhead"
-    xyz_m: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.22, 0.30])
-    target_xyz_m: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 0.02])
-    width: int = 320
-    height: int = 240
-    fov_y_deg: float = 50.0
-    depth_range_m: list[float] = dataclasses.field(default_factory=lambda: [0.05, 1.5])
+
+def look_at(xyz_m: Sequence[float], target_xyz_m: Sequence[float]) -> RigidTransform:
+    """Pose X_WC of a camera frame (x right, y down, z forward) at ``xyz_m`` looking at
+    ``target_xyz_m`` (world frame, metres), with world +z (or +y when looking straight
+    down) as the image's up direction.
+
+    Raises:
+        ScenarioError: If the camera sits on its target.
+    """
+    forward = np.asarray(target_xyz_m, float) - np.asarray(xyz_m, float)
+    norm = np.linalg.norm(forward)
+    if norm < 1e-9:
+        _fail("camera target", list(target_xyz_m), "a point away from the camera position")
+    z_axis = forward / norm
+    up = np.array([0.0, 0.0, 1.0]) if abs(z_axis[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
+    x_axis = np.cross(z_axis, up)
+    x_axis /= np.linalg.norm(x_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    return RigidTransform(RotationMatrix(np.column_stack([x_axis, y_axis, z_axis])), np.asarray(xyz_m, float))
+
+
+def aimed_camera(name: str, xyz_m: Sequence[float], target_xyz_m: Sequence[float], *, width: int = 320,
+                 height: int = 240, fov_y_deg: float = 50.0, depth_range_m: Sequence[float] = (0.05, 1.5)) -> CameraConfig:
+    """A Drake ``CameraConfig`` rendering depth and labels, placed by :func:`look_at`.
+
+    The clipping range is half the near depth to twice the far depth.
+    """
+    near, far = (float(v) for v in depth_range_m)
+    return CameraConfig(
+        name=name, width=width, height=height, focal=CameraConfig.FovDegrees(y=fov_y_deg),
+        z_near=near, z_far=far, clipping_near=0.5 * near, clipping_far=2.0 * far,
+        X_PB=Transform(look_at(xyz_m, target_xyz_m)), renderer_name=RENDERER_NAME,
+        rgb=True, depth=True, label=True,
+    )
+
+
+def _default_cameras() -> list[CameraConfig]:
+    return [aimed_camera("overhead", [0.0, 0.22, 0.30], [0.0, 0.0, 0.02])]
 
 
 @dataclasses.dataclass
@@ -349,7 +382,8 @@ class Scenario:
     robot: str = "psm"
     psm: PsmConfig = dataclasses.field(default_factory=PsmConfig)
     baxter: BaxterConfig = dataclasses.field(default_factory=BaxterConfig)
-    cameras: list[CameraConfig] = dataclasses.field(default_factory=lambda: [CameraConfig()])
+    # Drake camera configs (pydrake.systems.sensors.CameraConfig), fixed in the world frame.
+    cameras: list[CameraConfig] = dataclasses.field(default_factory=_default_cameras)
     demonstrator: DemonstratorConfig = dataclasses.field(default_factory=DemonstratorConfig)
     servo: ServoConfig = dataclasses.field(default_factory=ServoConfig)
 
@@ -432,22 +466,56 @@ def _validate_tissue(tissue: TissueConfig) -> None:
         _fail("tissue.drape_*", (tissue.drape_clearance_m, tissue.drape_max_slope), "clearance >= 0 and slope in [0.05, 5]")
 
 
+def camera_pose(camera: CameraConfig) -> RigidTransform:
+    """Pose X_WC of a scenario camera (its ``X_PB``; the camera is fixed in the world).
+
+    Raises:
+        ScenarioError: If ``X_PB`` names a parent frame other than the world, is random,
+            or ``X_BC``/``X_BD`` are not the identity (colour, depth and labels share one
+            frame).
+    """
+    key = f"cameras['{camera.name}']"
+    if camera.X_PB.base_frame not in (None, "world", "WorldBody"):
+        _fail(key + ".X_PB.base_frame", camera.X_PB.base_frame, "the world frame (cameras are fixed in the world)")
+    for name in ("X_BC", "X_BD"):
+        offset = getattr(camera, name)
+        if not offset.IsDeterministic() or not offset.GetDeterministicValue().IsExactlyIdentity():
+            _fail(f"{key}.{name}", offset, "the identity (colour, depth and labels share one camera frame)")
+    if not camera.X_PB.IsDeterministic():
+        _fail(key + ".X_PB", camera.X_PB, "a fixed transform (translation and rotation)")
+    return camera.X_PB.GetDeterministicValue()
+
+
+def camera_intrinsics(camera: CameraConfig) -> CameraInfo:
+    """The depth camera's intrinsics (colour and labels share them).
+
+    Raises:
+        ScenarioError: If Drake rejects the config (sizes, focal length, clipping).
+    """
+    try:
+        _, depth = camera.MakeCameras()
+    except RuntimeError as error:
+        _fail(f"cameras['{camera.name}']", camera.name, f"a camera config Drake accepts ({error})")
+    return depth.core().intrinsics()
+
+
 def _validate_camera(index: int, camera: CameraConfig, scenario: Scenario) -> None:
     key = f"cameras[{index}]"
-    _check_vector(key + ".xyz_m", camera.xyz_m, 3)
-    _check_vector(key + ".target_xyz_m", camera.target_xyz_m, 3)
     if camera.width < 16 or camera.height < 16:
         _fail(key + ".width/height", (camera.width, camera.height), "at least 16 x 16 pixels")
-    if not 1.0 < camera.fov_y_deg < 170.0:
-        _fail(key + ".fov_y_deg", camera.fov_y_deg, "a value in (1, 170) degrees")
-    near, far = (camera.depth_range_m + [0.0, 0.0])[:2]
-    if len(camera.depth_range_m) != 2 or not 0 < near < far:
-        _fail(key + ".depth_range_m", camera.depth_range_m, "[near, far] with 0 < near < far")
+    if not (camera.depth and camera.label):
+        _fail(key + ".depth/label", (camera.depth, camera.label), "both true (clouds come from depth and label images)")
+    if camera.renderer_name != RENDERER_NAME or camera.renderer_class not in ("", "RenderEngineVtk"):
+        _fail(key + ".renderer_name/renderer_class", (camera.renderer_name, camera.renderer_class),
+              f"renderer_name '{RENDERER_NAME}' and the VTK renderer (the station adds it)")
+    camera_intrinsics(camera)
+    camera_pose(camera)
+    near, far = camera.z_near, camera.z_far
     # The kidney (the hand task: the flap's centre) must be in view wherever it may be.
     for corner in _context_extreme_centres(scenario):
         pixel, depth = project_point(camera, corner)
         if not (near < depth < far and 0 <= pixel[0] < camera.width and 0 <= pixel[1] < camera.height):
-            _fail(key, dataclasses.asdict(camera),
+            _fail(key, camera,
                   f"a camera that sees the scene (kidney or flap centre {corner.round(3).tolist()} "
                   f"projects to pixel {np.round(pixel, 1).tolist()} at depth {depth:.3f} m)")
 
@@ -472,32 +540,8 @@ def _kidney_extreme_centres(kidney: KidneyConfig) -> list[np.ndarray]:
             for y in (kidney.offset_y_m.min, kidney.offset_y_m.max)]
 
 
-def camera_rotation(camera: CameraConfig) -> np.ndarray:
-    """Rotation R_WC of a camera frame (x right, y down, z forward) looking at its target.
-
-    Args:
-        camera: The camera configuration.
-
-    Returns:
-        The (3, 3) rotation matrix whose columns are the camera axes in world.
-
-    Raises:
-        ScenarioError: If the camera sits on its target.
-    """
-    forward = np.asarray(camera.target_xyz_m, float) - np.asarray(camera.xyz_m, float)
-    norm = np.linalg.norm(forward)
-    if norm < 1e-9:
-        _fail(f"camera '{camera.name}'.target_xyz_m", camera.target_xyz_m, "a point away from xyz_m")
-    z_axis = forward / norm
-    up = np.array([0.0, 0.0, 1.0]) if abs(z_axis[2]) < 0.99 else np.array([0.0, 1.0, 0.0])
-    x_axis = np.cross(z_axis, up)
-    x_axis /= np.linalg.norm(x_axis)
-    y_axis = np.cross(z_axis, x_axis)
-    return np.column_stack([x_axis, y_axis, z_axis])
-
-
 def project_point(camera: CameraConfig, p_W: np.ndarray) -> tuple[np.ndarray, float]:
-    """Projects a world point into a pinhole camera.
+    """Projects a world point into a scenario camera (pinhole, its own intrinsics).
 
     Args:
         camera: The camera configuration.
@@ -506,13 +550,12 @@ def project_point(camera: CameraConfig, p_W: np.ndarray) -> tuple[np.ndarray, fl
     Returns:
         ``(pixel (2,), depth_m)``; depth <= 0 means behind the camera.
     """
-    R_WC = camera_rotation(camera)
-    p_C = R_WC.T @ (np.asarray(p_W, float) - np.asarray(camera.xyz_m, float))
-    focal = 0.5 * camera.height / math.tan(math.radians(camera.fov_y_deg) / 2)
+    p_C = camera_pose(camera).inverse() @ np.asarray(p_W, float)
+    info = camera_intrinsics(camera)
     if p_C[2] <= 1e-9:
         return np.array([-1.0, -1.0]), float(p_C[2])
-    u = focal * p_C[0] / p_C[2] + 0.5 * camera.width
-    v = focal * p_C[1] / p_C[2] + 0.5 * camera.height
+    u = info.focal_x() * p_C[0] / p_C[2] + info.center_x() + 0.5
+    v = info.focal_y() * p_C[1] / p_C[2] + info.center_y() + 0.5
     return np.array([u, v]), float(p_C[2])
 
 
@@ -702,6 +745,12 @@ def _load_typed(tree: dict, origin: str) -> Scenario:
         if key in tree:
             _fail(key, "...", f"the block under its task, 'task: !{kind.__name__} {{{key}: ...}}' "
                   f"(overrides: task.{key}.KEY=VALUE)")
+    for index, camera in enumerate(tree.get("cameras") or []):
+        old = sorted({"xyz_m", "target_xyz_m", "fov_y_deg", "depth_range_m"} & set(camera if isinstance(camera, dict) else ()))
+        if old:
+            _fail(f"cameras[{index}]", old, "a Drake CameraConfig: 'X_PB: {translation: [x, y, z], rotation: "
+                  "!Rpy {deg: [r, p, y]}}', 'focal: !FovDegrees {y: deg}', 'z_near'/'z_far' for the depth "
+                  "range, 'clipping_near'/'clipping_far', 'depth: true', 'label: true', 'renderer_name: vtk'")
     try:
         return yaml_load_typed(schema=Scenario, data=dump_scenario_tree(tree))
     except (RuntimeError, TypeError, ValueError, AssertionError) as error:

@@ -53,14 +53,21 @@ baxter:
   tool_down_tolerance_deg: 25.0
   park_xyz_m: [-0.3, 0.0, 0.35]
 
-cameras:
+cameras:                        # Drake CameraConfig, fixed in the world
   - name: overhead              # from the anchored side: the hand never hides the flap
-    xyz_m: [0.0, -0.10, 0.38]
-    target_xyz_m: [0.0, 0.06, 0.0]
     width: 320
     height: 240
-    fov_y_deg: 60.0
-    depth_range_m: [0.05, 1.5]
+    focal: !FovDegrees {y: 60.0}
+    z_near: 0.05                  # depth range, m
+    z_far: 1.5
+    clipping_near: 0.025
+    clipping_far: 3.0
+    X_PB:                         # looks at (0, 0.06, 0) m
+      translation: [0.0, -0.1, 0.38]
+      rotation: !Rpy {deg: [-157.16634582208246, 0.0, 0.0]}
+    renderer_name: vtk
+    depth: true
+    label: true
 
 demonstrator:
   control_period_s: 0.05

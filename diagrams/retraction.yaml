@@ -50,14 +50,21 @@ psm:
   kd: 0.0
   grasp_radius_m: 0.007
 
-cameras:
+cameras:                        # Drake CameraConfig, fixed in the world
   - name: overhead
-    xyz_m: [0.0, 0.22, 0.30]
-    target_xyz_m: [0.0, 0.0, 0.02]
     width: 320
     height: 240
-    fov_y_deg: 50.0
-    depth_range_m: [0.05, 1.5]
+    focal: !FovDegrees {y: 50.0}
+    z_near: 0.05                  # depth range, m
+    z_far: 1.5
+    clipping_near: 0.025
+    clipping_far: 3.0
+    X_PB:                         # looks at (0, 0, 0.02) m
+      translation: [0.0, 0.22, 0.3]
+      rotation: !Rpy {deg: [-141.84277341263095, 0.0, -180.0]}
+    renderer_name: vtk
+    depth: true
+    label: true
 
 demonstrator:
   control_period_s: 0.05

@@ -2,14 +2,21 @@
 
 import textwrap
 
+import numpy as np
 import pytest
 
+from pydrake.systems.sensors import CameraConfig
+
 from defgoal_sys.scenario import (
+    DIAGRAMS_DIR,
     TASK_CONFIGS,
     RetractionTask,
     ScenarioError,
+    camera_pose,
     load_scenario,
+    look_at,
     parse_overrides,
+    parse_scenario_tree,
     project_point,
     scenario_to_yaml,
 )
@@ -54,7 +61,8 @@ def test_an_unregistered_task_is_refused_with_the_list():
         ({"tissue.material_model": "rubber"}, "tissue.material_model", "one of"),
         ({"time_step_s": 0.0}, "time_step_s", "positive"),
         ({"discrete_contact_approximation": "tamsi"}, "discrete_contact_approximation", "one of"),
-        ({"cameras": [{"name": "away", "xyz_m": [0, 0, 0.3], "target_xyz_m": [0, 0, 1.0]}]},
+        ({"cameras": [{"name": "away", "X_PB": {"translation": [0, 0, 0.3]}, "renderer_name": "vtk",
+                       "depth": True, "label": True}]},  # looks up, away from the kidney
          "cameras[0]", "sees the scene"),
         ({"cameras": []}, "cameras", "at least one camera"),
         ({"demonstrator.sweep_deg": 400}, "demonstrator.sweep_deg", "(0, 170]"),
@@ -104,6 +112,42 @@ def test_overrides_parse_yaml_values():
     assert scenario.time_step_s == 0.01
 
 
+def _shipped_camera(**changes) -> dict:
+    """The shipped retraction camera's YAML block (tags kept) with ``changes`` applied."""
+    camera = parse_scenario_tree((DIAGRAMS_DIR / "retraction.yaml").read_text())["cameras"][0]
+    camera.update(changes)
+    return camera
+
+
+@pytest.mark.parametrize(
+    ("camera", "key", "fragment"),
+    [
+        (_shipped_camera(xyz_m=[0, 0.22, 0.3], target_xyz_m=[0, 0, 0.02]), "cameras[0]", "a Drake CameraConfig"),
+        (_shipped_camera(label=False), "cameras[0].depth/label", "both true"),
+        (_shipped_camera(renderer_name="gl"), "cameras[0].renderer_name/renderer_class", "renderer_name 'vtk'"),
+        (_shipped_camera(z_near=2.0, z_far=1.0), "cameras['overhead']", "a camera config Drake accepts"),
+        (_shipped_camera(width=8), "cameras[0].width/height", "at least 16 x 16"),
+        (_shipped_camera(X_PB={"base_frame": "psm_tool", "translation": [0, 0, 0.3]}),
+         "cameras['overhead'].X_PB.base_frame", "the world frame"),
+        (_shipped_camera(X_BD={"translation": [0.01, 0, 0]}), "cameras['overhead'].X_BD", "the identity"),
+    ],
+)
+def test_cameras_are_drake_camera_configs_checked_with_their_key(camera, key, fragment):
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(task="retraction", overrides={"cameras": [camera]})
+    message = str(info.value)
+    assert f"'{key}'" in message or f"{key}:" in message, message
+    assert fragment in message, message
+
+
+def test_scenario_cameras_are_drake_configs_with_the_shipped_intrinsics():
+    camera = load_scenario(task="hand_retraction").cameras[0]
+    assert isinstance(camera, CameraConfig)
+    assert (camera.width, camera.height, camera.z_near, camera.z_far) == (320, 240, 0.05, 1.5)
+    _, depth = camera.MakeCameras()
+    assert depth.core().intrinsics().fov_y() == pytest.approx(1.0471975511965976)  # 60 deg
+
+
 def test_default_camera_sees_the_kidney_centre():
     scenario = load_scenario(task="retraction")
     camera = scenario.cameras[0]
@@ -117,7 +161,10 @@ def test_the_task_block_is_a_tagged_union_that_round_trips(task, tmp_path):
     scenario = load_scenario(task=task)
     path = tmp_path / "round_trip.yaml"
     path.write_text(scenario_to_yaml(scenario))
-    assert load_scenario(path) == scenario
+    loaded = load_scenario(path)
+    assert loaded.task == scenario.task
+    # Drake's CameraConfig compares by identity; its YAML compares by value.
+    assert scenario_to_yaml(loaded) == scenario_to_yaml(scenario)
 
 
 def test_a_task_block_of_another_kind_or_an_old_flat_file_is_refused(tmp_path):
@@ -132,3 +179,14 @@ def test_a_task_block_of_another_kind_or_an_old_flat_file_is_refused(tmp_path):
         load_scenario(task="retraction", overrides={"kidney.resolution": 6})
     with pytest.raises(ScenarioError, match=r"hand_scene.*unknown"):
         load_scenario(task="retraction", overrides={"task.hand_scene.gap_m": {"min": 0.0, "max": 0.01}})
+
+
+@pytest.mark.parametrize(("task", "target_W"), [("retraction", [0.0, 0.0, 0.02]), ("wrapping", [0.0, 0.0, 0.02]),
+                                                ("hand_retraction", [0.0, 0.06, 0.0])])
+def test_shipped_cameras_look_at_their_targets_with_the_world_up(task, target_W):
+    camera = load_scenario(task=task).cameras[0]
+    X_WC = camera_pose(camera)
+    expected = look_at(X_WC.translation(), target_W)
+    np.testing.assert_allclose(X_WC.rotation().matrix(), expected.rotation().matrix(), atol=1e-12)
+    pixel, _ = project_point(camera, target_W)
+    np.testing.assert_allclose(pixel, [camera.width / 2, camera.height / 2], atol=1e-6)

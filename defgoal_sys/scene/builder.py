@@ -4,7 +4,6 @@ Each ``AddXxx(builder_or_plant, ...)`` adds one thing and returns what it added.
 """
 
 import dataclasses
-import math
 from pathlib import Path
 
 import numpy as np
@@ -12,35 +11,29 @@ from pydrake.geometry import (
     AddCompliantHydroelasticProperties,
     AddContactMaterial,
     Box,
-    ClippingRange,
     Cylinder,
-    ColorRenderCamera,
-    DepthRange,
-    DepthRenderCamera,
     GeometryInstance,
     IllustrationProperties,
     MakeRenderEngineVtk,
     Mesh,
     PerceptionProperties,
     ProximityProperties,
-    RenderCameraCore,
     RenderEngineVtkParams,
     RenderLabel,
     Rgba,
     Role,
     SceneGraph,
 )
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.multibody.plant import CoulombFriction, MultibodyPlant
 from pydrake.multibody.tree import DeformableBodyId
 from pydrake.multibody.fem import DeformableBodyConfig, MaterialModel
 from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.sensors import CameraInfo, RgbdSensor
+from pydrake.systems.sensors import CameraConfig, RgbdSensor
 
-from defgoal_sys.scenario import CameraConfig, TissueConfig, camera_rotation
+from defgoal_sys.scenario import RENDERER_NAME, TissueConfig, camera_intrinsics, camera_pose
 from defgoal_sys.systems.cloud_extractor import CameraModel
 
-RENDERER_NAME = "vtk"
 
 _MATERIAL_MODELS = {
     "linear_corotated": MaterialModel.kLinearCorotated,
@@ -271,17 +264,15 @@ def AddTissue(plant: MultibodyPlant, *, name: str, mesh_path: Path, vertices_W: 
 
 
 def camera_model(camera: CameraConfig) -> CameraModel:
-    """Intrinsics and world pose of a configured camera.
+    """Intrinsics and world pose of a scenario camera.
 
     Args:
-        camera: The camera block.
+        camera: A validated scenario camera (Drake ``CameraConfig``).
 
     Returns:
         The model used by the renderer and the cloud extractor.
     """
-    info = CameraInfo(width=camera.width, height=camera.height, fov_y=math.radians(camera.fov_y_deg))
-    X_WC = RigidTransform(RotationMatrix(camera_rotation(camera)), np.asarray(camera.xyz_m, float))
-    return CameraModel(name=camera.name, info=info, X_WC=X_WC)
+    return CameraModel(name=camera.name, info=camera_intrinsics(camera), X_WC=camera_pose(camera))
 
 
 def _load_triton_before_mesa() -> None:
@@ -317,19 +308,18 @@ def AddCamera(builder: DiagramBuilder, scene_graph: SceneGraph, camera: CameraCo
     Args:
         builder: The diagram builder.
         scene_graph: The scene graph (its query port feeds the sensor).
-        camera: The camera block.
+        camera: A validated scenario camera (Drake ``CameraConfig``: intrinsics, clipping,
+            depth range ``z_near``..``z_far`` and pose ``X_PB`` in the world).
 
     Returns:
         ``(sensor, camera_model)``.
     """
-    renderer = AddRenderer(scene_graph)
+    AddRenderer(scene_graph)
     model = camera_model(camera)
-    near, far = camera.depth_range_m
-    core = RenderCameraCore(renderer, model.info, ClippingRange(0.5 * near, 2.0 * far), RigidTransform())
+    color_camera, depth_camera = camera.MakeCameras()
     sensor = builder.AddNamedSystem(
         f"camera_{camera.name}",
         RgbdSensor(parent_id=scene_graph.world_frame_id(), X_PB=model.X_WC,
-                   color_camera=ColorRenderCamera(core, False),
-                   depth_camera=DepthRenderCamera(core, DepthRange(near, far))))
+                   color_camera=color_camera, depth_camera=depth_camera))
     builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
     return sensor, model

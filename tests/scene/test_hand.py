@@ -370,13 +370,13 @@ def test_unlocked_joints_fall_under_gravity() -> None:
 # --- Rendering. ------------------------------------------------------------------------------
 def _hand_label_pixels(shape: HandShape, pose: HandPose, palm_up: bool) -> tuple[int, int, set]:
     """(hand pixels, base pixels, labels seen) of a top-down label image of a resting hand."""
-    from defgoal_sys.scenario import CameraConfig
+    from defgoal_sys.scenario import aimed_camera
     from defgoal_sys.scene.builder import AddCamera
 
     X = MakeHandRestingPose(shape, pose, p_W_xy=[-0.09, 0.0], yaw_rad=0.0, palm_up=palm_up)
     builder, plant, scene_graph, handles = _hand_plant(shape, X, time_step=0.02, base=True)
-    camera = CameraConfig(name="top", xyz_m=[0.0, 0.0, 0.45], target_xyz_m=[0.0, 0.0, 0.0],
-                          width=160, height=120, fov_y_deg=45.0, depth_range_m=[0.05, 1.0])
+    camera = aimed_camera("top", [0.0, 0.0, 0.45], [0.0, 0.0, 0.0], width=160, height=120,
+                          fov_y_deg=45.0, depth_range_m=[0.05, 1.0])
     sensor, _ = AddCamera(builder, scene_graph, camera)
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
