@@ -63,7 +63,7 @@ from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.data.servo_pairs import forward_mean_translation_m, grasp_training_arrays, servo_training_arrays
 from defgoal_sys.data.split import check_train_seeds, subset_seeds
 from defgoal_sys.nets.checkpoint import load_checkpoint, save_checkpoint
-from defgoal_sys.nets.config import compact_encoder_layers, scaled_encoder_layers
+from defgoal_sys.nets.config import LR_SCHEDULES, compact_encoder_layers, scaled_encoder_layers
 from defgoal_sys.nets.defgoalnet import DefGoalNetConfig
 from defgoal_sys.nets.deformernet import DeformerNetConfig
 from defgoal_sys.nets.dense_predictor import DensePredictorConfig
@@ -252,6 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     goal.add_argument("--demos", type=_positive_int, required=True, help="training demos")
     goal.add_argument("--subset-seed", type=_non_negative_int, default=0)
     goal.add_argument("--emd-weight", type=float, default=1.0, help="loss = Chamfer + w * EMD")
+    goal.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="constant",
+                      help="constant, or cosine decay to 1 %% of --lr over --steps")
     goal.add_argument("--select-metric", choices=GOAL_SELECTION_METRICS, default=SELECTION_METRIC["defgoalnet"],
                       help="validation metric --select-best keeps the weights of (mm; nn_plus_emd = mean NN + EMD)")
     _add_augmentation(goal)
@@ -520,7 +522,7 @@ def prepare_goal(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]]
     train_seeds, val_seeds, pool = _demo_selection(args, dataset)
     config = DefGoalNetConfig.for_num_points(
         args.num_points, batch_size=args.batch_size, learning_rate=args.lr,
-        emd_weight=args.emd_weight, seed=args.seed,
+        emd_weight=args.emd_weight, seed=args.seed, lr_schedule=args.lr_schedule,
     )
     schedule = _schedule(args, default_goal_steps(args.demos))
     _LOG.info("goal: %d training demos %s, %d validation demos, %d steps",

@@ -7,6 +7,7 @@ commands and bad input (exit status 2 with a clear message).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -29,7 +30,7 @@ from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.dense_predictor import GraspPipeline
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, BATCH_MANIPULATION_POINT, BATCH_SEEDS
-from defgoal_sys.nets.training import GoalDataset, goal_metrics, predict_goal_dataset
+from defgoal_sys.nets.training import GoalDataset, TrainingSpec, goal_metrics, predict_goal_dataset
 from defgoal_sys.train import RunPaths, main, scaled_neighbours, validation_size, yaw_augmented
 from tests.train_eval_data import write_goal_dataset, write_servo_dataset
 
@@ -91,6 +92,25 @@ def test_goal_writes_checkpoint_config_and_log(datasets: dict[str, Path], tmp_pa
     assert goal.shape == (32, 3) and np.isfinite(goal).all()
     assert "defgoalnet step 8" in paths.log.read_text()
     assert not paths.partial.exists() and not paths.partial_meta.exists()
+
+
+def test_cosine_schedule_is_stored_and_decays_the_learning_rate(datasets: dict[str, Path], tmp_path: Path) -> None:
+    spec = TrainingSpec(kind="defgoalnet", num_samples=4, batch_size=2, learning_rate=1e-3, weight_decay=0.0,
+                        grad_clip_norm=None, step_loss=None, validate=None, lr_schedule="cosine")
+    rates = [spec.learning_rate_at(step, 10) for step in range(10)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-5)
+    assert all(a > b for a, b in zip(rates, rates[1:]))
+    assert dataclasses.replace(spec, lr_schedule="constant").learning_rate_at(9, 10) == 1e-3
+    weights = {}
+    for schedule in ("constant", "cosine"):
+        out = tmp_path / schedule / "goal.pt"
+        assert main(_goal_args(datasets["train"], out, "--lr-schedule", schedule)) == 0
+        assert json.loads(RunPaths.from_out(out).summary.read_text())["config"]["lr_schedule"] == schedule
+        model, config, _ = load_checkpoint(out, "defgoalnet")
+        assert config.lr_schedule == schedule
+        weights[schedule] = torch.cat([t.flatten() for t in model.state_dict().values()])
+    # Same seed, same batches: only the decayed steps differ.
+    assert not torch.equal(weights["constant"], weights["cosine"])
 
 
 def _wait_for(path: Path, process: subprocess.Popen, timeout_s: float = 120.0) -> None:

@@ -15,6 +15,9 @@ from typing import Any, ClassVar, Self
 
 from defgoal_sys.nets.errors import ConfigError
 
+# Learning-rate schedules a training config may name (see nets.training.TrainingSpec).
+LR_SCHEDULES = ("constant", "cosine")
+
 
 def check_int(value: object, name: str, *, minimum: int | None = None) -> None:
     """Requires ``value`` to be a Python int (not bool), optionally ``>= minimum``.
@@ -278,6 +281,9 @@ class ConfigDictMixin:
     """
 
     _TUPLE_FIELDS: ClassVar[tuple[str, ...]] = ()
+    # Values of fields added later, for configs stored before they existed: the values
+    # the stored networks were built or trained with.
+    _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {}
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python dict of every field (safe for ``weights_only`` checkpoints)."""
@@ -293,11 +299,14 @@ class ConfigDictMixin:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Self:
-        """Builds the config from :meth:`to_dict` output.
+        """Builds the config from :meth:`to_dict` output; fields a stored config predates
+        take their ``_LEGACY_DEFAULTS`` value.
 
         Raises:
             ConfigError: On missing or unknown keys or any invalid value.
         """
+        if isinstance(data, Mapping):
+            data = {**{k: v for k, v in cls._LEGACY_DEFAULTS.items() if k not in data}, **data}
         _check_keys(data, {f.name for f in dataclasses.fields(cls)}, cls.__name__)
         values = dict(data)
         if "encoder_layers" in values:

@@ -16,12 +16,14 @@ normalised frame and averaged over the batch. Optimiser: Adam.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import torch
 from torch import nn
 
 from defgoal_sys.constants import CLOUD_SIZE
 from defgoal_sys.nets.config import (
+    LR_SCHEDULES,
     ConfigDictMixin,
     PointConvLayerConfig,
     check_float,
@@ -64,6 +66,8 @@ class DefGoalNetConfig(ConfigDictMixin):
         seed: Seed for parameter initialisation (training derives its batch-order seed
             from it too).
         grad_clip_norm: Max global gradient norm, or ``None`` for no clipping.
+        lr_schedule: ``"constant"``, or ``"cosine"`` (the learning rate decays from
+            ``learning_rate`` to 1 % of it over the run).
     """
 
     num_points: int = CLOUD_SIZE
@@ -77,8 +81,11 @@ class DefGoalNetConfig(ConfigDictMixin):
     batch_size: int = 8
     seed: int = 0
     grad_clip_norm: float | None = None
+    lr_schedule: str = "constant"
 
     _TUPLE_FIELDS = ("decoder_hidden",)
+    # Values of fields added later, for configs stored before they existed.
+    _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {"lr_schedule": "constant"}
 
     def __post_init__(self) -> None:
         check_int(self.num_points, "num_points", minimum=1)
@@ -91,6 +98,8 @@ class DefGoalNetConfig(ConfigDictMixin):
         check_int(self.seed, "seed", minimum=0)
         if self.grad_clip_norm is not None:
             check_float(self.grad_clip_norm, "grad_clip_norm", strictly_positive=True)
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"lr_schedule: expected one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
 
     @classmethod
     def for_num_points(cls, num_points: int, **overrides: object) -> DefGoalNetConfig:

@@ -50,8 +50,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Mapping, Sequence
-from typing import Any, ClassVar, NamedTuple
+from collections.abc import Sequence
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 import torch
@@ -59,6 +59,7 @@ from torch import nn
 
 from defgoal_sys.constants import MANIPULATION_POINT_NEIGHBOURS, SERVO_CLOUD_SIZE
 from defgoal_sys.nets.config import (
+    LR_SCHEDULES,
     ConfigDictMixin,
     PointConvLayerConfig,
     check_float,
@@ -84,7 +85,6 @@ from defgoal_sys.ops.errors import PointCloudError, check_points
 from defgoal_sys.ops.knn import knn_points
 
 MM_PER_M = 1000.0
-LR_SCHEDULES = ("constant", "cosine")
 # Per arm 3 numbers (the manipulation point), plus 6 per pair (goal centroid, spread).
 PAIR_GEOMETRY_PER_PAIR = 6
 PAIR_GEOMETRY_PER_ARM = 3
@@ -192,19 +192,6 @@ class DeformerNetConfig(ConfigDictMixin):
             raise ConfigError("linear_skip: needs geometry_features=True (the map reads pair_geometry)")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"lr_schedule: expected one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> DeformerNetConfig:
-        """:meth:`ConfigDictMixin.from_dict`, filling fields a stored config predates with
-        the values its network was built with (``_LEGACY_DEFAULTS``).
-
-        Raises:
-            ConfigError: On unknown keys, other missing keys or invalid values.
-        """
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"DeformerNetConfig: expected a dict, got {type(data).__name__}")
-        filled = {**{k: v for k, v in cls._LEGACY_DEFAULTS.items() if k not in data}, **data}
-        return super().from_dict(filled)
 
     @classmethod
     def for_num_points(cls, num_points: int, **overrides: object) -> DeformerNetConfig:

@@ -362,6 +362,7 @@ def train_defgoalnet(
         step_loss=step_loss,
         validate=None if val is None else validate,
         extra={"normalization": "current_mean_isotropic_std"},
+        lr_schedule=config.lr_schedule,
     )
     options = _options(
         config.seed,

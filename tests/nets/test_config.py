@@ -47,6 +47,7 @@ def test_defaults_follow_the_paper():
         ({"decoder_hidden": [256]}, r"decoder_hidden: expected a tuple of ints, got list"),
         ({"seed": -3}, r"seed: expected an int >= 0, got -3"),
         ({"grad_clip_norm": 0.0}, r"grad_clip_norm: expected a float > 0, got 0.0"),
+        ({"lr_schedule": "step"}, r"lr_schedule: expected one of \['constant', 'cosine'\], got 'step'"),
     ],
 )
 def test_defgoalnet_config_rejects_bad_values(overrides, message):
@@ -88,6 +89,7 @@ def test_servo_and_dense_configs_reject_bad_values():
     "config",
     [
         DefGoalNetConfig(emd_weight=0.5, grad_clip_norm=2.0),
+        DefGoalNetConfig(lr_schedule="cosine"),
         DefGoalNetConfig.for_num_points(64),
         DeformerNetConfig(num_arms=2, rotation_weight=3.0),
         DensePredictorConfig.for_num_points(128, num_arms=2, grasp_neighbours=10),
@@ -105,6 +107,12 @@ def test_dict_round_trip_uses_plain_python(config):
 
     assert plain(data)
     assert type(config).from_dict(data) == config
+
+
+def test_a_stored_defgoalnet_config_without_a_schedule_loads_as_constant():
+    data = DefGoalNetConfig(lr_schedule="cosine").to_dict()
+    del data["lr_schedule"]  # configs stored before the field existed
+    assert DefGoalNetConfig.from_dict(data).lr_schedule == "constant"
 
 
 def test_from_dict_reports_missing_and_unknown_keys():
