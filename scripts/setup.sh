@@ -16,9 +16,9 @@ done
 log() { echo "[setup] $*" >&2; }
 
 # 1. Debian packages: Drake's headless VTK renderer needs EGL + Mesa (it can segfault
-#    without them); a C compiler builds the PointConv kernels (step 4); the MeshCat browser
-#    test needs chromium.
-apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri gcc libc6-dev)
+#    without them); C and C++ compilers build the PointConv kernels (step 4); the MeshCat
+#    browser test needs chromium.
+apt_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri gcc g++ libc6-dev)
 if [ "$want_test" = 1 ]; then apt_packages+=(chromium); fi
 missing=()
 for pkg in "${apt_packages[@]}"; do
@@ -61,9 +61,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$digest" ]; then
   .venv/bin/python -m pip install -q -e ".${extras}"
   echo "$digest" > "$stamp"
 fi
-# 4. The compiled PointConv kernels, one library per fixed ISA level (x86-64-v3, x86-64-v4;
-#    the loader picks the CPU's at run time and never compiles). If this fails the networks
-#    keep their torch code, with a warning.
+# 4. The compiled PointConv kernels as torch operators, one library per fixed ISA level
+#    (x86-64-v3, x86-64-v4; the loader picks the CPU's at run time and never compiles). If
+#    this fails the networks keep their torch code, with a warning.
 if ! .venv/bin/python -m defgoal_sys.nets.native >/dev/null; then
   log "warning: building the PointConv kernels failed; inference uses the slower torch path"
 fi

@@ -20,10 +20,10 @@ buffers (allocating them per call cost thousands of page faults per forward). Th
 batched implementation of :mod:`defgoal_sys.nets.pointconv` stays the reference path: training (autograd) always uses
 it, and :func:`reference_inference` selects it for inference (benchmarks, tests).
 
-**Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (a C compiler
-is present), the fast path hands every step but the aggregate products to it, in one call
-per layer step and cloud: the distances (the same float operations, bit-identical where
-measured); each layer's grouping (the centroids' FPS with the same indices as the NumPy
+**Compiled kernels.** Where :mod:`defgoal_sys.nets.native` could be built (C and C++
+compilers are present), the fast path hands every step but the aggregate products to it,
+in one operator call per layer step and cloud: the distances (the same float operations,
+bit-identical where measured); each layer's grouping (the centroids' FPS with the same indices as the NumPy
 FPS loop, the inverse densities, the kNN selection with the same sets, ties broken by the
 lower index, members in another order, and each group's relative coordinates and
 densities); each layer's features before its aggregate product (the first Linear per

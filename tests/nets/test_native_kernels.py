@@ -1,8 +1,9 @@
 """The compiled PointConv kernels (:mod:`defgoal_sys.nets.native`) against the torch code.
 
-The kernels are built from ``pointconv_kernels.c`` with the system C compiler (the set-up
-script installs one); each must compute what the torch implementation computes, to float
-rounding, and the fast path must give the same layer outputs with and without them.
+The kernels are built from ``pointconv_kernels.c`` and its torch operator binding
+``pointconv_ops.cpp`` with the system C and C++ compilers (the set-up script installs
+them); each must compute what the torch implementation computes, to float rounding, and
+the fast path must give the same layer outputs with and without them.
 """
 
 import json
@@ -64,7 +65,7 @@ def _native_weights(layer: PointConvSetAbstraction, relative: torch.Tensor, dens
 
 
 def test_kernels_build_on_this_machine():
-    assert native.available(), "the C kernels are not built (scripts/setup.sh builds them with the system C compiler)"
+    assert native.available(), "the kernels are not built (scripts/setup.sh builds them with the system C and C++ compilers)"
     assert native.compiled_lanes() == native.cpu_description()["native_lanes"]
     paths = native.build()
     assert [path.name.split("_")[2] for path in paths] == list(native.VARIANTS)

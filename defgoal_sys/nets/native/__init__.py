@@ -1,10 +1,8 @@
-"""Compiled PointConv inner loops (``pointconv_kernels.c``), built at install time.
+"""Compiled PointConv inner loops as torch operators, built at install time.
 
 The inference fast path of :mod:`defgoal_sys.nets.pointconv` calls six fused entry points
-through ``ctypes`` when they are available, and its torch/NumPy implementation otherwise.
-Per cloud, each runs one layer step in one call, so that a layer costs a few foreign calls
-instead of some thirty torch, NumPy and ctypes operations (2-core Zen 5: the DefGoalNet
-forward in 0.79 of its time before, alternating blocks of two processes; see the README):
+when they are available, and its torch/NumPy implementation otherwise. Per cloud, each
+runs one layer step in one operator call:
 
 * :func:`sq_distances` -- the cloud's squared distances, in the torch fast path's float
   operations (bit-identical where measured).
@@ -18,8 +16,8 @@ forward in 0.79 of its time before, alternating blocks of two processes; see the
 
 Inside them run the kernels below, which stay callable on their own (tests and the
 benchmark's ``native_part`` lines compare each with the torch code it replaces;
-:func:`group_statistics`, the direct form of the first GroupNorm's sums, is no longer on
-the path: the closed form costs less):
+:func:`group_statistics`, the direct form of the first GroupNorm's sums, is not on the
+path: the closed form costs less):
 
 * :func:`farthest_point_sample` -- each layer's centroids, the same indices as the NumPy
   FPS loop of :mod:`defgoal_sys.ops.farthest_point_sample`.
@@ -36,29 +34,39 @@ the path: the closed form costs less):
 * :func:`group_geometry` -- each group's coordinates relative to its centroid and its
   densities over the group maximum (bit-identical to the torch code).
 
+Code: the numerical kernels are plain C (``pointconv_kernels.c``, declared in
+``pointconv_kernels.h``); ``pointconv_ops.cpp`` registers them as the operators
+``torch.ops.defgoal_native.<name>`` (``TORCH_LIBRARY``), which take typed tensors, check
+dtype (float32 / int64), device (CPU), contiguity and shapes (a ``ValueError`` naming the
+argument, expected and got) and call the kernels. The functions here allocate the outputs
+a caller does not pass and turn a kernel's own rejection into :class:`NativeKernelError`.
+
 Build: at install time (``scripts/setup.sh`` runs ``python -m defgoal_sys.nets.native``)
 the C file is compiled with the system C compiler (``$CC``, else ``cc``) once per fixed ISA
 level of :data:`VARIANTS` (``-O3 -march=x86-64-v4 -mprefer-vector-width=512`` and
 ``-O3 -march=x86-64-v3``, never ``-march=native``), so the code, and the float results, do
-not depend on the host that built it. The libraries go to a cache directory
-(``$DEFGOAL_SYS_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/defgoal_sys/native``, else
-``~/.cache/defgoal_sys/native``), named by variant and by a digest of the source and the
-flags; each is written to a temporary name and renamed, so concurrent processes never load
-a half-written file. At run time the loader picks the best variant the CPU supports
-(:func:`cpu_variant`, from ``/proc/cpuinfo``) and only loads it: nothing is compiled or
+not depend on the host that built it; the binding is compiled once (``$CXX``, else ``c++``,
+baseline x86-64) against torch's headers and libraries with the flags of
+:mod:`torch.utils.cpp_extension` (its include and library paths, C++20, torch's C++ ABI)
+and linked with each variant into one shared library. The compiles run concurrently. The
+libraries go to a cache directory (``$DEFGOAL_SYS_NATIVE_CACHE``, else
+``$XDG_CACHE_HOME/defgoal_sys/native``, else ``~/.cache/defgoal_sys/native``), named by
+variant and by a digest of the sources, the flags and the torch build; each is written to
+a temporary name and renamed, so concurrent processes never load a half-written file. At
+run time the loader picks the best variant the CPU supports (:func:`cpu_variant`, from
+``/proc/cpuinfo``) and only loads it (``torch.ops.load_library``): nothing is compiled or
 downloaded then. A process that finds no built library for its CPU (or a CPU below
 x86-64-v3) logs one warning and keeps the torch path. ``DEFGOAL_SYS_NATIVE=0`` turns the
 kernels off; ``DEFGOAL_SYS_NATIVE_LANES=8|16`` forces the C code's vector width in the
 libraries built and loaded (the tests build the 16-lane code on AVX2 CPUs too).
 
-The kernels take contiguous CPU buffers of one cloud and check sizes; callers (the fast
-path) have validated values (no NaN) already. They compute what the torch path computes,
-to float rounding: ``tests/nets/test_native_kernels.py`` compares them with it.
+The kernels take one cloud; callers (the fast path) have validated values (no NaN)
+already. They compute what the torch path computes, to float rounding:
+``tests/nets/test_native_kernels.py`` compares them with it.
 """
 
 from __future__ import annotations
 
-import ctypes
 import functools
 import hashlib
 import logging
@@ -70,13 +78,17 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import torch
 
 LOGGER = logging.getLogger(__name__)
 
-SOURCE = Path(__file__).with_name("pointconv_kernels.c")
-COMMON_FLAGS = ("-O3", "-fPIC", "-shared")
+HERE = Path(__file__).parent
+SOURCE = HERE / "pointconv_kernels.c"
+HEADER = HERE / "pointconv_kernels.h"
+BINDING = HERE / "pointconv_ops.cpp"
+COMMON_FLAGS = ("-O3", "-fPIC")
+# The binding is glue (checks and one call per operator): baseline x86-64, no ISA flags.
+BINDING_FLAGS = ("-O2", "-fPIC", "-std=c++20")
 # The fixed ISA levels the kernels are built for (x86-64 micro-architecture levels), best
 # first, each with its compiler flags and the CPU flags (``/proc/cpuinfo``) it needs; the
 # loader picks the first the CPU supports. A CPU below x86-64-v3, or another
@@ -91,7 +103,7 @@ ENABLE_VARIABLE = "DEFGOAL_SYS_NATIVE"
 # Forces the C code's vector width (8 or 16 float lanes) instead of the variant's (tests).
 LANES_VARIABLE = "DEFGOAL_SYS_NATIVE_LANES"
 CACHE_VARIABLE = "DEFGOAL_SYS_NATIVE_CACHE"
-# Sizes the C code supports (see pointconv_kernels.c). LANES is the multiple the callers
+# Sizes the C code supports (see pointconv_kernels.h). LANES is the multiple the callers
 # guarantee; the C code works in 16 lanes with AVX-512 and in 8 otherwise.
 MAX_WIDTH = 16
 LANES = 16
@@ -99,12 +111,7 @@ WEIGHT_OUT = 16
 
 
 class NativeKernelError(RuntimeError):
-    """The compiled kernels could not be built, or a kernel rejected its sizes."""
-
-
-def _compiler() -> str | None:
-    compiler = os.environ.get("CC") or "cc"
-    return shutil.which(compiler)
+    """The compiled kernels could not be built or loaded, or a kernel rejected its sizes."""
 
 
 def _cpuinfo_value(key: str) -> str | None:
@@ -145,7 +152,7 @@ def cpu_variant() -> str | None:
 
 
 def variant_flags(variant: str) -> tuple[str, ...]:
-    """The compiler flags of ``variant``, plus the forced lane count if one is set."""
+    """The C compiler flags of ``variant`` (the kernels' object), plus the forced lane count if one is set."""
     lanes = _forced_lanes()
     flags = (*COMMON_FLAGS, *VARIANTS[variant][0])
     return flags if lanes is None else (*flags, f"-DPOINTCONV_LANES={lanes}")
@@ -159,17 +166,33 @@ def cache_dir() -> Path:
     return base / "defgoal_sys" / "native"
 
 
+def _torch_build() -> str:
+    """The torch build the binding is compiled and linked against (version, C++ ABI, place)."""
+    return f"torch {torch.__version__} cxx11abi={int(torch._C._GLIBCXX_USE_CXX11_ABI)} {Path(torch.__file__).parent}"
+
+
 def library_path(variant: str) -> Path:
-    """Where the library of ``variant`` built from this source lives in :func:`cache_dir`."""
+    """Where the library of ``variant`` built from these sources lives in :func:`cache_dir`."""
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join(variant_flags(variant)).encode()):
+    flags = " ".join((*variant_flags(variant), "|", *BINDING_FLAGS))
+    for part in (*(path.read_bytes() for path in (SOURCE, HEADER, BINDING)), flags.encode(), _torch_build().encode()):
         digest.update(part)
         digest.update(b"\0")
     return cache_dir() / f"pointconv_kernels_{variant}_{digest.hexdigest()[:16]}.so"
 
 
+def _compiler(variable: str, default: str) -> str:
+    """The compiler ``$variable`` names (else ``default``), resolved on ``PATH``."""
+    name = os.environ.get(variable) or default
+    path = shutil.which(name)
+    if path is None:
+        raise NativeKernelError(f"no compiler found (tried ${variable} or {default!r} on PATH: {name!r}) to build "
+                                f"the compiled PointConv kernels")
+    return path
+
+
 def build(force: bool = False) -> list[Path]:
-    """Compiles every variant into the cache (those not there yet); returns their paths.
+    """Builds every variant into the cache (those not there yet); returns their paths.
 
     Run at install time (``scripts/setup.sh``, ``python -m defgoal_sys.nets.native``);
     the loader never compiles.
@@ -178,50 +201,71 @@ def build(force: bool = False) -> list[Path]:
         force: Rebuild even where the cached library exists.
 
     Raises:
-        NativeKernelError: Not an x86-64 machine, no C compiler, or the compiler failed
-            (its output is included).
+        NativeKernelError: Not an x86-64 machine, no C or C++ compiler, or a compiler or the
+            linker failed (its output is included).
     """
     if not _is_x86_64():
         raise NativeKernelError(f"the kernels are built for x86-64 only, not {platform.machine()}")
-    compiler = _compiler()
-    if compiler is None:
-        raise NativeKernelError(f"no C compiler found (tried ${{CC}} or 'cc' on PATH) to build {SOURCE.name}")
-    return [_build_variant(compiler, variant, force) for variant in VARIANTS]
+    compilers = _compiler("CC", "cc"), _compiler("CXX", "c++")
+    targets = {variant: library_path(variant) for variant in VARIANTS}
+    missing = {variant: target for variant, target in targets.items() if force or not target.exists()}
+    if missing:
+        _build_libraries(*compilers, missing)
+    return list(targets.values())
 
 
-def _build_variant(compiler: str, variant: str, force: bool) -> Path:
-    """Compiles one variant (unless cached) into :func:`library_path` (see :func:`build`)."""
-    target = library_path(variant)
-    if target.exists() and not force:
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
-        temporary = Path(scratch) / target.name
-        result = subprocess.run(
-            [compiler, *variant_flags(variant), "-o", str(temporary), str(SOURCE), "-lm"],
-            capture_output=True, text=True, check=False,
-        )
-        if result.returncode != 0:
-            raise NativeKernelError(
-                f"building {SOURCE.name} ({variant}) failed ({compiler}, exit {result.returncode}):\n"
-                f"{result.stderr.strip()}"
-            )
-        os.replace(temporary, target)
-    LOGGER.info("built %s", target)
-    return target
+def _build_libraries(c_compiler: str, cxx_compiler: str, targets: dict[str, Path]) -> None:
+    """Compiles the binding once and the C file per variant (concurrently), links each
+    variant's library in a scratch directory of :func:`cache_dir` and renames it into place."""
+    from torch.utils import cpp_extension  # build time only: it imports setuptools
+
+    directory = cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=directory) as scratch_name:
+        scratch = Path(scratch_name)
+        binding = scratch / "pointconv_ops.o"
+        abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
+        includes = [f"-I{path}" for path in cpp_extension.include_paths()]
+        compiles = {BINDING.name: [cxx_compiler, *BINDING_FLAGS, abi, *includes, "-c", str(BINDING),
+                                   "-o", str(binding)]}
+        for variant in targets:
+            compiles[f"{SOURCE.name} ({variant})"] = [c_compiler, *variant_flags(variant), "-c", str(SOURCE), "-o",
+                                                     str(scratch / f"kernels_{variant}.o")]
+        _run_concurrently(compiles, scratch)
+        library_dirs = cpp_extension.library_paths()
+        link_flags = [*(f"-L{path}" for path in library_dirs), *(f"-Wl,-rpath,{path}" for path in library_dirs),
+                      "-lc10", "-ltorch_cpu", "-lm"]
+        _run_concurrently({target.name: [cxx_compiler, "-shared", "-o", str(scratch / target.name),
+                                         str(scratch / f"kernels_{variant}.o"), str(binding), *link_flags]
+                           for variant, target in targets.items()}, scratch)
+        for target in targets.values():
+            os.replace(scratch / target.name, target)
+            LOGGER.info("built %s", target)
 
 
-_FLOAT_P = ctypes.POINTER(ctypes.c_float)
-_FLOAT_PP = ctypes.POINTER(_FLOAT_P)
-# Tensor buffers are passed as addresses (their dtype is checked by _pointer).
-_BUFFER = ctypes.c_void_p
-_INT_P = ctypes.POINTER(ctypes.c_int)
-_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+def _run_concurrently(commands: dict[str, list[str]], scratch: Path) -> None:
+    """Runs every ``{label: command}`` at once (output to files in ``scratch``), waits for all.
+
+    Raises:
+        NativeKernelError: A command failed: the first (in order) with its exit status and output.
+    """
+    running = []
+    for number, (label, command) in enumerate(commands.items()):
+        log = scratch / f"step{number}.log"
+        with log.open("w") as output:
+            process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT)
+        running.append((label, command, log, process))
+    finished = [(label, command, log, process.wait()) for label, command, log, process in running]
+    for label, command, log, status in finished:
+        if status != 0:
+            raise NativeKernelError(f"building {label} failed ({command[0]}, exit {status}):\n"
+                                    f"{log.read_text().strip()}")
 
 
 @functools.cache
-def _library() -> ctypes.CDLL | None:
-    """The loaded library, or ``None`` when disabled or unbuildable (logged once)."""
+def _library() -> object | None:
+    """The loaded operators (``torch.ops.defgoal_native``), or ``None`` when disabled or not
+    built (logged once)."""
     if os.environ.get(ENABLE_VARIABLE, "1") == "0":
         LOGGER.info("compiled PointConv kernels disabled by %s=0", ENABLE_VARIABLE)
         return None
@@ -239,46 +283,11 @@ def _library() -> ctypes.CDLL | None:
                        "python -m defgoal_sys.nets.native builds them), using the torch path", path)
         return None
     try:
-        library = ctypes.CDLL(str(path))
-    except OSError as error:
+        torch.ops.load_library(str(path))
+    except (OSError, RuntimeError) as error:
         LOGGER.warning("compiled PointConv kernels unavailable, using the torch path: %s", error)
         return None
-    library.vector_lanes.argtypes = []
-    library.vector_lanes.restype = ctypes.c_int
-    library.knn_select.argtypes = [_BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _BUFFER, _BUFFER]
-    library.knn_select.restype = ctypes.c_int
-    mlp = [ctypes.c_int, _INT_P, _FLOAT_PP, _FLOAT_PP, _FLOAT_PP, _FLOAT_PP, _DOUBLE_P]
-    library.neighbour_weights.argtypes = [_BUFFER, _BUFFER, ctypes.c_int64, *mlp, *mlp, _BUFFER, ctypes.c_float,
-                                          _BUFFER, _BUFFER]
-    library.neighbour_weights.restype = ctypes.c_int
-    library.combine.argtypes = [_BUFFER, _BUFFER, _BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _BUFFER]
-    library.combine.restype = ctypes.c_int
-    library.group_statistics.argtypes = [_BUFFER, _BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
-                                         _DOUBLE_P]
-    library.group_statistics.restype = ctypes.c_int
-    library.inverse_density.argtypes = [_BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_float, _BUFFER]
-    library.inverse_density.restype = ctypes.c_int
-    library.group_geometry.argtypes = [_BUFFER, _BUFFER, _BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64,
-                                       _BUFFER, _BUFFER]
-    library.group_geometry.restype = ctypes.c_int
-    library.farthest_point_sample.argtypes = [_BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, _BUFFER,
-                                              _BUFFER]
-    library.farthest_point_sample.restype = ctypes.c_int
-    library.sq_distances.argtypes = [_BUFFER, ctypes.c_int64, _BUFFER, _BUFFER]
-    library.sq_distances.restype = ctypes.c_int
-    library.layer_grouping.argtypes = [_BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
-                                       ctypes.c_float, *[_BUFFER] * 9]
-    library.layer_grouping.restype = ctypes.c_int
-    library.group_all_grouping.argtypes = [_BUFFER, _BUFFER, ctypes.c_int64, ctypes.c_float, *[_BUFFER] * 4]
-    library.group_all_grouping.restype = ctypes.c_int
-    library.layer_features.argtypes = [ctypes.c_void_p, _BUFFER, _BUFFER, ctypes.c_int64, _BUFFER, _BUFFER,
-                                       ctypes.c_int64, ctypes.c_int64, *[_BUFFER] * 6]
-    library.layer_features.restype = ctypes.c_int
-    library.group_all_features.argtypes = [ctypes.c_void_p, _BUFFER, _BUFFER, ctypes.c_int64, *[_BUFFER] * 6]
-    library.group_all_features.restype = ctypes.c_int
-    library.aggregate_norm_relu.argtypes = [ctypes.c_void_p, _BUFFER, ctypes.c_int64]
-    library.aggregate_norm_relu.restype = ctypes.c_int
-    return library
+    return torch.ops.defgoal_native
 
 
 def available() -> bool:
@@ -296,9 +305,9 @@ def cpu_description() -> dict[str, object]:
     """The CPU model, its widest vector extension and the kernels' lane count (for benchmarks).
 
     Returns:
-        ``{"cpu_model": str, "vector_isa": "avx512" | "avx2" | "other", "native_lanes": 16 | 8}``
-        (``native_lanes`` is what the C code compiles to in the variant this CPU loads,
-        :func:`cpu_variant`, or what ``$DEFGOAL_SYS_NATIVE_LANES`` forces).
+        ``{"cpu_model": str, "vector_isa": "avx512" | "avx2" | "other", "native_lanes": 16 | 8,
+        "kernel_variant": str | None}`` (``native_lanes`` is what the C code compiles to in the
+        variant this CPU loads, :func:`cpu_variant`, or what ``$DEFGOAL_SYS_NATIVE_LANES`` forces).
     """
     model = _cpuinfo_value("model name") or platform.processor() or "unknown"
     flags = set(_cpu_flags().split())
@@ -312,19 +321,20 @@ def cpu_description() -> dict[str, object]:
     return {"cpu_model": model, "vector_isa": isa, "native_lanes": lanes, "kernel_variant": cpu_variant()}
 
 
-def _pointer(tensor: torch.Tensor, dtype: torch.dtype, name: str) -> int:
-    """The address of a checked tensor buffer, for a ``_BUFFER`` argument (ctypes converts a
-    plain integer faster than it builds a typed pointer; ~100 buffers cross per DefGoalNet
-    forward)."""
-    if tensor.dtype != dtype or tensor.device.type != "cpu" or not tensor.is_contiguous():
-        raise ValueError(f"native kernel: {name} must be a contiguous CPU {dtype} tensor, got "
-                         f"{tensor.dtype} on {tensor.device} (contiguous={tensor.is_contiguous()})")
-    return tensor.data_ptr()
+def _call(name: str, *arguments: object) -> object:
+    """Runs operator ``name`` of the loaded library.
 
-
-def _check(status: int, kernel: str) -> None:
-    if status != 0:
-        raise NativeKernelError(f"{kernel}: unsupported sizes")
+    Raises:
+        NativeKernelError: The kernels are not loaded, or the kernel rejected its sizes.
+        ValueError: The operator's checks rejected an argument (dtype, device, contiguity or shape).
+    """
+    library = _library()
+    if library is None:
+        raise NativeKernelError(f"{name}: compiled kernels unavailable")
+    try:
+        return getattr(library, name)(*arguments)
+    except RuntimeError as error:
+        raise NativeKernelError(str(error)) from error
 
 
 def knn_select(rows: torch.Tensor, k: int, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -338,36 +348,28 @@ def knn_select(rows: torch.Tensor, k: int, out: torch.Tensor | None = None) -> t
     Returns:
         ``(S, k)`` int64 indices into ``N``, in no set order within a row.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    if rows.ndim != 2 or not 1 <= k <= rows.shape[1]:
-        raise ValueError(f"knn_select: expected (S, N) rows and 1 <= k <= N, got {tuple(rows.shape)} and k={k}")
     if out is None:
-        out = torch.empty(rows.shape[0], k, dtype=torch.int64)
-    if out.shape != (rows.shape[0], k):
-        raise ValueError(f"knn_select: expected out {(rows.shape[0], k)}, got {tuple(out.shape)}")
-    work = torch.empty(2 * (rows.shape[1] + LANES), dtype=torch.int32)  # keys, then the partition's indices
-    status = library.knn_select(_pointer(rows, torch.float32, "rows"), rows.shape[0], rows.shape[1], k,
-                                work.data_ptr(), _pointer(out, torch.int64, "out"))
-    _check(status, "knn_select")
+        out = torch.empty(rows.shape[0], max(k, 0), dtype=torch.int64)
+    _call("knn_select", rows, k, out)
     return out
 
 
-def _float_array(tensor: torch.Tensor, copied: list[torch.Tensor]) -> np.ndarray:
-    """A contiguous float32 array of ``tensor``: a view of its memory where it is one already
-    (so in-place updates show), else a copy (``tensor`` is then appended to ``copied``)."""
-    array = np.ascontiguousarray(tensor.detach().numpy(), dtype=np.float32)
-    if array.ctypes.data != tensor.data_ptr():
+def _float_tensor(tensor: torch.Tensor, copied: list[torch.Tensor]) -> torch.Tensor:
+    """``tensor`` as a contiguous float32 CPU tensor: itself, detached (its memory, so in-place
+    updates show), where it is one already, else a copy (``tensor`` is then appended to ``copied``)."""
+    value = tensor.detach()
+    if value.dtype != torch.float32 or value.device.type != "cpu" or not value.is_contiguous():
+        value = value.to("cpu", torch.float32).contiguous()
         copied.append(tensor)
-    return array
+    return value
 
 
 class MlpParameters:
-    """The ctypes view of a Linear -> GroupNorm(1) -> ReLU stack's parameters.
+    """A Linear -> GroupNorm(1) -> ReLU stack's parameters as the operators take them.
 
-    Built from the module's tensors (float32 copies, float64 eps); rebuilt by the caller
-    when the parameters change (see :func:`mlp_parameters`).
+    :attr:`tensors` lists ``weight, bias, gamma, beta`` per block (float32, views of the
+    module's memory where it is contiguous float32 already), :attr:`eps` each block's
+    GroupNorm eps. Rebuilt by the caller when the parameters change (see :func:`mlp_parameters`).
     """
 
     def __init__(self, linears: Sequence[torch.nn.Linear], norms: Sequence[torch.nn.GroupNorm]) -> None:
@@ -379,27 +381,12 @@ class MlpParameters:
                              f"inputs {inputs}, widths {widths}")
         self.in_width = inputs[0]
         self.out_width = widths[-1]
-        self._arrays = []
         # The tensors whose values this block holds as copies (not views of their memory):
         # a caller that caches the block must rebuild it when one of them changes in place.
         self.copied: list[torch.Tensor] = []
-
-        def floats(tensors: Sequence[torch.Tensor]) -> ctypes.Array:
-            arrays = [_float_array(t, self.copied) for t in tensors]
-            self._arrays.extend(arrays)
-            return (_FLOAT_P * len(arrays))(*[a.ctypes.data_as(_FLOAT_P) for a in arrays])
-
-        self.depth = len(widths)
-        self.widths = (ctypes.c_int * len(widths))(*widths)
-        self.weights = floats([linear.weight for linear in linears])
-        self.biases = floats([linear.bias for linear in linears])
-        self.gammas = floats([norm.weight for norm in norms])
-        self.betas = floats([norm.bias for norm in norms])
-        self.eps = (ctypes.c_double * len(widths))(*[float(norm.eps) for norm in norms])
-
-    def arguments(self) -> tuple:
-        """The seven ctypes arguments of one MLP in ``neighbour_weights``."""
-        return (self.depth, self.widths, self.weights, self.biases, self.gammas, self.betas, self.eps)
+        self.tensors = [_float_tensor(tensor, self.copied) for linear, norm in zip(linears, norms, strict=True)
+                        for tensor in (linear.weight, linear.bias, norm.weight, norm.bias)]
+        self.eps = [float(norm.eps) for norm in norms]
 
 
 def mlp_parameters(module: torch.nn.Module, linears: Sequence[torch.nn.Linear],
@@ -443,36 +430,14 @@ def neighbour_weights(relative: torch.Tensor, density: torch.Tensor, weight_net:
     Returns:
         ``(L, 16)`` float32 weights, neighbour-major (the layout :func:`combine` reads).
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
     length = relative.shape[0]
-    if relative.shape != (length, 3) or density.shape != (length,) or length < 1 or length % LANES:
-        raise ValueError(f"neighbour_weights: expected (L, 3) and (L,) with L a multiple of {LANES}, "
-                         f"got {tuple(relative.shape)} and {tuple(density.shape)}")
     if out is None:
         out = torch.empty(length, WEIGHT_OUT)
-    if out.shape != (length, WEIGHT_OUT):
-        raise ValueError(f"neighbour_weights: expected out ({length}, {WEIGHT_OUT}), got {tuple(out.shape)}")
-    work_size = neighbour_weights_work_size(length)
     if work is None:
-        work = torch.empty(work_size)
-    if work.numel() < work_size:
-        raise ValueError(f"neighbour_weights: expected work of at least {work_size} entries, got {work.numel()}")
+        work = torch.empty(neighbour_weights_work_size(length))
     out_weight, out_bias = density_out
-    if (weight_net.in_width, weight_net.out_width, density_net.in_width) != (3, WEIGHT_OUT, 1) or (
-            tuple(out_weight.shape) != (1, density_net.out_width)):
-        raise ValueError(f"neighbour_weights: expected a 3 -> ... -> {WEIGHT_OUT} weight net, a 1 -> ... -> w "
-                         f"density net and a (1, w) output weight, got {weight_net.in_width} -> "
-                         f"{weight_net.out_width}, {density_net.in_width} -> {density_net.out_width} and "
-                         f"{tuple(out_weight.shape)}")
-    status = library.neighbour_weights(
-        _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"), length,
-        *weight_net.arguments(), *density_net.arguments(),
-        _pointer(out_weight, torch.float32, "density_out weight"), float(out_bias),
-        _pointer(work, torch.float32, "work"), _pointer(out, torch.float32, "out"),
-    )
-    _check(status, "neighbour_weights")
+    _call("neighbour_weights", relative, density, weight_net.tensors, weight_net.eps, density_net.tensors,
+          density_net.eps, out_weight, float(out_bias), work, out)
     return out
 
 
@@ -491,21 +456,7 @@ def combine(points: torch.Tensor, shift: torch.Tensor, index: torch.Tensor, weig
     Returns:
         ``out``.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    num_centroids, group_size = index.shape
-    channels = points.shape[1]
-    if (shift.shape != (num_centroids, channels) or weights.shape != (num_centroids * group_size, WEIGHT_OUT)
-            or out.shape != (num_centroids, WEIGHT_OUT, channels) or channels % LANES):
-        raise ValueError(f"combine: inconsistent shapes points {tuple(points.shape)}, shift {tuple(shift.shape)}, "
-                         f"index {tuple(index.shape)}, weights {tuple(weights.shape)}, out {tuple(out.shape)}")
-    status = library.combine(
-        _pointer(points, torch.float32, "points"), _pointer(shift, torch.float32, "shift"),
-        _pointer(index, torch.int64, "index"), _pointer(weights, torch.float32, "weights"),
-        num_centroids, group_size, channels, _pointer(out, torch.float32, "out"),
-    )
-    _check(status, "combine")
+    _call("combine", points, shift, index, weights, out)
     return out
 
 
@@ -520,21 +471,8 @@ def group_statistics(points: torch.Tensor, offsets: torch.Tensor, index: torch.T
     Returns:
         ``(sum, sum_of_squares)`` as floats (float64 accumulation across centroids).
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    num_centroids, group_size = index.shape
-    channels = points.shape[1]
-    if offsets.shape != (num_centroids, channels) or channels % LANES:
-        raise ValueError(f"group_statistics: inconsistent shapes points {tuple(points.shape)}, "
-                         f"offsets {tuple(offsets.shape)}, index {tuple(index.shape)}")
-    result = (ctypes.c_double * 2)()
-    status = library.group_statistics(
-        _pointer(points, torch.float32, "points"), _pointer(offsets, torch.float32, "offsets"),
-        _pointer(index, torch.int64, "index"), num_centroids, group_size, channels, result,
-    )
-    _check(status, "group_statistics")
-    return float(result[0]), float(result[1])
+    total, total_sq = _call("group_statistics", points, offsets, index)
+    return float(total), float(total_sq)
 
 
 def inverse_density(sq_distances: torch.Tensor, bandwidth: float, out: torch.Tensor | None = None) -> torch.Tensor:
@@ -552,20 +490,9 @@ def inverse_density(sq_distances: torch.Tensor, bandwidth: float, out: torch.Ten
     Returns:
         ``(R,)`` inverse densities, in ``[1, M]``.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    if sq_distances.ndim != 2 or sq_distances.shape[1] < 1 or not bandwidth > 0:
-        raise ValueError(f"inverse_density: expected (R, M) distances with M >= 1 and a bandwidth > 0, got "
-                         f"{tuple(sq_distances.shape)} and {bandwidth}")
     if out is None:
-        out = torch.empty(sq_distances.shape[0])
-    if out.shape != (sq_distances.shape[0],):
-        raise ValueError(f"inverse_density: expected out ({sq_distances.shape[0]},), got {tuple(out.shape)}")
-    status = library.inverse_density(_pointer(sq_distances, torch.float32, "sq_distances"), sq_distances.shape[0],
-                                     sq_distances.shape[1], -0.5 / (bandwidth * bandwidth),
-                                     _pointer(out, torch.float32, "out"))
-    _check(status, "inverse_density")
+        out = torch.empty(sq_distances.shape[0] if sq_distances.ndim else 0)
+    _call("inverse_density", sq_distances, float(bandwidth), out)
     return out
 
 
@@ -585,24 +512,7 @@ def group_geometry(xyz: torch.Tensor, new_xyz: torch.Tensor, index: torch.Tensor
         relative: ``(S, K, 3)`` contiguous float32 result buffer.
         density_input: ``(S, K)`` contiguous float32 result buffer.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    num_centroids, group_size = index.shape
-    if (xyz.ndim != 2 or xyz.shape[1] != 3 or new_xyz.shape != (num_centroids, 3)
-            or inverse_density.shape != (xyz.shape[0],) or relative.shape != (num_centroids, group_size, 3)
-            or density_input.shape != (num_centroids, group_size) or group_size < 1):
-        raise ValueError(f"group_geometry: inconsistent shapes xyz {tuple(xyz.shape)}, new_xyz "
-                         f"{tuple(new_xyz.shape)}, index {tuple(index.shape)}, inverse_density "
-                         f"{tuple(inverse_density.shape)}, relative {tuple(relative.shape)}, density_input "
-                         f"{tuple(density_input.shape)}")
-    status = library.group_geometry(
-        _pointer(xyz, torch.float32, "xyz"), _pointer(new_xyz, torch.float32, "new_xyz"),
-        _pointer(index, torch.int64, "index"), _pointer(inverse_density, torch.float32, "inverse_density"),
-        num_centroids, group_size, _pointer(relative, torch.float32, "relative"),
-        _pointer(density_input, torch.float32, "density_input"),
-    )
-    _check(status, "group_geometry")
+    _call("group_geometry", xyz, new_xyz, index, inverse_density, relative, density_input)
 
 
 def farthest_point_sample(points: torch.Tensor, k: int, start: int = 0,
@@ -622,21 +532,9 @@ def farthest_point_sample(points: torch.Tensor, k: int, start: int = 0,
     Returns:
         ``(k,)`` int64 indices in sampling order.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    if points.ndim != 2 or points.shape[1] != 3 or not 1 <= k <= points.shape[0] or not 0 <= start < points.shape[0]:
-        raise ValueError(f"farthest_point_sample: expected (N, 3) points, 1 <= k <= N and 0 <= start < N, got "
-                         f"{tuple(points.shape)}, k={k}, start={start}")
     if out is None:
-        out = torch.empty(k, dtype=torch.int64)
-    if out.shape != (k,):
-        raise ValueError(f"farthest_point_sample: expected out ({k},), got {tuple(out.shape)}")
-    padded = -(-points.shape[0] // MAX_WIDTH) * MAX_WIDTH
-    work = torch.empty(4 * padded)
-    status = library.farthest_point_sample(_pointer(points, torch.float32, "points"), points.shape[0], k, start,
-                                           work.data_ptr(), _pointer(out, torch.int64, "out"))
-    _check(status, "farthest_point_sample")
+        out = torch.empty(max(k, 0), dtype=torch.int64)
+    _call("farthest_point_sample", points, k, start, out)
     return out
 
 
@@ -655,53 +553,29 @@ def sq_distances(centred: torch.Tensor, out: torch.Tensor | None = None) -> torc
     Returns:
         ``(N, N)`` squared distances (units of the coordinates, squared).
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    num_points = centred.shape[0]
-    if centred.shape != (num_points, 3) or num_points < 1:
-        raise ValueError(f"sq_distances: expected (N, 3) points with N >= 1, got {tuple(centred.shape)}")
     if out is None:
+        num_points = centred.shape[0] if centred.ndim else 0
         out = torch.empty(num_points, num_points)
-    if out.shape != (num_points, num_points):
-        raise ValueError(f"sq_distances: expected out ({num_points}, {num_points}), got {tuple(out.shape)}")
-    work = torch.empty(4 * (-(-num_points // MAX_WIDTH) * MAX_WIDTH))
-    _check(library.sq_distances(_pointer(centred, torch.float32, "centred"), num_points, work.data_ptr(),
-                                _pointer(out, torch.float32, "out")), "sq_distances")
+    _call("sq_distances", centred, out)
     return out
 
 
 # ---- Fused layer steps ----------------------------------------------------------------------
 
 
-class _MlpArguments(ctypes.Structure):
-    """``MlpArguments`` of the C file (one Linear -> GroupNorm(1) -> ReLU stack)."""
-
-    _fields_ = [("depth", ctypes.c_int), ("widths", _INT_P), ("weights", _FLOAT_PP), ("biases", _FLOAT_PP),
-                ("gammas", _FLOAT_PP), ("betas", _FLOAT_PP), ("eps", _DOUBLE_P)]
-
-
-class _LayerParameters(ctypes.Structure):
-    """``LayerParameters`` of the C file (every parameter a fused step reads)."""
-
-    _fields_ = [("weight_net", _MlpArguments), ("density_net", _MlpArguments),
-                ("density_out_weight", _FLOAT_P), ("density_out_bias", ctypes.c_float),
-                ("channels", ctypes.c_int64), ("in_channels", ctypes.c_int64), ("first_weight", _FLOAT_P),
-                ("first_bias", _FLOAT_P), ("xyz_weight", _FLOAT_P), ("first_gamma", _FLOAT_P),
-                ("first_beta", _FLOAT_P), ("first_eps", ctypes.c_double), ("out_channels", ctypes.c_int64),
-                ("aggregate_gamma", _FLOAT_P), ("aggregate_beta", _FLOAT_P), ("aggregate_eps", ctypes.c_double)]
-
-
 class LayerParameters:
-    """One PointConv layer's parameters in the block the fused kernels read.
+    """One PointConv layer's parameters in the block the fused operators take.
 
     The weight and density nets, the density net's output Linear, the first Linear's
-    relative-coordinate columns ``W_xyz (C1, 3)`` (stored transposed), the first GroupNorm and the aggregate
-    block's GroupNorm, as float32 arrays: views of contiguous float32 parameters (in-place
-    updates show at once), copies of the rest (listed in :attr:`copied`, with the density
-    net's output bias, held by value). Built from the modules by the caller, which rebuilds
-    it when a parameter is replaced or a copied one changes (see
-    ``FastLayerInference._native_parameters``).
+    weight and its relative-coordinate columns ``W_xyz (C1, 3)`` (both stored transposed),
+    the first GroupNorm and the aggregate block's GroupNorm, as float32 tensors: views of
+    contiguous float32 parameters (in-place updates show at once), copies of the rest
+    (listed in :attr:`copied`, with the density net's output bias, held by value). Built from
+    the modules by the caller, which rebuilds it when a parameter is replaced or a copied one
+    changes (see ``FastLayerInference._native_parameters``).
+
+    :attr:`tensors`, :attr:`scalars` and :attr:`weight_net_depth` are the operators' layer
+    block (its layout is described in ``pointconv_ops.cpp``).
 
     Args:
         weight_net: The weight net's ``(linears, norms)`` (3 -> ... -> 16).
@@ -735,34 +609,19 @@ class LayerParameters:
                              f"GroupNorm(1, C1), got Linear({first_linear.in_features}, {channels}) and GroupNorm "
                              f"of {first_norm.num_channels} channels")
         # Copied values (see MlpParameters.copied): the nets' copies, the density net's output
-        # bias (held by value) and every non-view array below (the transposed weights).
+        # bias (held by value) and every tensor copied below (the transposed weights).
         self.copied = [*self.weight_net.copied, *self.density_net.copied, density_out.bias]
-        arrays = {name: _float_array(tensor, self.copied) for name, tensor in (
-            ("density_out", density_out.weight.reshape(-1)), ("first_weight", first_linear.weight.t()),
-            ("first_bias", first_linear.bias), ("xyz_weight", first_linear.weight[:, :3].t()),
-            ("first_gamma", first_norm.weight), ("first_beta", first_norm.bias),
-            ("aggregate_gamma", aggregate_norm.weight), ("aggregate_beta", aggregate_norm.bias))}
-        self._arrays = arrays  # keeps the buffers alive
+        layer = [_float_tensor(tensor, self.copied) for tensor in (
+            density_out.weight, first_linear.weight.t(), first_linear.bias, first_linear.weight[:, :3].t(),
+            first_norm.weight, first_norm.bias, aggregate_norm.weight, aggregate_norm.bias)]
+        self.tensors = [*self.weight_net.tensors, *self.density_net.tensors, *layer]
+        self.scalars = [*self.weight_net.eps, *self.density_net.eps, float(density_out.bias.detach()),
+                        float(first_norm.eps), float(aggregate_norm.eps)]
+        self.weight_net_depth = len(self.weight_net.eps)
+        self.aggregate = (layer[6], layer[7], float(aggregate_norm.eps))
         self.channels = channels
         self.in_channels = first_linear.in_features
         self.out_channels = aggregate_norm.num_channels
-
-        def pointer(name: str) -> ctypes._Pointer:
-            return arrays[name].ctypes.data_as(_FLOAT_P)
-
-        self._struct = _LayerParameters(
-            _MlpArguments(*self.weight_net.arguments()), _MlpArguments(*self.density_net.arguments()),
-            pointer("density_out"), float(density_out.bias.detach()), channels, first_linear.in_features,
-            pointer("first_weight"), pointer("first_bias"), pointer("xyz_weight"),
-            pointer("first_gamma"), pointer("first_beta"), float(first_norm.eps), self.out_channels,
-            pointer("aggregate_gamma"), pointer("aggregate_beta"), float(aggregate_norm.eps))
-        self.address = ctypes.addressof(self._struct)
-
-
-def grouping_work_size(num_points: int) -> int:
-    """32-bit words of :func:`layer_grouping`'s work space for ``num_points`` input points."""
-    padded = -(-num_points // MAX_WIDTH) * MAX_WIDTH
-    return max(4 * padded, 2 * (num_points + LANES))
 
 
 def layer_grouping(sq_distances: torch.Tensor, xyz: torch.Tensor, npoint: int, k: int, bandwidth: float,
@@ -790,37 +649,17 @@ def layer_grouping(sq_distances: torch.Tensor, xyz: torch.Tensor, npoint: int, k
         (``xyz`` itself when ``S = N``), ``neighbour_index (S, k)`` int64, ``relative
         (S, k, 3)`` and ``density_input (S, k)``, in new tensors.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    num_points = xyz.shape[0]
-    sampled = npoint < num_points
-    if (xyz.shape != (num_points, 3) or sq_distances.shape != (num_points, num_points) or not 1 <= npoint <= num_points
-            or not 1 <= k <= num_points or not bandwidth > 0 or sampled and (
-                centroid_rows is None or next_sq is None or centroid_rows.shape != (npoint, num_points)
-                or next_sq.shape != (npoint, npoint))):
-        raise ValueError(f"layer_grouping: expected (N, N) distances, (N, 3) points, 1 <= npoint, k <= N, a bandwidth "
-                         f"> 0 and (S, N), (S, S) buffers when S < N, got {tuple(sq_distances.shape)}, "
-                         f"{tuple(xyz.shape)}, npoint={npoint}, k={k}, bandwidth={bandwidth}")
-    inverse = torch.empty(num_points)
-    work = torch.empty(grouping_work_size(num_points), dtype=torch.int32)
-    neighbour_index = torch.empty(npoint, k, dtype=torch.int64)
-    relative = torch.empty(npoint, k, 3)
-    density_input = torch.empty(npoint, k)
-    if sampled:
-        centroid_index = torch.empty(npoint, dtype=torch.int64)
-        new_xyz = torch.empty(npoint, 3)
-        sampled_pointers = (centroid_index.data_ptr(), new_xyz.data_ptr(),
-                            _pointer(centroid_rows, torch.float32, "centroid_rows"),
-                            _pointer(next_sq, torch.float32, "next_sq"))
+    sizes = max(npoint, 0), max(k, 0)
+    neighbour_index = torch.empty(sizes, dtype=torch.int64)
+    relative = torch.empty(*sizes, 3)
+    density_input = torch.empty(sizes)
+    if npoint < xyz.shape[0]:
+        centroid_index, new_xyz = torch.empty(sizes[0], dtype=torch.int64), torch.empty(sizes[0], 3)
     else:
         centroid_index, new_xyz = None, xyz
-        sampled_pointers = (None, None, None, None)
-    status = library.layer_grouping(
-        _pointer(sq_distances, torch.float32, "sq_distances"), _pointer(xyz, torch.float32, "xyz"), num_points,
-        npoint, k, -0.5 / (bandwidth * bandwidth), work.data_ptr(), inverse.data_ptr(), *sampled_pointers,
-        neighbour_index.data_ptr(), relative.data_ptr(), density_input.data_ptr())
-    _check(status, "layer_grouping")
+    _call("layer_grouping", sq_distances, xyz, npoint, k, float(bandwidth),
+          centroid_index, None if centroid_index is None else new_xyz, centroid_rows, next_sq,
+          neighbour_index, relative, density_input)
     return centroid_index, new_xyz, neighbour_index, relative, density_input
 
 
@@ -837,29 +676,10 @@ def group_all_grouping(sq_distances: torch.Tensor, xyz: torch.Tensor, bandwidth:
         ``new_xyz (1, 3)`` (the mean, float64 sums), ``relative (N, 3)`` and
         ``density_input (N,)`` (inverse densities over their largest), in new tensors.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
     num_points = xyz.shape[0]
-    if xyz.shape != (num_points, 3) or sq_distances.shape != (num_points, num_points) or num_points < 1 or not (
-            bandwidth > 0):
-        raise ValueError(f"group_all_grouping: expected (N, N) distances, (N, 3) points and a bandwidth > 0, got "
-                         f"{tuple(sq_distances.shape)}, {tuple(xyz.shape)} and {bandwidth}")
-    inverse = torch.empty(num_points)
-    new_xyz = torch.empty(1, 3)
-    relative = torch.empty(num_points, 3)
-    density_input = torch.empty(num_points)
-    status = library.group_all_grouping(
-        _pointer(sq_distances, torch.float32, "sq_distances"), _pointer(xyz, torch.float32, "xyz"), num_points,
-        -0.5 / (bandwidth * bandwidth), inverse.data_ptr(), new_xyz.data_ptr(), relative.data_ptr(),
-        density_input.data_ptr())
-    _check(status, "group_all_grouping")
+    new_xyz, relative, density_input = torch.empty(1, 3), torch.empty(num_points, 3), torch.empty(num_points)
+    _call("group_all_grouping", sq_distances, xyz, float(bandwidth), new_xyz, relative, density_input)
     return new_xyz, relative, density_input
-
-
-def _shapes(**tensors: torch.Tensor) -> str:
-    """``name (shape)`` of every tensor, for the fused wrappers' error messages."""
-    return ", ".join(f"{name} {tuple(tensor.shape)}" for name, tensor in tensors.items())
 
 
 def layer_features(parameters: LayerParameters, point_input: torch.Tensor, new_xyz: torch.Tensor,
@@ -891,30 +711,8 @@ def layer_features(parameters: LayerParameters, point_input: torch.Tensor, new_x
     Returns:
         ``out``: ``sum_k weights * relu(GroupNorm(P[index] - Q))`` per centroid.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    num_centroids, group_size = index.shape
-    num_points = point_input.shape[0]
-    length = num_centroids * group_size
-    channels = parameters.channels
-    if (point_input.shape != (num_points, parameters.in_channels) or points.shape != (num_points, channels)
-            or new_xyz.shape != (num_centroids, 3) or relative.shape != (length, 3) or density.shape != (length,)
-            or length % LANES or weights.shape != (length, WEIGHT_OUT)
-            or out.shape != (num_centroids, WEIGHT_OUT, channels) or work.numel() < neighbour_weights_work_size(length)
-            or centre_work.numel() < 2 * num_centroids * channels):
-        shapes = _shapes(point_input=point_input, points=points, new_xyz=new_xyz, index=index, relative=relative,
-                         density=density, weights=weights, out=out, work=work, centre_work=centre_work)
-        raise ValueError(f"layer_features: inconsistent shapes (3 + C_in = {parameters.in_channels}, C1 = "
-                         f"{channels}): {shapes}")
-    status = library.layer_features(
-        parameters.address, _pointer(point_input, torch.float32, "point_input"),
-        _pointer(points, torch.float32, "points"),
-        num_points, _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(index, torch.int64, "index"), num_centroids,
-        group_size, _pointer(relative, torch.float32, "relative"), _pointer(density, torch.float32, "density"),
-        _pointer(work, torch.float32, "work"), _pointer(centre_work, torch.float32, "centre_work"),
-        _pointer(weights, torch.float32, "weights"), _pointer(out, torch.float32, "out"))
-    _check(status, "layer_features")
+    _call("layer_features", parameters.tensors, parameters.scalars, parameters.weight_net_depth, point_input, new_xyz,
+          index, relative, density, points, work, centre_work, weights, out)
     return out
 
 
@@ -938,26 +736,8 @@ def group_all_features(parameters: LayerParameters, point_input: torch.Tensor, n
     Returns:
         ``out = weights^T relu(GroupNorm(P - W_xyz c))``.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    num_points = relative.shape[0]
-    channels = parameters.channels
-    if (point_input.shape != (num_points, parameters.in_channels) or points.shape != (num_points, channels)
-            or new_xyz.shape != (1, 3) or relative.shape != (num_points, 3) or density.shape != (num_points,)
-            or num_points % LANES or weights.shape != (num_points, WEIGHT_OUT) or out.shape != (WEIGHT_OUT, channels)
-            or work.numel() < neighbour_weights_work_size(num_points)):
-        shapes = _shapes(point_input=point_input, points=points, new_xyz=new_xyz, relative=relative, density=density,
-                         weights=weights, out=out, work=work)
-        raise ValueError(f"group_all_features: inconsistent shapes (3 + C_in = {parameters.in_channels}, C1 = "
-                         f"{channels}): {shapes}")
-    status = library.group_all_features(
-        parameters.address, _pointer(point_input, torch.float32, "point_input"),
-        _pointer(points, torch.float32, "points"),
-        num_points, _pointer(new_xyz, torch.float32, "new_xyz"), _pointer(relative, torch.float32, "relative"),
-        _pointer(density, torch.float32, "density"), _pointer(work, torch.float32, "work"),
-        _pointer(weights, torch.float32, "weights"), _pointer(out, torch.float32, "out"))
-    _check(status, "group_all_features")
+    _call("group_all_features", parameters.tensors, parameters.scalars, parameters.weight_net_depth, point_input,
+          new_xyz, relative, density, points, work, weights, out)
     return out
 
 
@@ -971,12 +751,5 @@ def aggregate_norm_relu(parameters: LayerParameters, values: torch.Tensor) -> to
     Returns:
         ``values``, normalised over all ``R C_out`` entries and rectified.
     """
-    library = _library()
-    if library is None:
-        raise NativeKernelError("compiled kernels unavailable")
-    if values.ndim != 2 or values.shape[1] != parameters.out_channels or values.shape[0] < 1:
-        raise ValueError(f"aggregate_norm_relu: expected (R, {parameters.out_channels}) values, got "
-                         f"{tuple(values.shape)}")
-    _check(library.aggregate_norm_relu(parameters.address, _pointer(values, torch.float32, "values"),
-                                       values.shape[0]), "aggregate_norm_relu")
+    _call("aggregate_norm_relu", *parameters.aggregate, values)
     return values

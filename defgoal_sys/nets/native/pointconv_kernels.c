@@ -2,10 +2,11 @@
  * Compiled inner loops of the PointConv inference fast path (defgoal_sys.nets.pointconv).
  *
  * Plain C with GCC vector extensions (VL float lanes: 16 with AVX-512, else 8); no Python
- * or torch headers. The loader (defgoal_sys/nets/native/__init__.py) builds this file with
- * the system C compiler
- * and calls it through ctypes on contiguous float32 / int64 buffers. Every function
- * computes a value the torch implementation also computes; tests compare the two.
+ * or torch headers. The entry points are declared in pointconv_kernels.h; pointconv_ops.cpp
+ * registers them as torch operators (it checks the tensors and passes their contiguous
+ * float32 / int64 buffers), and defgoal_sys/nets/native/__init__.py builds both into one
+ * library per ISA level with the system C and C++ compilers. Every function computes a
+ * value the torch implementation also computes; tests compare the two.
  *
  * Shapes (one cloud, row-major, contiguous):
  *   knn_select:        rows (S, N) -> index (S, k)
@@ -31,6 +32,8 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+
+#include "pointconv_kernels.h"
 #if defined(__AVX__)
 #include <immintrin.h>
 #endif
@@ -50,8 +53,6 @@
 #else
 #define VL 8
 #endif
-#define MAX_WIDTH 16
-#define WEIGHT_OUT 16
 
 /* The vector width this build uses (the loader and tests read it). */
 int vector_lanes(void) { return VL; }
@@ -263,15 +264,7 @@ static inline vf exp_lanes(vf x) {
  * summing them and their squares (float32 per chunk, float64 across chunks). Those sums
  * give the block's GroupNorm(1) as a per-channel affine map, y = relu(scale z + shift).
  */
-typedef struct {
-  int depth;
-  const int *widths;
-  const float *const *weights;
-  const float *const *biases;
-  const float *const *gammas;
-  const float *const *betas;
-  const double *eps;
-} MlpArguments; /* the parameters (also LayerParameters' layout, below) */
+/* MlpArguments (the parameters) is declared in pointconv_kernels.h. */
 
 typedef struct {
   MlpArguments net;
@@ -869,30 +862,12 @@ __attribute__((optimize("fp-contract=off"))) int sq_distances(const float *restr
 /*
  * The fused entry points below run one PointConv layer's steps for one cloud in a single
  * call each (the steps above, in the order the torch fast path runs them), so that a layer
- * costs the inference path a few foreign calls instead of some thirty torch, NumPy and
- * ctypes operations. Their parameters arrive in one LayerParameters block that the loader
- * builds once per layer (and rebuilds when the parameters change).
+ * costs the inference path a few operator calls instead of some thirty torch and NumPy
+ * operations. Their parameters arrive in one LayerParameters block, which pointconv_ops.cpp
+ * fills from the layer's parameter tensors on every call.
  */
 
-/* A PointConv layer's parameters (float32 copies; channels = C1, the first layer's width). */
-typedef struct {
-  MlpArguments weight_net;
-  MlpArguments density_net;
-  const float *density_out_weight; /* (width,) of the density net's Linear(width, 1) */
-  float density_out_bias;
-  int64_t channels;
-  int64_t in_channels;       /* the first Linear's inputs, 3 + C_in */
-  const float *first_weight; /* (3 + C_in, C1): the first Linear's weight, transposed */
-  const float *first_bias;   /* (C1) */
-  const float *xyz_weight;   /* (3, C1): the first Linear's columns that multiply x_j - c, transposed */
-  const float *first_gamma;
-  const float *first_beta;
-  double first_eps;
-  int64_t out_channels;
-  const float *aggregate_gamma;
-  const float *aggregate_beta;
-  double aggregate_eps;
-} LayerParameters;
+/* LayerParameters (a PointConv layer's parameters) is declared in pointconv_kernels.h. */
 
 static int layer_neighbour_weights(const LayerParameters *p, const float *relative, const float *density,
                                    int64_t length, float *work, float *weights) {
