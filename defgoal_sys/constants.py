@@ -67,3 +67,7 @@ BATCH_SEEDS = "seeds"
 # A chunk starting with "@" is verbatim in Zenoh: wildcard queries such as "defgoal/**" never
 # match it, so service and liveliness key spaces stay apart.
 LIVELINESS_CHUNK = "@live"
+
+# Adam steps of the mean-goal baseline's fit (:class:`defgoal_sys.nets.baselines.MeanGoalBaseline`,
+# cosine-decayed step; bench/mean_goal_fit.py measures the fit against its length).
+MEAN_GOAL_ITERATIONS = 3000

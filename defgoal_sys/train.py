@@ -274,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="compact encoder: the three layers' widths, e.g. 32,64,128")
     servo.add_argument("--no-linear-skip", dest="linear_skip", action="store_false",
                        help="no fixed least-squares centroid map added to the translation (the head alone)")
+    servo.add_argument("--patch-features", action="store_true",
+                       help="add each arm's patch displacements (grasped points to their nearest goal points) "
+                            "to the pair geometry (lower validation error, not a better closed loop: docs/servo.md)")
     goal.add_argument("--train-seeds-from", type=Path, default=None,
                       help="JSON of an earlier run (<out stem>.json): train on exactly its train_seeds")
     grasp = commands.add_parser("grasp", help="train the dense grasp predictor")
@@ -595,6 +598,7 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
         num_points=args.num_points, encoder_layers=layers, batch_size=args.batch_size, learning_rate=args.lr,
         seed=args.seed, manipulation_neighbours=neighbours, rotation_weight=args.rotation_weight,
         num_arms=_data_num_arms(train, val, "servo"), linear_skip=args.linear_skip,
+        patch_features=args.patch_features,
     )
     if val is not None and len(val[BATCH_SEEDS]) > 8 * MAX_VALIDATION:
         keep = np.sort(np.random.default_rng(args.seed).choice(len(val[BATCH_SEEDS]), 8 * MAX_VALIDATION, replace=False))

@@ -74,7 +74,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from defgoal_sys.constants import TEST_SEED_OFFSET
+from defgoal_sys.constants import MEAN_GOAL_ITERATIONS, TEST_SEED_OFFSET
 from defgoal_sys.scenario import WrappingTask, load_scenario, parse_overrides, scenario_to_yaml
 
 LOGGER = logging.getLogger("defgoal_sys.evaluate.retraction")
@@ -442,7 +442,8 @@ class BaselineGoals:
         mean_goal_iterations: Adam steps of the mean-goal fit.
     """
 
-    def __init__(self, arrays: dict[str, np.ndarray], description: str, mean_goal_iterations: int = 300) -> None:
+    def __init__(self, arrays: dict[str, np.ndarray], description: str,
+                 mean_goal_iterations: int = MEAN_GOAL_ITERATIONS) -> None:
         self.arrays = arrays
         self.description = description
         self.mean_goal_iterations = mean_goal_iterations
@@ -450,7 +451,7 @@ class BaselineGoals:
 
     @classmethod
     def from_training_data(cls, train_data: Path, goal_models: dict[str, Path], choice: str | None,
-                           mean_goal_iterations: int = 300) -> BaselineGoals:
+                           mean_goal_iterations: int = MEAN_GOAL_ITERATIONS) -> BaselineGoals:
         """The baselines of the demos a DefGoalNet checkpoint was trained on.
 
         Args:
@@ -500,8 +501,10 @@ class BaselineGoals:
         """The goal digest of a baseline variant's rows: its kind and training arrays."""
         from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
 
-        settings = json.dumps({"variant": variant, "mean_goal_iterations":
-                               self.mean_goal_iterations if variant == "mean_goal" else None})
+        mean_goal = variant == "mean_goal"
+        settings = json.dumps({"variant": variant,
+                               "mean_goal_iterations": self.mean_goal_iterations if mean_goal else None,
+                               "mean_goal_step": "cosine" if mean_goal else None})
         return _sha256_of(settings.encode(), *(np.ascontiguousarray(self.arrays[key]).tobytes()
                                               for key in (BATCH_CURRENT, BATCH_CONTEXT, BATCH_GOAL)))
 
@@ -569,7 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--baseline-demos", default=None, metavar="VARIANT",
                         help="fit mean_goal and nearest_demo on the training demos of this goal variant, or "
                              "'all' (every successful demo); default: the goal variant with the most demos")
-    parser.add_argument("--mean-goal-iterations", type=int, default=300, help="Adam steps of the mean-goal fit")
+    parser.add_argument("--mean-goal-iterations", type=int, default=MEAN_GOAL_ITERATIONS,
+                        help="Adam steps of the mean-goal fit (cosine-decayed step size)")
     parser.add_argument("--servo-data", type=Path, default=None,
                         help="servo training records, for constant_push's mean action when the servo checkpoint "
                              "stores none; default: data/<task>_servo_train")

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
+from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, MEAN_GOAL_ITERATIONS
 from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.data.split import check_train_seeds, is_test_seed, subset_seeds
 from defgoal_sys.nets.baselines import MeanGoalBaseline, NearestNeighbourDemoBaseline
@@ -347,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--successful-only", action="store_true",
                         help="only test configurations the demonstrator solved (default: all)")
-    parser.add_argument("--mean-goal-iterations", type=int, default=300, help="Adam steps of the mean-goal fit")
+    parser.add_argument("--mean-goal-iterations", type=int, default=MEAN_GOAL_ITERATIONS,
+                        help="Adam steps of the mean-goal fit (cosine-decayed step size)")
     parser.add_argument("--emd-workers", type=int, default=1, help="threads of the exact EMD")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     return parser
@@ -377,6 +378,7 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
         "units": METRIC_UNITS, "test_data": str(args.test_data), "train_data": str(args.train_data),
         "test_seeds": test.seeds, "num_test": len(test.seeds), "successful_only": args.successful_only,
         "methods": METHOD_LABELS, "checkpoints": per_checkpoint, "by_demos": pooled_by_size(entries, values),
+        "mean_goal_fit": {"adam_steps": args.mean_goal_iterations, "step_schedule": "cosine"},
     }
     summary["plots"] = save_plots(args.out, entries, values, len(test.seeds))
     per_sample = {"test_seeds": test.seeds, "units": METRIC_UNITS,

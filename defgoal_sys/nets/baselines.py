@@ -8,8 +8,10 @@ processor: downsampling to ``N`` and normalisation by the current cloud.
   goal in the normalised frame, de-normalised with the test sample's normaliser. Point
   sets have no index correspondence across demonstrations (FPS orders them per cloud), so
   the mean is taken in the Chamfer sense: the ``N``-point set minimising the average
-  Chamfer distance to all normalised training goals (a Frechet mean), found by Adam
-  starting from the medoid among the first 32 goals.
+  Chamfer distance to all normalised training goals (a Frechet mean), found by Adam on
+  minibatches starting from the medoid among the first 32 goals, its step size decayed
+  to zero on a cosine over the run (with a constant step every point keeps jittering by
+  about the step size, ~1 mm, which is a fifth of the hand task's goal error).
 * :class:`NearestNeighbourDemoBaseline` returns the normalised goal of the training demo
   whose normalised context cloud is closest in Chamfer distance to the test sample's
   normalised context, moved into the test sample's world frame by de-normalisation.
@@ -17,13 +19,14 @@ processor: downsampling to ``N`` and normalisation by the current cloud.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import torch
 
-from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL
+from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, MEAN_GOAL_ITERATIONS
 from defgoal_sys.models import GoalModel
 from defgoal_sys.nets.config import check_float, check_int
 from defgoal_sys.nets.datasets import GoalDataset, sample_indices
@@ -86,10 +89,11 @@ class MeanGoalBaseline:
         cls,
         train_data: Mapping[str, Any],
         *,
-        iterations: int = 300,
+        iterations: int = MEAN_GOAL_ITERATIONS,
         learning_rate: float = 0.02,
         batch_size: int = 32,
         seed: int = 0,
+        step_schedule: str = "cosine",
     ) -> MeanGoalBaseline:
         """Fits the mean goal.
 
@@ -97,9 +101,12 @@ class MeanGoalBaseline:
             train_data: ``BATCH_CURRENT``/``BATCH_CONTEXT``/``BATCH_GOAL`` -> ``(S, N, 3)``
                 world-frame arrays, metres.
             iterations: Adam steps on the point set.
-            learning_rate: Adam step size (normalised units).
+            learning_rate: Adam's first step size (normalised units), decayed to 0 on a
+                cosine over ``iterations``.
             batch_size: Goals per step (all when ``S`` is smaller).
             seed: Minibatch-order seed.
+            step_schedule: ``"cosine"`` (the step decays to 0 over ``iterations``) or
+                ``"constant"`` (the fit before the decay, kept for comparing the two).
 
         Returns:
             The fitted baseline.
@@ -110,13 +117,18 @@ class MeanGoalBaseline:
         check_int(iterations, "iterations", minimum=0)
         check_float(learning_rate, "learning_rate", strictly_positive=True)
         check_int(batch_size, "batch_size", minimum=1)
+        if step_schedule not in ("cosine", "constant"):
+            raise NetInputError(f"step_schedule: expected 'cosine' or 'constant', got {step_schedule!r}")
         data = GoalDataset.from_arrays(train_data, _num_points_of(train_data), "train_data")
         goals = data.goal
         points = _medoid(goals).requires_grad_(True)
         optimizer = torch.optim.Adam([points], lr=learning_rate)
         generator = torch.Generator().manual_seed(seed)
         count = min(batch_size, len(data))
-        for _ in range(iterations):
+        for step in range(iterations):
+            if step_schedule == "cosine":
+                for group in optimizer.param_groups:
+                    group["lr"] = learning_rate * 0.5 * (1.0 + math.cos(math.pi * step / iterations))
             index = sample_indices(len(data), count, generator)
             optimizer.zero_grad(set_to_none=True)
             loss = chamfer_distance(points.expand(count, -1, -1), goals[index]).sum_sq_m2.mean()

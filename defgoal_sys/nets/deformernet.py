@@ -30,6 +30,12 @@ flag, and configs stored before the flags existed load with the first networks' 
   (fitted on the training pairs before training, :meth:`DeformerNet.fit_linear_skip`,
   fixed afterwards) plus the head's output, so the head learns what the centroid map
   misses and a goal moved along any axis moves the action with it.
+* ``patch_features`` (off by default): :func:`pair_geometry` also carries, per arm, the mean displacement
+  from the flagged current points (the grasped patch), and from a patch four times wider,
+  to their nearest goal points: a correspondence-free estimate of where the goal puts the
+  grasped part of the layer. With two arms the centroids alone cannot say which arm moves
+  how, so each arm also gets the change of the centroid and spread of its side of the
+  cloud (the points nearer its grasp than the other's).
 
 Action units and frames:
 
@@ -88,6 +94,11 @@ MM_PER_M = 1000.0
 # Per arm 3 numbers (the manipulation point), plus 6 per pair (goal centroid, spread).
 PAIR_GEOMETRY_PER_PAIR = 6
 PAIR_GEOMETRY_PER_ARM = 3
+PATCH_FEATURES_PER_ARM = 6
+# With two arms the patch features also say how each arm's side of the cloud changes.
+SIDE_FEATURES_PER_ARM = 6
+# The wider patch of pair_geometry(patch=True): this many times the flagged points.
+PATCH_SCALE = 4
 # The 6-D representation of the identity rotation (its first two columns).
 IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 # Floor of a head-input channel's standard deviation, as a share of the median channel's:
@@ -126,6 +137,9 @@ class DeformerNetConfig(ConfigDictMixin):
         rotation_residual: The 6-D rotation output is an offset from the identity's.
         linear_skip: Add a fixed least-squares linear map of :func:`pair_geometry` to the
             translation output (needs ``geometry_features``).
+        patch_features: :func:`pair_geometry` includes each arm's patch displacements
+            (needs ``geometry_features``; off by default: they lower the validation error
+            but not the closed loop's, ``docs/servo.md``).
         lr_schedule: ``"constant"`` or ``"cosine"`` (decay from ``learning_rate`` to 1 % of
             it over the run's steps).
         head_norm: Whether the head's blocks normalise each sample's vector
@@ -151,6 +165,7 @@ class DeformerNetConfig(ConfigDictMixin):
     standardize_head_input: bool = True
     rotation_residual: bool = True
     linear_skip: bool = True
+    patch_features: bool = False
     lr_schedule: str = "cosine"
     head_norm: bool = False
 
@@ -159,7 +174,7 @@ class DeformerNetConfig(ConfigDictMixin):
     # DeformerNet checkpoints): the architecture those checkpoints were trained with.
     _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {
         "geometry_features": False, "standardize_head_input": False, "rotation_residual": False,
-        "lr_schedule": "constant", "head_norm": True, "linear_skip": False,
+        "lr_schedule": "constant", "head_norm": True, "linear_skip": False, "patch_features": False,
     }
 
     def __post_init__(self) -> None:
@@ -185,11 +200,14 @@ class DeformerNetConfig(ConfigDictMixin):
         check_int(self.seed, "seed", minimum=0)
         if self.grad_clip_norm is not None:
             check_float(self.grad_clip_norm, "grad_clip_norm", strictly_positive=True)
-        for name in ("geometry_features", "standardize_head_input", "rotation_residual", "head_norm", "linear_skip"):
+        for name in ("geometry_features", "standardize_head_input", "rotation_residual", "head_norm", "linear_skip",
+                     "patch_features"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name}: expected a bool, got {type(getattr(self, name)).__name__}")
         if self.linear_skip and not self.geometry_features:
             raise ConfigError("linear_skip: needs geometry_features=True (the map reads pair_geometry)")
+        if self.patch_features and not self.geometry_features:
+            raise ConfigError("patch_features: needs geometry_features=True (they are part of pair_geometry)")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"lr_schedule: expected one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
 
@@ -299,7 +317,18 @@ def manipulation_channels(
     return flags.transpose(1, 2).contiguous()
 
 
-def pair_geometry(current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor) -> torch.Tensor:
+def _patch_weights(current: torch.Tensor, centres: torch.Tensor, count: int) -> torch.Tensor:
+    """``(B, N, A)`` weights averaging the ``count`` current points nearest each centre."""
+    with torch.no_grad():
+        _, index = knn_points(centres, current, min(count, current.shape[1]))  # (B, A, K)
+        flags = torch.zeros(current.shape[0], centres.shape[1], current.shape[1], dtype=current.dtype)
+        flags.scatter_(2, index, 1.0)
+    return (flags / flags.sum(dim=2, keepdim=True)).transpose(1, 2)
+
+
+def pair_geometry(
+    current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor, *, patch: bool = False
+) -> torch.Tensor:
     """A geometric summary of one (current, goal, manipulation points) sample per row.
 
     Args:
@@ -307,17 +336,57 @@ def pair_geometry(current: torch.Tensor, goal: torch.Tensor, manipulation: torch
             current cloud's mean, units of ``input_scale_m``).
         goal: ``(B, N, 3)`` goal clouds, same frame.
         manipulation: ``(B, N, A)`` manipulation-point flags (:func:`manipulation_channels`).
+        patch: Append each arm's patch displacements.
 
     Returns:
-        ``(B, 6 + 3 A)``: goal centroid minus current centroid (3), goal minus current
-        per-axis standard deviation (3), and per arm the flagged current points' mean
-        minus the current centroid (3 each), all in the clouds' units.
+        ``(B, 6 + 3 A)``, or with ``patch`` ``(B, 15)`` for one arm and ``(B, 6 + 15 A)``
+        for more: goal centroid minus current centroid (3), goal minus current per-axis
+        standard deviation (3), per arm the flagged current points' mean minus the current
+        centroid (3 each); with ``patch`` then per arm the mean of (nearest goal point
+        minus the point) over its ``K`` flagged current points (3 each), then over the
+        ``PATCH_SCALE * K`` current points nearest their mean (3 each), and with two or
+        more arms :func:`_side_change` of those means (6 each); all in the clouds' units.
     """
     centre = current.mean(dim=1)
     spread = goal.std(dim=1) - current.std(dim=1)
     weights = manipulation / manipulation.sum(dim=1, keepdim=True).clamp_min(1.0)
-    grasped = torch.einsum("bna,bnc->bac", weights, current) - centre[:, None, :]
-    return torch.cat([goal.mean(dim=1) - centre, spread, grasped.flatten(1)], dim=-1)
+    grasped_mean = torch.einsum("bna,bnc->bac", weights, current)
+    parts = [goal.mean(dim=1) - centre, spread, (grasped_mean - centre[:, None, :]).flatten(1)]
+    if patch:
+        with torch.no_grad():
+            _, index = knn_points(current, goal, 1)  # (B, N, 1)
+        displacement = torch.gather(goal, 1, index.expand(-1, -1, 3)) - current
+        count = int(manipulation[0].sum(dim=0).max()) if manipulation.shape[0] else 1
+        wide = _patch_weights(current, grasped_mean, PATCH_SCALE * max(count, 1))
+        parts.append(torch.einsum("bna,bnc->bac", weights, displacement).flatten(1))
+        parts.append(torch.einsum("bna,bnc->bac", wide, displacement).flatten(1))
+        if manipulation.shape[2] > 1:
+            parts.append(_side_change(current, goal, grasped_mean))
+    return torch.cat(parts, dim=-1)
+
+
+def _side_change(current: torch.Tensor, goal: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """Per arm, how the cloud's part nearest that arm's grasp centre changes (``A >= 2``).
+
+    Each cloud's points are split by their nearest centre of ``centres`` ``(B, A, 3)``.
+
+    Returns:
+        ``(B, 6 A)``: per arm the goal part's centroid minus the current part's (3), then
+        the goal part's per-axis standard deviation minus the current part's (3).
+    """
+    def moments(cloud: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            nearest = torch.cdist(cloud, centres).argmin(dim=2)  # (B, N)
+        member = torch.nn.functional.one_hot(nearest, centres.shape[1]).to(cloud.dtype)  # (B, N, A)
+        share = member / member.sum(dim=1, keepdim=True).clamp_min(1.0)
+        mean = torch.einsum("bna,bnc->bac", share, cloud)
+        offset = cloud[:, :, None, :] - mean[:, None, :, :]  # (B, N, A, 3)
+        spread = (torch.einsum("bna,bnac->bac", share, offset.square()) + 1e-12).sqrt()
+        return mean, spread
+
+    current_mean, current_spread = moments(current)
+    goal_mean, goal_spread = moments(goal)
+    return torch.cat([goal_mean - current_mean, goal_spread - current_spread], dim=-1).flatten(1)
 
 
 class DeformerNet(nn.Module):
@@ -336,8 +405,11 @@ class DeformerNet(nn.Module):
             self.current_encoder = PointConvEncoder(config.encoder_layers, config.num_arms)
             self.goal_encoder = PointConvEncoder(config.encoder_layers)
             width = self.current_encoder.out_channels + self.goal_encoder.out_channels
+            patch_per_arm = PATCH_FEATURES_PER_ARM + (SIDE_FEATURES_PER_ARM if config.num_arms > 1 else 0)
+            geometry_width = (PAIR_GEOMETRY_PER_PAIR + PAIR_GEOMETRY_PER_ARM * config.num_arms
+                              + (patch_per_arm * config.num_arms if config.patch_features else 0))
             if config.geometry_features:
-                width += PAIR_GEOMETRY_PER_PAIR + PAIR_GEOMETRY_PER_ARM * config.num_arms
+                width += geometry_width
             self.head = mlp_stack(width, config.head_hidden, norm=config.head_norm)
             last = config.head_hidden[-1] if config.head_hidden else width
             self.head_out = nn.Linear(last, 9 * config.num_arms)
@@ -346,11 +418,14 @@ class DeformerNet(nn.Module):
             self.register_buffer("head_input_mean", torch.zeros(width))
             self.register_buffer("head_input_std", torch.ones(width))
         if config.linear_skip:
-            geometry_width = PAIR_GEOMETRY_PER_PAIR + PAIR_GEOMETRY_PER_ARM * config.num_arms
             self.register_buffer("skip_weight_mm", torch.zeros(geometry_width, 3 * config.num_arms))
             self.register_buffer("skip_bias_mm", torch.zeros(3 * config.num_arms))
         self.register_buffer("rotation_offset", torch.tensor(
             IDENTITY_6D if config.rotation_residual else (0.0,) * 6), persistent=False)
+
+    def pair_geometry(self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor) -> torch.Tensor:
+        """:func:`pair_geometry` with this config's ``patch_features``; inputs as :meth:`forward`."""
+        return pair_geometry(current, goal, manipulation.to(current.dtype), patch=self.config.patch_features)
 
     def head_input(
         self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor,
@@ -361,7 +436,7 @@ class DeformerNet(nn.Module):
         parts = [self.current_encoder(current, manipulation.to(current.dtype)),
                  self.goal_encoder(goal, geometries=goal_geometries)]
         if self.config.geometry_features:
-            parts.append(pair_geometry(current, goal, manipulation.to(current.dtype)))
+            parts.append(self.pair_geometry(current, goal, manipulation))
         return torch.cat(parts, dim=-1)
 
     def fit_head_input_statistics(
@@ -421,7 +496,7 @@ class DeformerNet(nn.Module):
                 f"fit_linear_skip: expected >= 2 samples and translation_mm of shape ({count}, {num_arms}, 3), "
                 f"got {tuple(translation_mm.shape)}")
         with torch.no_grad():
-            features = pair_geometry(current, goal, manipulation.to(current.dtype)).double()
+            features = self.pair_geometry(current, goal, manipulation).double()
             design = torch.cat([features, torch.ones(count, 1, dtype=torch.float64)], dim=1)
             gram = design.T @ design
             gram = gram + ridge * torch.trace(gram) / gram.shape[0] * torch.eye(gram.shape[0], dtype=torch.float64)

@@ -100,7 +100,7 @@ def test_recorded_verdicts_match_their_per_sample_values() -> None:
 def test_shipped_hand_defgoalnet_beats_the_nearest_demo_on_its_held_out_configurations() -> None:
     """On the hand task's 20 test configurations the shipped (100-demo) model beats the
     nearest demonstration on every metric and the mean training goal on Chamfer (m^2) and
-    EMD, but not on the mean nearest-neighbour distance (5.49 against 5.27 mm median)."""
+    EMD, but not on the mean nearest-neighbour distance (5.49 against 5.22 mm median)."""
     summary, values = _evaluation("hand_retraction")
     key = _shipped_default("hand_retraction", summary)
     _check_held_out(summary, values, key, 20)

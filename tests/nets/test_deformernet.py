@@ -1,5 +1,6 @@
 """DeformerNet: rotation maths, manipulation flags, shapes, training and the servo pipeline."""
 
+import dataclasses
 import numpy as np
 import pytest
 import torch
@@ -95,7 +96,10 @@ def test_linear_skip_is_the_least_squares_map_of_the_pair_geometry(num_arms):
     goal = current + torch.randn(40, 1, 3, generator=generator) + 0.1 * torch.randn(40, 64, 3, generator=generator)
     points = current[:, :num_arms] + 0.0
     flags = manipulation_channels(current, points, 8)
-    geometry = pair_geometry(current, goal, flags)
+    geometry = model.pair_geometry(current, goal, flags)
+    assert geometry.shape == (40, 6 + 3 * num_arms)
+    assert DeformerNet(dataclasses.replace(config, patch_features=True)).pair_geometry(current, goal, flags).shape == (
+        40, 15 if num_arms == 1 else 6 + 15 * num_arms)
     mapping = torch.randn(geometry.shape[1], 3 * num_arms, generator=generator)
     labels = (geometry @ mapping + 5.0).view(40, num_arms, 3)
     model.fit_linear_skip(current, goal, flags, labels)
@@ -106,6 +110,43 @@ def test_linear_skip_is_the_least_squares_map_of_the_pair_geometry(num_arms):
     torch.testing.assert_close(output.translation_mm, labels, atol=1e-3, rtol=1e-4)
     with pytest.raises(NetInputError, match="translation_mm of shape"):
         model.fit_linear_skip(current, goal, flags, labels[:, :, :2])
+
+
+def test_patch_features_say_where_each_arms_patch_went():
+    """A goal that moves only arm 0's grasped patch by d: arm 0's patch displacement is d,
+    arm 1's is zero, while the goal's centroid moves by a fraction of d; without ``patch``
+    the summary has no per-arm displacement at all."""
+    generator = torch.Generator().manual_seed(5)
+    grid = torch.stack(torch.meshgrid(torch.linspace(-2, 2, 16), torch.linspace(-1, 1, 8), indexing="ij"), -1)
+    current = torch.cat([grid.reshape(-1, 2), torch.zeros(128, 1)], dim=1)[None]  # a flat sheet, spacing 0.27
+    points = torch.tensor([[[-2.0, 0.0, 0.0], [2.0, 0.0, 0.0]]])
+    flags = manipulation_channels(current, points, 8)
+    shift = torch.tensor([0.0, 0.0, 0.1])  # below half the spacing: nearest goal points are the moved ones
+    goal = current + flags[..., :1] * shift
+    goal = goal[:, torch.randperm(128, generator=generator)]  # no index correspondence
+    geometry = pair_geometry(current, goal, flags, patch=True)
+    patch, wide = geometry[0, 12:18].view(2, 3), geometry[0, 18:24].view(2, 3)
+    side = geometry[0, 24:].view(2, 6)  # each arm's side: the 64 points nearer its grasp
+    torch.testing.assert_close(patch[0], shift, atol=1e-6, rtol=0)
+    torch.testing.assert_close(patch[1], torch.zeros(3), atol=1e-6, rtol=0)
+    # The wider patch (32 points) holds the 8 moved ones and 24 that stay.
+    torch.testing.assert_close(wide[0], shift * 8 / 32, atol=1e-6, rtol=0)
+    torch.testing.assert_close(wide[1], torch.zeros(3), atol=1e-6, rtol=0)
+    torch.testing.assert_close(side[0, :3], shift * 8 / 64, atol=1e-6, rtol=0)
+    torch.testing.assert_close(side[1], torch.zeros(6), atol=1e-6, rtol=0)
+    assert float(side[0, 5]) > 0.0  # the raised patch spreads arm 0's side along z
+    torch.testing.assert_close(geometry[0, 2], shift[2] * 8 / 128, atol=1e-6, rtol=0)
+    assert pair_geometry(current, goal, flags).shape == (1, 12)
+
+
+def test_patch_features_config_checks_and_legacy_default():
+    with pytest.raises(ConfigError, match="patch_features: needs geometry_features"):
+        DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, geometry_features=False, linear_skip=False,
+                                         patch_features=True)
+    stored = DeformerNetConfig.for_num_points(64, manipulation_neighbours=8, patch_features=True).to_dict()
+    assert DeformerNetConfig.from_dict(stored).patch_features is True
+    del stored["patch_features"]
+    assert DeformerNetConfig.from_dict(stored).patch_features is False  # the checkpoints from before them
 
 
 def test_linear_skip_config_checks_and_legacy_default():
