@@ -92,7 +92,7 @@ def test_training_beats_the_mean_goal_baseline_on_held_out_samples():
     assert [entry["step"] for entry in history] == [30, 60]
     assert history[-1]["train_loss"] < history[0]["train_loss"]
     learned = evaluate_goal_predictor(GoalPredictorPipeline(model), test)
-    mean = evaluate_goal_predictor(MeanGoalBaseline.fit(train), test)
+    mean = evaluate_goal_predictor(MeanGoalBaseline.fit(train, iterations=300), test)
     nearest = evaluate_goal_predictor(NearestNeighbourDemoBaseline.fit(train), test)
     assert history[-1]["val_chamfer_m2"] == pytest.approx(learned["chamfer_m2"], rel=1e-3)
     # Measured (60 steps): 0.061 m^2 learned, ~0.37 m^2 mean goal, ~0.015 m^2 nearest demo.
