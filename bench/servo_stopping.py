@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             row = json.loads(result.to_json())
             line = {"what": "episode", "servo": args.servo, "goal": args.goal, "refine": args.refine,
                     "setting": setting, "seed": seed,
-                    "refined_steps": getattr(policy, "refined_steps", 0),
+                    "refined_steps": row.get("refined_steps", getattr(policy, "refined_steps", 0)),
                     "success_percentage": row["success_percentage"], "diverged": row["diverged"],
                     "final_to_goal_mean_nn_mm": row.get("final_to_goal_mean_nn_mm"),
                     "final_to_reference_mean_nn_mm": row.get("final_to_reference_mean_nn_mm"),

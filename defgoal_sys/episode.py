@@ -25,6 +25,7 @@ from pydrake.systems.analysis import Simulator
 
 from pydrake.systems.framework import DiagramBuilder
 
+from defgoal_sys.control.compass_refinement import CompassSearchRefinedServo
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.diagram import AddLearnedPolicy, AddScriptedDemonstrator, MakeTaskDiagram, TaskDiagram
 from defgoal_sys.models import ModelCallError
@@ -580,9 +581,8 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
             from defgoal_sys.systems.keep_out import CylinderKeepOut
 
             keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=scenario.servo.keep_out_clearance_m)
-        if scenario.servo.refine and num_arms == 1:
-            servo = JacobianRefinedServo(servo, switch_distance_m=scenario.servo.refine_switch_distance_m,
-                                         gain=scenario.servo.refine_gain)
+        if scenario.servo.refine:
+            servo = refinement_stage(servo, scenario.servo, num_arms)
         task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir / "episode", grasp_points_W=p_grasp,
                                add_policy=lambda builder, station: AddLearnedPolicy(
                                    builder, station, servo=servo, servo_config=scenario.servo, goal_W=goal,
@@ -594,11 +594,25 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
             control_period_s=scenario.servo.control_period_s, settle_time_s=scenario.servo.settle_time_s,
             status_fn=servo_status_fn(task), progress=progress)
     artifacts.initial_object_cloud, artifacts.context_cloud = object_cloud, context_cloud
-    if isinstance(servo, JacobianRefinedServo):
+    if isinstance(servo, (JacobianRefinedServo, CompassSearchRefinedServo)):
         result.extra["refined_steps"] = servo.refined_steps
     result.build_time_s = build_time
     result.wall_time_s = time.perf_counter() - start
     return result, artifacts, task, goal, p_grasp
+
+
+def refinement_stage(servo, config, num_arms: int = 1):
+    """The servo wrapped in the refinement stage ``config.refine_method`` names (``config``:
+    :class:`~defgoal_sys.scenario.ServoConfig`); ``centroid_jacobian`` has one arm only, so
+    with several arms it leaves the servo unwrapped."""
+    if config.refine_method == "compass_search":
+        return CompassSearchRefinedServo(servo, switch_step_m=config.small_step_m,
+                                         switch_distance_m=config.refine_switch_distance_m,
+                                         initial_step_m=config.refine_step_m, min_step_m=config.refine_min_step_m,
+                                         num_arms=num_arms)
+    if num_arms != 1:
+        return servo
+    return JacobianRefinedServo(servo, switch_distance_m=config.refine_switch_distance_m, gain=config.refine_gain)
 
 
 def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,

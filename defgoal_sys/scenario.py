@@ -36,6 +36,7 @@ DIAGRAMS_DIR = Path(__file__).resolve().parent.parent / "diagrams"
 MATERIAL_MODELS = ("linear_corotated", "corotated", "neohookean", "linear")
 CONTACT_APPROXIMATIONS = ("sap", "similar", "lagged")
 ANCHOR_MODES = ("wall", "none")
+REFINE_METHODS = ("centroid_jacobian", "compass_search")
 
 
 class ScenarioError(ValueError):
@@ -323,12 +324,20 @@ class ServoConfig:
     # (the wrapping tube; systems/keep_out.py), its fitted radius plus keep_out_clearance_m.
     keep_out: bool = False
     keep_out_clearance_m: float = 0.003
-    # Single arm: after DeformerNet's large motion, steer the cloud centroid onto the goal's
-    # with an online Jacobian (defgoal_sys/control/jacobian_refinement.py) once the goal
-    # mean-NN distance is below refine_switch_distance_m; refine_gain of the error per step.
+    # Single arm: a refinement stage after DeformerNet's large motion. refine_method
+    # "centroid_jacobian": steer the cloud centroid onto the goal's with an online Jacobian
+    # (defgoal_sys/control/jacobian_refinement.py) once the goal mean-NN distance is below
+    # refine_switch_distance_m, refine_gain of the error per step. "compass_search": once
+    # DeformerNet's step is within small_step_m and the goal mean-NN distance below
+    # refine_switch_distance_m, a compass search of the tool position on the measured goal
+    # distance (defgoal_sys/control/compass_refinement.py), probes of refine_step_m halved
+    # down to refine_min_step_m.
     refine: bool = False
+    refine_method: str = "centroid_jacobian"
     refine_switch_distance_m: float = 0.018
     refine_gain: float = 0.7
+    refine_step_m: float = 0.004
+    refine_min_step_m: float = 0.002
 
 
 @dataclasses.dataclass
@@ -644,6 +653,12 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.refine_switch_distance_m", servo.refine_switch_distance_m, "a distance > 0")
     if not (math.isfinite(servo.refine_gain) and 0 < servo.refine_gain <= 1):
         _fail("servo.refine_gain", servo.refine_gain, "a share in (0, 1]")
+    if servo.refine_method not in REFINE_METHODS:
+        _fail("servo.refine_method", servo.refine_method, f"one of {list(REFINE_METHODS)}")
+    if not (math.isfinite(servo.refine_min_step_m) and servo.refine_min_step_m > 0):
+        _fail("servo.refine_min_step_m", servo.refine_min_step_m, "a length > 0")
+    if not (math.isfinite(servo.refine_step_m) and servo.refine_step_m >= servo.refine_min_step_m):
+        _fail("servo.refine_step_m", servo.refine_step_m, "a length >= servo.refine_min_step_m")
     if servo.keep_out and not isinstance(task, WrappingTask):
         _fail("servo.keep_out", servo.keep_out, "false outside the wrapping task (it fits the tube)")
     return scenario

@@ -254,6 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     goal.add_argument("--emd-weight", type=float, default=1.0, help="loss = Chamfer + w * EMD")
     goal.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="constant",
                       help="constant, or cosine decay to 1 %% of --lr over --steps")
+    goal.add_argument("--no-decoder-norm", action="store_true",
+                      help="decoder blocks Linear -> ReLU, without the per-sample GroupNorm(1, C)")
+    goal.add_argument("--standardize-features", action="store_true",
+                      help="standardise the encoders' vector per channel (statistics of training samples)")
     goal.add_argument("--select-metric", choices=GOAL_SELECTION_METRICS, default=SELECTION_METRIC["defgoalnet"],
                       help="validation metric --select-best keeps the weights of (mm; nn_plus_emd = mean NN + EMD)")
     _add_augmentation(goal)
@@ -526,6 +530,7 @@ def prepare_goal(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]]
     config = DefGoalNetConfig.for_num_points(
         args.num_points, batch_size=args.batch_size, learning_rate=args.lr,
         emd_weight=args.emd_weight, seed=args.seed, lr_schedule=args.lr_schedule,
+        decoder_norm=not args.no_decoder_norm, standardize_features=args.standardize_features,
     )
     schedule = _schedule(args, default_goal_steps(args.demos))
     _LOG.info("goal: %d training demos %s, %d validation demos, %d steps",

@@ -86,8 +86,13 @@ servo:
   shape_tolerance_m: 0.002
   max_steps: 60
   min_steps: 3
-  stall_steps: 8
+  stall_steps: 30             # room for the refinement's probes (8 without it)
   stall_tolerance_m: 0.001
   overshoot_tolerance_m: 0.004 # the servo tends to carry the flap past the goal: stop 4 mm past
   return_to_best: true         #   the best goal distance and go back to that tool pose
   settle_time_s: 0.3
+  refine: true                 # compass search of the tool position on the measured goal
+  refine_method: compass_search  # distance once DeformerNet's step is within 6 mm and the goal
+  refine_switch_distance_m: 0.018  # within 18 mm: probes of 4 mm, then 2 mm (validation
+  refine_step_m: 0.004         #   seeds 5000-5011: 2.4 mm against 5.9 mm, docs/servo.md)
+  refine_min_step_m: 0.002

@@ -83,9 +83,12 @@ servo:                        # learned closed loop (DeformerNet), replans every
   shape_tolerance_m: 0.002    # stop when the goal mean-NN distance is below
   max_steps: 60
   min_steps: 3
-  stall_steps: 12             # stop when the goal distance has not improved by
-  stall_tolerance_m: 0.001    #   1 mm in 12 steps
+  stall_steps: 30             # stop when the goal distance has not improved by
+  stall_tolerance_m: 0.001    #   1 mm in 30 steps (room for the refinement's probes)
   settle_time_s: 0.3
-  refine: false               # centroid servo with an online Jacobian once the goal is within
-  refine_switch_distance_m: 0.018   # 18 mm mean NN; off: with the shipped servo it ends further
-  refine_gain: 0.7            #   from the goal (validation seeds 5000-5005, docs/servo.md)
+  refine: true                # once DeformerNet's step is within small_step_m and the goal
+  refine_method: compass_search  # within 18 mm mean NN, a compass search of the tool position
+  refine_switch_distance_m: 0.018  # on the measured goal distance: probes of 4 mm, then 2 mm
+  refine_step_m: 0.004        #   (validation seeds 5000-5019, docs/servo.md); the
+  refine_min_step_m: 0.002    #   centroid_jacobian method ended further off
+  refine_gain: 0.7            # centroid_jacobian only: 70 % of the centroid error per step

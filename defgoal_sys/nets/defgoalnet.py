@@ -6,6 +6,14 @@ FC 256 -> FC 256 (each Linear + GroupNorm(1, C) + ReLU) -> FC 3N (no output acti
 reshaped to ``(N, 3)``. All inputs and outputs are in the *normalised* frame of
 :class:`defgoal_sys.nets.processor.CloudNormalizer`; the network never sees metres.
 
+Two options (off in the paper's layout and in configs stored before them):
+``decoder_norm=False`` drops the per-sample ``GroupNorm(1, C)`` of the decoder's blocks,
+and ``standardize_features`` standardises the 512-d concatenated encoder vector per
+channel with a mean and deviation measured on training samples before training
+(:meth:`DefGoalNet.fit_feature_statistics`, buffers in the checkpoint). The encoders'
+vectors differ between clouds by much less than across the channels of one vector, so
+without standardisation the decoder sees nearly the same input for every context.
+
 Loss (:func:`defgoalnet_loss`): Chamfer distance in the paper's form (sum over both
 directions of squared nearest-neighbour distances) plus ``emd_weight`` times the earth
 mover's distance in the paper's form (sum of matched distances under the optimal
@@ -44,6 +52,9 @@ from defgoal_sys.ops.chamfer import chamfer_distance
 from defgoal_sys.ops.earth_movers_distance import earth_movers_distance_approx
 from defgoal_sys.ops.errors import PointCloudError, check_points
 
+# Floor of a feature channel's deviation, as a share of the median channel's.
+FEATURE_STD_FLOOR_FRACTION = 0.05
+
 
 @dataclasses.dataclass(frozen=True)
 class DefGoalNetConfig(ConfigDictMixin):
@@ -68,6 +79,10 @@ class DefGoalNetConfig(ConfigDictMixin):
         grad_clip_norm: Max global gradient norm, or ``None`` for no clipping.
         lr_schedule: ``"constant"``, or ``"cosine"`` (the learning rate decays from
             ``learning_rate`` to 1 % of it over the run).
+        decoder_norm: Whether the decoder's hidden blocks normalise each sample's vector
+            (``GroupNorm(1, C)``, the paper's layout) before their ReLU.
+        standardize_features: Standardise the concatenated encoder vector per channel
+            with statistics fitted on training samples (see the module docstring).
     """
 
     num_points: int = CLOUD_SIZE
@@ -82,10 +97,13 @@ class DefGoalNetConfig(ConfigDictMixin):
     seed: int = 0
     grad_clip_norm: float | None = None
     lr_schedule: str = "constant"
+    decoder_norm: bool = True
+    standardize_features: bool = False
 
     _TUPLE_FIELDS = ("decoder_hidden",)
     # Values of fields added later, for configs stored before they existed.
-    _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {"lr_schedule": "constant"}
+    _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {
+        "lr_schedule": "constant", "decoder_norm": True, "standardize_features": False}
 
     def __post_init__(self) -> None:
         check_int(self.num_points, "num_points", minimum=1)
@@ -100,6 +118,9 @@ class DefGoalNetConfig(ConfigDictMixin):
             check_float(self.grad_clip_norm, "grad_clip_norm", strictly_positive=True)
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"lr_schedule: expected one of {list(LR_SCHEDULES)}, got {self.lr_schedule!r}")
+        for name in ("decoder_norm", "standardize_features"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name}: expected a bool, got {getattr(self, name)!r}")
 
     @classmethod
     def for_num_points(cls, num_points: int, **overrides: object) -> DefGoalNetConfig:
@@ -137,10 +158,46 @@ class DefGoalNet(nn.Module):
             self.current_encoder = PointConvEncoder(config.encoder_layers)
             self.context_encoder = PointConvEncoder(config.encoder_layers)
             feature_width = self.current_encoder.out_channels + self.context_encoder.out_channels
-            self.decoder_hidden = mlp_stack(feature_width, config.decoder_hidden)
+            self.decoder_hidden = mlp_stack(feature_width, config.decoder_hidden, norm=config.decoder_norm)
             last_width = config.decoder_hidden[-1] if config.decoder_hidden else feature_width
             self.decoder_out = nn.Linear(last_width, 3 * config.num_points)
         materialise_and_initialise(self, config.seed)
+        if config.standardize_features:
+            self.register_buffer("feature_mean", torch.zeros(feature_width))
+            self.register_buffer("feature_std", torch.ones(feature_width))
+
+    def features(self, current: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """The concatenated encoder vectors ``(B, 512)``, before any standardisation."""
+        return torch.cat([self.current_encoder(current), self.context_encoder(context)], dim=-1)
+
+    def fit_feature_statistics(self, current: torch.Tensor, context: torch.Tensor, batch_size: int = 16) -> None:
+        """Sets the feature standardisation from training samples (before training).
+
+        Each channel's mean and standard deviation over the samples, the deviation floored
+        at ``FEATURE_STD_FLOOR_FRACTION`` of the median channel's (and at 1e-6), so that
+        a channel that is dead on every sample is not amplified.
+
+        Args:
+            current, context: ``(S, N, 3)`` float32 samples in the normalised frame, ``S >= 2``.
+            batch_size: Samples per forward pass.
+
+        Raises:
+            ConfigError: If the config does not standardise the features.
+            PointCloudError: If fewer than two samples are given, or on a malformed cloud.
+        """
+        if not self.config.standardize_features:
+            raise ConfigError("fit_feature_statistics: the config has standardize_features=False")
+        if current.ndim != 3 or current.shape[0] < 2:
+            raise PointCloudError(f"fit_feature_statistics: expected (S >= 2, N, 3) samples, got {tuple(current.shape)}")
+        self._check_input(current, "current")
+        self._check_input(context, "context", batch_size=current.shape[0])
+        with torch.no_grad():
+            values = torch.cat([self.features(current[i:i + batch_size], context[i:i + batch_size])
+                                for i in range(0, current.shape[0], batch_size)]).double()
+            std = values.std(dim=0)
+            floor = max(float(std.median()) * FEATURE_STD_FLOOR_FRACTION, 1e-6)
+            self.feature_mean.copy_(values.mean(dim=0))
+            self.feature_std.copy_(std.clamp_min(floor))
 
     def forward(self, current: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         """Predicts goal clouds in the normalised frame.
@@ -158,7 +215,9 @@ class DefGoalNet(nn.Module):
         """
         self._check_input(current, "current")
         self._check_input(context, "context", batch_size=current.shape[0])
-        features = torch.cat([self.current_encoder(current), self.context_encoder(context)], dim=-1)
+        features = self.features(current, context)
+        if self.config.standardize_features:
+            features = (features - self.feature_mean) / self.feature_std
         flat = self.decoder_out(self.decoder_hidden(features))
         return flat.view(current.shape[0], self.config.num_points, 3)
 

@@ -375,7 +375,13 @@ def train_defgoalnet(
         checkpoint_every,
         progress,
     )
-    return run_training(DefGoalNet(config), spec, options)
+    model = DefGoalNet(config)
+    if config.standardize_features and resume_from is None:
+        chosen = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))
+        chosen = chosen[:HEAD_STATISTICS_SAMPLES]
+        with reference_inference(model):
+            model.fit_feature_statistics(train.current[chosen], train.context[chosen])
+    return run_training(model, spec, options)
 
 
 def _options(

@@ -44,7 +44,8 @@ class ShapeServo(LeafSystem):
     tool tip, so it is the measured tool-tip position), and the command becomes the
     measured pose moved by the predicted delta, clipped to ``max_step_m`` /
     ``max_rotation_rad`` (and, with ``keep_out``, moved out of a keep-out region). It terminates when every predicted translation component is at
-    most ``small_step_m`` (6 mm in the DeformerNet paper), when the mean nearest-neighbour distance to the
+    most ``small_step_m`` (6 mm in the DeformerNet paper; not while a policy with a ``searching``
+    attribute says it is true, a refinement stage's probes), when the mean nearest-neighbour distance to the
     goal is below ``shape_tolerance_m``, when that distance has not improved by
     ``stall_tolerance_m`` for ``stall_steps`` steps, when it has risen more than
     ``overshoot_tolerance_m`` above the best distance seen after that best had come
@@ -221,7 +222,9 @@ class ShapeServo(LeafSystem):
             else:
                 delta_p, delta_R = self._policy_step(current, goal, poses)
                 delta_p, delta_R = delta_p[: self._num_arms], delta_R[: self._num_arms]
-                if steps >= self._min_steps and np.all(np.abs(delta_p) <= self._small_step):
+                # A refinement stage mid-search (its ``searching`` true) takes short steps on purpose.
+                searching = bool(getattr(self._policy, "searching", False))
+                if steps >= self._min_steps and not searching and np.all(np.abs(delta_p) <= self._small_step):
                     done, reason = 1.0, DONE_SMALL_STEP
                 else:
                     for arm, (X_WE, command_index) in enumerate(zip(poses, self._command_indices)):

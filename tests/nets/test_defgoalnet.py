@@ -146,3 +146,46 @@ def test_training_data_are_validated():
         train_defgoalnet(bad, config, steps=1, progress=False)
     with pytest.raises(ConfigError, match="steps: expected an int >= 0"):
         train_defgoalnet(data, config, steps=-1, progress=False)
+
+
+def test_standardized_features_are_fitted_on_training_samples_and_stored(tmp_path):
+    from defgoal_sys.nets.checkpoint import load_checkpoint, save_checkpoint
+
+    data = make_fold_dataset(6, 32, seed=2)
+    config = DefGoalNetConfig.for_num_points(32, batch_size=4, seed=3, decoder_norm=False,
+                                             standardize_features=True)
+    model, _ = train_defgoalnet(data, config, steps=2, log_every=1, progress=False)
+    assert all(isinstance(block.norm, torch.nn.Identity) for block in model.decoder_hidden)
+    # The buffers are the statistics of the untrained encoders on the training samples
+    # (the encoders are trained afterwards): refit an untrained twin and compare.
+    twin = DefGoalNet(config)
+    from defgoal_sys.nets.datasets import GoalDataset
+
+    samples = GoalDataset.from_arrays(data, 32)
+    twin.fit_feature_statistics(samples.current, samples.context)
+    assert torch.allclose(model.feature_mean, twin.feature_mean, atol=1e-5)
+    assert torch.allclose(model.feature_std, twin.feature_std, atol=1e-5)
+    standardized = (twin.features(samples.current, samples.context) - twin.feature_mean) / twin.feature_std
+    live = twin.feature_std > twin.feature_std.min()  # channels above the deviation floor
+    assert torch.allclose(standardized.mean(0), torch.zeros(()), atol=1e-4)
+    assert torch.allclose(standardized.std(0)[live], torch.ones(()), atol=1e-3)
+    path = tmp_path / "goal.pt"
+    save_checkpoint(path, model, config)
+    loaded, loaded_config, _ = load_checkpoint(path, "defgoalnet")
+    assert loaded_config == config
+    assert torch.equal(loaded.feature_std, model.feature_std)
+    with torch.no_grad():
+        assert torch.equal(loaded.eval()(samples.current, samples.context),
+                           model.eval()(samples.current, samples.context))
+
+
+def test_decoder_options_config_checks_and_legacy_defaults():
+    with pytest.raises(ConfigError, match="decoder_norm: expected a bool"):
+        DefGoalNetConfig.for_num_points(32, decoder_norm=1)
+    stored = DefGoalNetConfig.for_num_points(32, decoder_norm=False, standardize_features=True).to_dict()
+    assert DefGoalNetConfig.from_dict(stored).standardize_features is True
+    del stored["decoder_norm"], stored["standardize_features"]
+    legacy = DefGoalNetConfig.from_dict(stored)  # the checkpoints from before the options
+    assert legacy.decoder_norm is True and legacy.standardize_features is False
+    with pytest.raises(ConfigError, match="standardize_features=False"):
+        DefGoalNet(legacy).fit_feature_statistics(_cloud(2, 32, 0), _cloud(2, 32, 1))

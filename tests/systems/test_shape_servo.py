@@ -60,9 +60,9 @@ class AwayThenPush:
         return np.array([[-0.01 if self.calls <= 3 else 0.01, 0.0, 0.0]]), np.eye(3)[None]
 
 
-def _run(policy=None, world=None, **options) -> tuple[float, str]:
+def _run(policy=None, world=None, small_step_m=0.001, **options) -> tuple[float, str]:
     builder = DiagramBuilder()
-    servo = builder.AddSystem(ShapeServo(policy or ConstantPush(), control_period_s=0.1, max_step_m=0.01, small_step_m=0.001,
+    servo = builder.AddSystem(ShapeServo(policy or ConstantPush(), control_period_s=0.1, max_step_m=0.01, small_step_m=small_step_m,
                                          shape_tolerance_m=0.002, max_steps=30, min_steps=1, **options))
     world = builder.AddSystem(world or CarriedCloud())
     builder.Connect(servo.GetOutputPort("X_WE_desired"), world.get_input_port(0))
@@ -199,3 +199,27 @@ def test_two_arms_refuse_a_one_arm_policy_and_bad_names():
     for names in ([], ["left", "left"], ["left", ""]):
         with pytest.raises(ValueError, match="arm_names: expected distinct non-empty names"):
             ShapeServo(ConstantPush(), control_period_s=0.1, arm_names=names)
+
+
+class PushThenSmall:
+    """1 cm along +x for five steps (to x = 5 cm, 3.5 mm short of the goal), then 0.5 mm steps."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def predict(self, current_W, goal_W, p_manip_W):
+        self.calls += 1
+        return np.array([[0.01 if self.calls <= 5 else 0.0005, 0.0, 0.0]]), np.eye(3)[None]
+
+
+def test_a_refinement_search_is_not_stopped_by_the_small_step_rule():
+    """The compass search's 4 mm probes are within this servo's 6 mm small-step bound; the
+    servo lets them run (``searching``): +z, -z, +y, -y fail, +x reaches 0.5 mm."""
+    from defgoal_sys.control.compass_refinement import CompassSearchRefinedServo
+    from defgoal_sys.systems.shape_servo import DONE_SHAPE_REACHED
+
+    stage = CompassSearchRefinedServo(PushThenSmall(), switch_step_m=0.006, switch_distance_m=0.1,
+                                      min_travel_m=0.01, initial_step_m=0.004, min_step_m=0.001)
+    x_final, reason = _run(stage, small_step_m=0.006)
+    assert reason == REASONS[DONE_SHAPE_REACHED] and stage.refined_steps == 5
+    assert x_final == pytest.approx(0.054, abs=1e-9)

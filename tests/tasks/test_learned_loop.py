@@ -88,8 +88,22 @@ def test_trained_servo_ends_closer_to_the_goal_than_a_constant_push(oracle_scene
 @pytest.mark.skipif(not shipped_checkpoints_exist("retraction", CHECKPOINT_DIR),
                     reason="trained checkpoints are not in models/checkpoints")
 def test_dense_predictor_grasp_beats_the_point_nearest_the_centroid(oracle_scene):
-    """The shipped loop (refinement off, as in diagrams/retraction.yaml) with the dense predictor's grasp against the same
+    """The learned loop (refinement off: the servo alone) with the dense predictor's grasp against the same
     loop grasping the point nearest the cloud's centroid."""
     learned_mm = _final_to_goal_mm(oracle_scene)
     centroid_mm = _final_to_goal_mm(oracle_scene, grasp_selector=NearestToCentroidGrasp())
     assert learned_mm <= 0.8 * centroid_mm, (learned_mm, centroid_mm)
+
+
+@pytest.mark.skipif(not shipped_checkpoints_exist("retraction", CHECKPOINT_DIR),
+                    reason="trained checkpoints are not in models/checkpoints")
+def test_compass_refinement_ends_closer_to_the_goal_than_the_servo_alone(oracle_scene):
+    """The shipped loop (diagrams/retraction.yaml: DeformerNet, then the compass search on
+    the goal distance) against DeformerNet alone, same scene, goal and grasp. Measured on this
+    coarse scene: 2.77 mm against 3.00 mm (13 probes); a search that never accepts a probe
+    ends where the servo alone stopped."""
+    scenario = oracle_scene[0]
+    assert scenario.servo.refine and scenario.servo.refine_method == "compass_search"
+    alone_mm = _final_to_goal_mm(oracle_scene)
+    refined_mm = _final_to_goal_mm(oracle_scene, refine=True)
+    assert refined_mm <= 0.95 * alone_mm, (refined_mm, alone_mm)
