@@ -49,8 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     outputs = {}
     layers = {"current_encoder": model.current_encoder, "context_encoder": model.context_encoder,
               **{f"decoder_block_{i}": block for i, block in enumerate(model.decoder_hidden)}}
-    handles = [module.register_forward_hook(lambda _m, _i, out, name=name: outputs.__setitem__(name, out.detach()))
-               for name, module in layers.items()]
+    def keep(name):
+        return lambda _module, _inputs, output: outputs.__setitem__(name, output.detach())
+
+    handles = [module.register_forward_hook(keep(name)) for name, module in layers.items()]
     with torch.no_grad():
         goals = model(samples.current, samples.context)
     for handle in handles:

@@ -1,13 +1,13 @@
 """A final refinement stage beside DeformerNet: compass search on the measured goal distance.
 
 DeformerNet does the large motion. When its predicted step becomes small (the servo would
-stop there), with the goal already near (within ``switch_distance_m``) and the tool at least
-``min_travel_m`` from where it started (a local search is no use far from the goal, and
-probing a layer that has not been lifted presses it into the organ: with untrained
-networks that made the FEM diverge), :class:`CompassSearchRefinedServo` takes over and minimises the quantity the
-loop is judged on, the mean nearest-neighbour distance ``d(p)`` between the camera cloud
-and the goal, over the tool-tip position ``p`` by a compass (pattern) search that needs no
-model of the tissue:
+stop there), with the goal already near (within ``switch_distance_m``) and the tool at
+least ``min_travel_m`` from where it started (a local search is no use far from the goal,
+and probing a layer that has not been lifted presses it into the organ),
+:class:`CompassSearchRefinedServo` takes over. It minimises the quantity the loop is judged
+on, the mean nearest-neighbour distance ``d(p)`` between the camera cloud and the goal,
+over the tool-tip position ``p``, by a compass (pattern) search that needs no model of the
+tissue:
 
 * from the best position found so far (the *base*, ``p_b``, distance ``d_b``) it probes
   ``p_b + h u`` along the six axis directions ``u`` in turn, one control period each;
@@ -18,10 +18,9 @@ model of the tissue:
   stops by its small-step rule (which it does not apply while :attr:`searching` is true,
   so probes may be shorter than the servo's small-step bound).
 
-On a tissue held at one point the shape is close to a function of the tool position
-(moving the tool straight to the demonstrator's final pose reproduces its shape to
-0.1-0.6 mm), so ``d(p)`` has a minimum near the demonstrated pose and a search on it can
-finish what the learned servo leaves. Each probe is measured after one control period,
+On a tissue held at one point the shape is close to a function of the tool position, so
+``d(p)`` has a minimum near the demonstrated pose and a search on it can finish what the
+learned servo leaves. Each probe is measured after one control period,
 so the search sees the tissue a period after a move (at most ``initial_step_m``). One
 instance serves one episode (it keeps that episode's search state). With several arms
 (``num_arms``) the position searched is all the tool tips together: each probe moves one

@@ -44,8 +44,8 @@ class ShapeServo(LeafSystem):
     tool tip, so it is the measured tool-tip position), and the command becomes the
     measured pose moved by the predicted delta, clipped to ``max_step_m`` /
     ``max_rotation_rad`` (and, with ``keep_out``, moved out of a keep-out region). It terminates when every predicted translation component is at
-    most ``small_step_m`` (6 mm in the DeformerNet paper; not while a policy with a ``searching``
-    attribute says it is true, a refinement stage's probes), when the mean nearest-neighbour distance to the
+    most ``small_step_m`` (6 mm in the DeformerNet paper; not while the policy's ``searching``
+    attribute is true: a refinement stage's probes), when the mean nearest-neighbour distance to the
     goal is below ``shape_tolerance_m``, when that distance has not improved by
     ``stall_tolerance_m`` for ``stall_steps`` steps, when it has risen more than
     ``overshoot_tolerance_m`` above the best distance seen after that best had come

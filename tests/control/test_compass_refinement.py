@@ -32,7 +32,8 @@ def _episode(servo_step: np.ndarray, steps: int = 80, **options) -> tuple[Compas
 
 
 def test_search_takes_over_when_the_servo_step_is_small_and_finds_the_goal_position():
-    stage, distances, p = _episode(np.array([0.0003, 0.0, -0.0002]), switch_step_m=0.0004, initial_step_m=0.004, min_step_m=0.0005)
+    stage, distances, p = _episode(np.array([0.0003, 0.0, -0.0002]), switch_step_m=0.0004, initial_step_m=0.004,
+                                   min_step_m=0.0005)
     assert stage.refining and stage.finished and stage.accepted_probes >= 3
     assert distances[0] > 0.004
     # It ends where its best probe was, within a probe length of the goal position.
