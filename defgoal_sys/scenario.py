@@ -324,14 +324,14 @@ class ServoConfig:
     # (the wrapping tube; systems/keep_out.py), its fitted radius plus keep_out_clearance_m.
     keep_out: bool = False
     keep_out_clearance_m: float = 0.003
-    # Single arm: a refinement stage after DeformerNet's large motion. refine_method
-    # "centroid_jacobian": steer the cloud centroid onto the goal's with an online Jacobian
+    # A refinement stage after DeformerNet's large motion. refine_method
+    # "centroid_jacobian" (one arm only): steer the cloud centroid onto the goal's with an online Jacobian
     # (defgoal_sys/control/jacobian_refinement.py) once the goal mean-NN distance is below
     # refine_switch_distance_m, refine_gain of the error per step. "compass_search": once
     # DeformerNet's step is within small_step_m and the goal mean-NN distance below
     # refine_switch_distance_m, a compass search of the tool position on the measured goal
-    # distance (defgoal_sys/control/compass_refinement.py), probes of refine_step_m halved
-    # down to refine_min_step_m.
+    # distance (defgoal_sys/control/compass_refinement.py; each probe moves one arm), probes
+    # of refine_step_m halved down to refine_min_step_m.
     refine: bool = False
     refine_method: str = "centroid_jacobian"
     refine_switch_distance_m: float = 0.018

@@ -10,9 +10,8 @@ Two options (off in the paper's layout and in configs stored before them):
 ``decoder_norm=False`` drops the per-sample ``GroupNorm(1, C)`` of the decoder's blocks,
 and ``standardize_features`` standardises the 512-d concatenated encoder vector per
 channel with a mean and deviation measured on training samples before training
-(:meth:`DefGoalNet.fit_feature_statistics`, buffers in the checkpoint). The encoders'
-vectors differ between clouds by much less than across the channels of one vector, so
-without standardisation the decoder sees nearly the same input for every context.
+(:meth:`DefGoalNet.fit_feature_statistics`, buffers in the checkpoint): the change that
+stopped DeformerNet's head from answering every input alike, tried here as an option.
 
 Loss (:func:`defgoalnet_loss`): Chamfer distance in the paper's form (sum over both
 directions of squared nearest-neighbour distances) plus ``emd_weight`` times the earth
@@ -43,6 +42,7 @@ from defgoal_sys.nets.config import (
 )
 from defgoal_sys.nets.errors import ConfigError
 from defgoal_sys.nets.layers import (
+    channel_statistics,
     materialise_and_initialise,
     meta_construction,
     mlp_stack,
@@ -51,9 +51,6 @@ from defgoal_sys.nets.pointconv import PointConvEncoder
 from defgoal_sys.ops.chamfer import chamfer_distance
 from defgoal_sys.ops.earth_movers_distance import earth_movers_distance_approx
 from defgoal_sys.ops.errors import PointCloudError, check_points
-
-# Floor of a feature channel's deviation, as a share of the median channel's.
-FEATURE_STD_FLOOR_FRACTION = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,9 +170,9 @@ class DefGoalNet(nn.Module):
     def fit_feature_statistics(self, current: torch.Tensor, context: torch.Tensor, batch_size: int = 16) -> None:
         """Sets the feature standardisation from training samples (before training).
 
-        Each channel's mean and standard deviation over the samples, the deviation floored
-        at ``FEATURE_STD_FLOOR_FRACTION`` of the median channel's (and at 1e-6), so that
-        a channel that is dead on every sample is not amplified.
+        Each channel's mean and standard deviation over the samples
+        (:func:`~defgoal_sys.nets.layers.channel_statistics`: the deviation floored, so that
+        a channel that is dead on every sample is not amplified).
 
         Args:
             current, context: ``(S, N, 3)`` float32 samples in the normalised frame, ``S >= 2``.
@@ -192,12 +189,11 @@ class DefGoalNet(nn.Module):
         self._check_input(current, "current")
         self._check_input(context, "context", batch_size=current.shape[0])
         with torch.no_grad():
-            values = torch.cat([self.features(current[i:i + batch_size], context[i:i + batch_size])
-                                for i in range(0, current.shape[0], batch_size)]).double()
-            std = values.std(dim=0)
-            floor = max(float(std.median()) * FEATURE_STD_FLOOR_FRACTION, 1e-6)
-            self.feature_mean.copy_(values.mean(dim=0))
-            self.feature_std.copy_(std.clamp_min(floor))
+            mean, std = channel_statistics(torch.cat([
+                self.features(current[i:i + batch_size], context[i:i + batch_size])
+                for i in range(0, current.shape[0], batch_size)]))
+            self.feature_mean.copy_(mean)
+            self.feature_std.copy_(std)
 
     def forward(self, current: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         """Predicts goal clouds in the normalised frame.

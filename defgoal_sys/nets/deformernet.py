@@ -77,6 +77,7 @@ from defgoal_sys.nets.config import (
 )
 from defgoal_sys.nets.errors import ConfigError, NetInputError
 from defgoal_sys.nets.layers import (
+    channel_statistics,
     materialise_and_initialise,
     meta_construction,
     mlp_stack,
@@ -101,9 +102,6 @@ SIDE_FEATURES_PER_ARM = 6
 PATCH_SCALE = 4
 # The 6-D representation of the identity rotation (its first two columns).
 IDENTITY_6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
-# Floor of a head-input channel's standard deviation, as a share of the median channel's:
-# a channel that barely varies on the training samples is not blown up to unit spread.
-STD_FLOOR_FRACTION = 0.05
 ROTATION_ANGLE_FLOOR_RAD = 0.02
 
 
@@ -445,7 +443,7 @@ class DeformerNet(nn.Module):
         """Sets the head-input standardisation from training samples (before training).
 
         Each channel's mean and standard deviation over the samples, the deviation floored
-        at ``STD_FLOOR_FRACTION`` of the median channel's (and at 1e-6).
+        (:func:`~defgoal_sys.nets.layers.channel_statistics`).
 
         Args:
             current, goal, manipulation: ``(S, N, 3)``, ``(S, N, 3)``, ``(S, N, A)``
@@ -463,11 +461,10 @@ class DeformerNet(nn.Module):
         with torch.no_grad():
             inputs = torch.cat([
                 self.head_input(current[i:i + batch_size], goal[i:i + batch_size], manipulation[i:i + batch_size])
-                for i in range(0, current.shape[0], batch_size)]).double()
-            std = inputs.std(dim=0)
-            floor = max(float(std.median()) * STD_FLOOR_FRACTION, 1e-6)
-            self.head_input_mean.copy_(inputs.mean(dim=0))
-            self.head_input_std.copy_(std.clamp_min(floor))
+                for i in range(0, current.shape[0], batch_size)])
+            mean, std = channel_statistics(inputs)
+            self.head_input_mean.copy_(mean)
+            self.head_input_std.copy_(std)
 
     def fit_linear_skip(
         self, current: torch.Tensor, goal: torch.Tensor, manipulation: torch.Tensor,

@@ -51,6 +51,26 @@ class LinearNormReLU(nn.Module):
         return F.relu(self.norm(self.linear(features)))
 
 
+# Floor of a channel's standard deviation in :func:`channel_statistics`, as a share of the
+# median channel's.
+STD_FLOOR_FRACTION = 0.05
+
+
+def channel_statistics(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and standard deviation of ``(S, C)`` samples, for standardising.
+
+    The deviation is floored at ``STD_FLOOR_FRACTION`` of the median channel's (and at
+    1e-6), so that a channel that is nearly constant on every sample is not amplified.
+
+    Returns:
+        ``(mean (C,), std (C,))`` float64.
+    """
+    values = values.double()
+    std = values.std(dim=0)
+    floor = max(float(std.median()) * STD_FLOOR_FRACTION, 1e-6)
+    return values.mean(dim=0), std.clamp_min(floor)
+
+
 def mlp_stack(in_channels: int, widths: Sequence[int], norm: bool = True) -> nn.Sequential:
     """A sequence of :class:`LinearNormReLU` blocks with the given output widths.
 

@@ -377,11 +377,17 @@ def train_defgoalnet(
     )
     model = DefGoalNet(config)
     if config.standardize_features and resume_from is None:
-        chosen = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))
-        chosen = chosen[:HEAD_STATISTICS_SAMPLES]
+        chosen = _statistics_samples(len(train), config.seed)
         with reference_inference(model):
             model.fit_feature_statistics(train.current[chosen], train.context[chosen])
     return run_training(model, spec, options)
+
+
+def _statistics_samples(num_samples: int, seed: int) -> torch.Tensor:
+    """Up to ``HEAD_STATISTICS_SAMPLES`` training-sample indices, drawn from ``seed``, on which
+    input standardisation statistics are measured before training."""
+    chosen = torch.randperm(num_samples, generator=torch.Generator().manual_seed(seed))
+    return chosen[:HEAD_STATISTICS_SAMPLES]
 
 
 def _options(
@@ -462,8 +468,7 @@ def train_deformernet(
     )
     model = DeformerNet(config)
     if config.standardize_head_input and resume_from is None:
-        chosen = torch.randperm(len(train), generator=torch.Generator().manual_seed(config.seed))
-        chosen = chosen[:HEAD_STATISTICS_SAMPLES]
+        chosen = _statistics_samples(len(train), config.seed)
         with reference_inference(model):
             model.fit_head_input_statistics(train.current[chosen], train.goal[chosen], train.flags[chosen])
     if config.linear_skip and resume_from is None:
