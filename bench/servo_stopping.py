@@ -89,6 +89,10 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{args.task}_deformernet.pt stores no label mean action (retrain it with train servo)")
     scenario = load_scenario(task=args.task, overrides=base)
     goals = {seed: _oracle(scenario, seed, args.cache) for seed in args.seeds}
+    for seed in [seed for seed, goal in goals.items() if len(goal) == 0]:
+        LOGGER.warning("seed %d: the demonstrator diverged (no goal); skipped", seed)
+        del goals[seed]
+    args.seeds = [seed for seed in args.seeds if seed in goals]
     given = (goals if args.goal == "oracle"
              else {seed: goals[args.seeds[(i + 1) % len(args.seeds)]] for i, seed in enumerate(args.seeds)})
     for setting in _grid(args.grid):

@@ -581,6 +581,8 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
             from defgoal_sys.systems.keep_out import CylinderKeepOut
 
             keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=scenario.servo.keep_out_clearance_m)
+            if scenario.servo.keep_out_axial_band_m >= 0:
+                keep_out = keep_out.WithAxialBand(p_grasp, half_width_m=scenario.servo.keep_out_axial_band_m)
         if scenario.servo.refine:
             servo = refinement_stage(servo, scenario.servo, num_arms)
         task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir / "episode", grasp_points_W=p_grasp,

@@ -90,3 +90,6 @@ servo:                         # the learned bimanual loop (other keys: ServoCon
   keep_out: true               # keep the tool tips out of the tube fitted to the context cloud (off: 1 of 4
                                #   validation episodes diverged, the tool dragging the layer into the tube)
   keep_out_clearance_m: 0.003
+  keep_out_axial_band_m: 0.01  # and each within +-1 cm along the tube's axis of its grasp (without it the two
+                               #   edges drifted apart along the axis and sheared the layer off the tube's
+                               #   ends: 3 of 38 validation episodes diverged, 0 with it; 5 mm: 3, 2 cm: 3)

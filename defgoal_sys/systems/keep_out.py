@@ -4,6 +4,11 @@ In the wrapping task the layer is wrapped around a rigid tube. A servo step that
 a grasped edge inside the tube crushes the layer against it; the keep-out moves such a
 commanded tool-tip position radially out to the tube's fitted radius plus a clearance.
 
+With an axial band (:meth:`CylinderKeepOut.WithAxialBand`) each arm's commanded tool tip
+also stays within a band along the axis around where it grasped: a wrap moves the edges
+round the tube, in the plane across it, and the learned servo's drift of the two edges
+along the axis in opposite directions shears the layer off the tube's ends.
+
 The tube is estimated from the perceived context cloud (its partial view), not from the
 simulator's ground truth: the axis is the cloud's principal direction, and the circle in
 the plane across it is an algebraic least-squares fit (Kasa) of the projected points,
@@ -31,11 +36,16 @@ class CylinderKeepOut:
         p_WA: ``(3,)`` a point on the axis, world frame, metres.
         axis_W: ``(3,)`` unit axis direction, world frame.
         radius_m: Radius of the region (the fitted tube radius plus the clearance), m.
+        band_centres_m: ``(A,)`` per arm, the centre of its axial band: the position
+            along the axis (from ``p_WA``) of its grasp, metres; empty: no band.
+        band_half_width_m: Half the width of every arm's axial band, metres.
     """
 
     p_WA: np.ndarray
     axis_W: np.ndarray
     radius_m: float
+    band_centres_m: tuple[float, ...] = ()
+    band_half_width_m: float = 0.0
 
     @classmethod
     def FromCloud(cls, cloud_W: np.ndarray, *, clearance_m: float) -> CylinderKeepOut:
@@ -74,23 +84,58 @@ class CylinderKeepOut:
         p_WA, axis, radius = _refine(cloud, centre + a * across_u + b * across_v, axis, float(np.sqrt(radius_sq)))
         return cls(p_WA=p_WA, axis_W=axis, radius_m=radius + float(clearance_m))
 
+    def WithAxialBand(self, grasp_points_W: np.ndarray, *, half_width_m: float) -> CylinderKeepOut:
+        """This region plus, for each arm, an axial band of ``+-half_width_m`` round its grasp.
+
+        Args:
+            grasp_points_W: ``(A, 3)`` the arms' grasp points, world frame, metres.
+            half_width_m: Half the band's width, metres, ``>= 0``.
+
+        Returns:
+            The region with the bands (``project(p_W, arm)`` keeps ``arm`` in its band).
+
+        Raises:
+            ValueError: On grasp points of the wrong shape or non-finite, or a negative width.
+        """
+        grasps = np.asarray(grasp_points_W, float)
+        if grasps.ndim != 2 or grasps.shape[1] != 3 or len(grasps) == 0:
+            raise ValueError(f"CylinderKeepOut: expected (A, 3) grasp points, got shape {grasps.shape}")
+        if not np.all(np.isfinite(grasps)):
+            raise ValueError("CylinderKeepOut: expected finite grasp points, got NaN or inf")
+        if not (np.isfinite(half_width_m) and half_width_m >= 0):
+            raise ValueError(f"CylinderKeepOut: half_width_m: expected >= 0, got {half_width_m}")
+        centres = tuple(float(c) for c in (grasps - self.p_WA) @ self.axis_W)
+        return dataclasses.replace(self, band_centres_m=centres, band_half_width_m=float(half_width_m))
+
     def distance_to_axis(self, p_W: np.ndarray) -> float:
         """Distance of a point from the axis, metres."""
         offset = np.asarray(p_W, float) - self.p_WA
         return float(np.linalg.norm(offset - (offset @ self.axis_W) * self.axis_W))
 
-    def project(self, p_W: np.ndarray) -> np.ndarray:
-        """The point itself if it lies outside the region, else moved radially onto its surface.
+    def project(self, p_W: np.ndarray, arm: int = 0) -> np.ndarray:
+        """The point itself if it lies outside the region (and in ``arm``'s axial band), else
+        moved radially onto the region's surface (and along the axis into the band).
 
         Args:
             p_W: ``(3,)`` a commanded position, world frame, metres.
+            arm: Index of the commanding arm (its band; unused without bands).
 
         Returns:
             ``(3,)`` float64 position at least ``radius_m`` from the axis (a point exactly
             on the axis moves straight up, +z).
+
+        Raises:
+            IndexError: If there are bands and ``arm`` has none.
         """
         p_W = np.asarray(p_W, float)
         offset = p_W - self.p_WA
+        if self.band_centres_m:
+            position = float(offset @ self.axis_W)
+            centre = self.band_centres_m[arm]
+            kept = min(max(position, centre - self.band_half_width_m), centre + self.band_half_width_m)
+            if kept != position:
+                p_W = p_W + (kept - position) * self.axis_W
+                offset = p_W - self.p_WA
         along = (offset @ self.axis_W) * self.axis_W
         radial = offset - along
         distance = float(np.linalg.norm(radial))

@@ -92,9 +92,10 @@ class ShapeServo(LeafSystem):
             arm_names: Names of the arms for per-arm ports (``X_WE_measured_<arm>``,
                 ``X_WE_desired_<arm>``); ``None`` = one arm, ports without a suffix.
             keep_out: Optional region the commanded tool-tip positions are kept out of:
-                an object with ``project(p_W) -> p_W`` (e.g.
+                an object with ``project(p_W, arm) -> p_W`` (``arm`` the arm's index; e.g.
                 :class:`~defgoal_sys.systems.keep_out.CylinderKeepOut`, the wrapping tube),
-                applied to every arm's bounded command.
+                applied to every arm's bounded command; a command it moves more than
+                ``max_step_m`` from a tool already inside it is cut to that bound.
 
         Raises:
             ValueError: If ``arm_names`` is empty, repeats a name or holds a non-string.
@@ -174,7 +175,7 @@ class ShapeServo(LeafSystem):
                 f"({self._num_arms}, 3, 3) for arms {list(self._arm_names)}, got {delta_p.shape} and {delta_R.shape}")
         return delta_p, delta_R
 
-    def _bounded(self, X_WE: RigidTransform, delta_p: np.ndarray, delta_R: np.ndarray) -> RigidTransform:
+    def _bounded(self, X_WE: RigidTransform, delta_p: np.ndarray, delta_R: np.ndarray, arm: int) -> RigidTransform:
         step = np.asarray(delta_p, float)
         norm = np.linalg.norm(step)
         if norm > self._max_step:
@@ -186,7 +187,13 @@ class ShapeServo(LeafSystem):
             rotation = RotationMatrix(type(angle_axis)(angle, angle_axis.axis())) @ rotation
         target = X_WE.translation() + step
         if self._keep_out is not None:
-            target = self._keep_out.project(target)
+            target = self._keep_out.project(target, arm)
+            # A tool already inside the region (lagging, or pushed in) goes back out at the step bound.
+            here = X_WE.translation()
+            jump = target - here
+            inside = np.linalg.norm(self._keep_out.project(here, arm) - here) > 1e-6
+            if inside and np.linalg.norm(jump) > self._max_step:
+                target = here + jump * (self._max_step / np.linalg.norm(jump))
         return RigidTransform(rotation, target)
 
     def UpdateCommand(self, context, state) -> EventStatus:
@@ -228,7 +235,7 @@ class ShapeServo(LeafSystem):
                     done, reason = 1.0, DONE_SMALL_STEP
                 else:
                     for arm, (X_WE, command_index) in enumerate(zip(poses, self._command_indices)):
-                        command = self._bounded(X_WE, delta_p[arm], delta_R[arm])
+                        command = self._bounded(X_WE, delta_p[arm], delta_R[arm], arm)
                         state.get_mutable_abstract_state(int(command_index)).set_value(command)
                     steps += 1.0
         if done and not was_done and self._return_to_best and reason != DONE_SHAPE_REACHED:

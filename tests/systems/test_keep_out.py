@@ -90,3 +90,65 @@ def test_shape_servo_keeps_its_commands_out_of_the_region() -> None:
     commands.clear()
     _run(RecordingPush())
     assert min(keep_out.distance_to_axis(p) for p in commands[1:]) < 0.012  # without: through it
+
+
+def test_axial_bands_hold_each_arm_near_its_grasp() -> None:
+    tube = CylinderKeepOut(p_WA=np.array([0.0, 0.0, 0.02]), axis_W=np.array([1.0, 0.0, 0.0]), radius_m=0.01)
+    grasps = np.array([[0.01, -0.06, 0.0], [-0.02, 0.06, 0.0]])
+    banded = tube.WithAxialBand(grasps, half_width_m=0.005)
+    assert banded.band_centres_m == pytest.approx((0.01, -0.02))
+    inside_band = np.array([0.012, -0.05, 0.01])
+    np.testing.assert_array_equal(banded.project(inside_band, 0), inside_band)
+    np.testing.assert_allclose(banded.project(inside_band, 1), [-0.015, -0.05, 0.01], atol=1e-12)  # arm 1's band
+    np.testing.assert_allclose(banded.project(np.array([0.05, 0.06, 0.0]), 0), [0.015, 0.06, 0.0], atol=1e-12)
+    # The band and the tube together: moved along the axis, then radially out.
+    np.testing.assert_allclose(banded.project(np.array([0.05, 0.0, 0.025]), 0), [0.015, 0.0, 0.03], atol=1e-12)
+    np.testing.assert_allclose(tube.project(np.array([0.05, 0.06, 0.0]), 1), [0.05, 0.06, 0.0])  # no bands
+    for grasps, width, fragment in [(np.zeros((2, 2)), 0.0, r"\(A, 3\)"), (np.full((1, 3), np.nan), 0.0, "finite"),
+                                    (np.zeros((1, 3)), -0.001, "half_width_m")]:
+        with pytest.raises(ValueError, match=fragment):
+            tube.WithAxialBand(grasps, half_width_m=width)
+
+
+def test_shape_servo_stops_a_push_along_the_axis_at_the_band() -> None:
+    """The constant +x push along a tube's axis (far off the path): with a +-2 cm band
+    round the start the commands stop at x = 2 cm; without it the push runs on."""
+    tube = CylinderKeepOut(p_WA=np.array([0.0, 1.0, 0.0]), axis_W=np.array([1.0, 0.0, 0.0]), radius_m=0.01)
+    x_final, _ = _run(keep_out=tube.WithAxialBand(np.zeros((1, 3)), half_width_m=0.02), stall_steps=3)
+    assert x_final == pytest.approx(0.02, abs=1e-9)
+    x_final, _ = _run(keep_out=tube, stall_steps=3)
+    assert x_final > 0.04
+
+
+def test_a_tool_inside_the_region_leaves_it_at_the_step_bound() -> None:
+    """The tool starts on the axis of a 3 cm keep-out cylinder: the projection alone would
+    jump it 3 cm in one period; the servo moves it out 1 cm (its max_step_m) per period."""
+    keep_out = CylinderKeepOut(p_WA=np.zeros(3), axis_W=np.array([0.0, 1.0, 0.0]), radius_m=0.03)
+    commands: list[np.ndarray] = []
+
+    class StandStill:
+        def predict(self, current_W, goal_W, p_manip_W):
+            commands.append(np.array(p_manip_W[0], float))  # measured = last command
+            return np.array([[1e-4, 0.0, 0.0]]), np.eye(3)[None]
+
+    _run(StandStill(), keep_out=keep_out, small_step_m=0.0, stall_steps=6)
+    steps = np.linalg.norm(np.diff(np.array(commands), axis=0), axis=1)
+    assert steps.max() <= 0.01 + 1e-9
+    assert keep_out.distance_to_axis(commands[-1]) >= 0.03 - 1e-9  # out after three periods
+    assert np.sum(steps > 0.009) == 3
+
+
+def test_each_arm_keeps_to_its_own_band() -> None:
+    """Two arms pushed +x from the origin: the left one's band is +-1 cm round x = 0, the
+    right one's round x = 5 cm; each stops at its own band's end."""
+    from tests.systems.test_shape_servo import _run_two_arms
+
+    class BothPush:
+        def predict(self, current_W, goal_W, p_manip_W):
+            return np.array([[0.01, 0.0, 0.0], [0.01, 0.0, 0.0]]), np.stack([np.eye(3)] * 2)
+
+    tube = CylinderKeepOut(p_WA=np.array([0.0, 1.0, 0.0]), axis_W=np.array([1.0, 0.0, 0.0]), radius_m=0.01)
+    banded = tube.WithAxialBand(np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]]), half_width_m=0.01)
+    servo, context = _run_two_arms(BothPush(), duration_s=1.05, keep_out=banded)
+    assert servo.GetOutputPort("X_WE_desired_left").Eval(context).translation()[0] == pytest.approx(0.01)
+    assert servo.GetOutputPort("X_WE_desired_right").Eval(context).translation()[0] == pytest.approx(0.06)

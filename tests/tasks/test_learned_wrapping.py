@@ -207,6 +207,30 @@ def test_shipped_models_wrap_the_tube() -> None:
     assert errors[-1] < 0.6 * errors[0]
 
 
+@pytest.mark.skipif(not shipped_checkpoints_exist("wrapping", CHECKPOINT_DIR),
+                    reason="trained wrapping checkpoints are not in models/checkpoints")
+def test_axial_band_holds_the_shipped_servo_to_the_wrapping_plane() -> None:
+    """On validation scene 5033 the shipped servo drives the two edges apart along the
+    tube's axis (5 cm and more; on the default mesh this sheared the layer off the tube's
+    ends and the episode diverged); with the shipped band of +-1 cm round each grasp every
+    command stays within it."""
+    pipelines = load_pipelines("wrapping", CHECKPOINT_DIR)
+    drifts = {}
+    for band in (-1.0, 0.01):
+        scenario = load_scenario(task="wrapping", overrides={**COARSE, "servo.keep_out_axial_band_m": band})
+        layout = make_wrapping_layout(scenario, sample_wrapping_params(scenario, 5033))
+        axis = layout.X_WC.rotation().matrix()[:, 2]
+        result, artifacts, _ = run_learned_wrapping(
+            scenario, 5033, goal_predictor=pipelines["goal"], servo=pipelines["action"],
+            grasp_selector=pipelines["grasp_point"])
+        assert not result.diverged, result.reason
+        drifts[band] = max(float(np.abs((path - artifacts.arm_grasp_points_W[name]) @ axis).max())
+                           for name, path in artifacts.arm_tool_tip_trajectories_W.items())
+    assert load_scenario(task="wrapping").servo.keep_out_axial_band_m == 0.01
+    assert drifts[0.01] < 0.012, drifts  # the fitted axis is within about a degree of the true one
+    assert drifts[-1.0] > 0.03, drifts
+
+
 def test_wrong_arm_counts_fail_clearly(tmp_path: Path) -> None:
     scenario = load_scenario(task="wrapping", overrides=COARSE)
     params = sample_wrapping_params(scenario, 0)
