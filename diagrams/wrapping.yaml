@@ -93,3 +93,7 @@ servo:                         # the learned bimanual loop (other keys: ServoCon
   keep_out_axial_band_m: 0.01  # and each within +-1 cm along the tube's axis of its grasp (without it the two
                                #   edges drifted apart along the axis and sheared the layer off the tube's
                                #   ends: 3 of 38 validation episodes diverged, 0 with it; 5 mm: 3, 2 cm: 3)
+  refine: true                 # the compass search on the goal distance after DeformerNet (both arms, probes
+  refine_method: compass_search  #   4 mm then 2 mm; control/compass_refinement.py), cut short by the 8-step
+                               #   stall rule: validation 5.53 mm median, 0 of 38 diverged (6.39 mm without;
+                               #   with a 15-step stall 5.02 mm, 3 diverged)
