@@ -15,7 +15,8 @@ setting (median and quartiles of the final mean NN distance to the goal, mm).
 (stored in the checkpoint by ``train servo``), the control baseline. ``--goal other``
 gives each seed the next seed's oracle goal (a wrong input: the distance is still measured
 to the seed's own demonstrated shape, ``final_to_reference_mean_nn_mm``). ``--task
-wrapping`` runs the bimanual loop (no refinement stage).
+wrapping`` runs the bimanual loop (with the refinement stage where the scenario switches
+it on). Seeds whose demonstrator diverges (no goal) are skipped with a warning.
 """
 
 import argparse

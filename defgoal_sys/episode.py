@@ -576,13 +576,7 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
         object_cloud, context_cloud = sense_initial_clouds(scenario, layout, workdir / "sensing")
         goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,
                                             fixed_goal_W=oracle_goal_W, num_arms=num_arms)
-        keep_out = None
-        if scenario.servo.keep_out:
-            from defgoal_sys.systems.keep_out import CylinderKeepOut
-
-            keep_out = CylinderKeepOut.FromCloud(context_cloud, clearance_m=scenario.servo.keep_out_clearance_m)
-            if scenario.servo.keep_out_axial_band_m >= 0:
-                keep_out = keep_out.WithAxialBand(p_grasp, half_width_m=scenario.servo.keep_out_axial_band_m)
+        keep_out = keep_out_region(scenario.servo, context_cloud, p_grasp) if scenario.servo.keep_out else None
         if scenario.servo.refine:
             servo = refinement_stage(servo, scenario.servo, num_arms)
         task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir / "episode", grasp_points_W=p_grasp,
@@ -601,6 +595,21 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
     result.build_time_s = build_time
     result.wall_time_s = time.perf_counter() - start
     return result, artifacts, task, goal, p_grasp
+
+
+def keep_out_region(config, context_cloud_W: np.ndarray, p_grasp_W: np.ndarray):
+    """The keep-out region ``config`` (:class:`~defgoal_sys.scenario.ServoConfig`) asks for:
+    the tube fitted to the context cloud ``(M, 3)`` m, with each arm's axial band and floor
+    round its grasp ``p_grasp_W`` ``(A, 3)`` m where switched on
+    (:class:`~defgoal_sys.systems.keep_out.CylinderKeepOut`)."""
+    from defgoal_sys.systems.keep_out import CylinderKeepOut
+
+    region = CylinderKeepOut.FromCloud(context_cloud_W, clearance_m=config.keep_out_clearance_m)
+    if config.keep_out_axial_band_m >= 0:
+        region = region.WithAxialBand(p_grasp_W, half_width_m=config.keep_out_axial_band_m)
+    if config.keep_out_floor_below_grasp_m >= 0:
+        region = region.WithFloor(p_grasp_W, below_grasp_m=config.keep_out_floor_below_grasp_m)
+    return region
 
 
 def refinement_stage(servo, config, num_arms: int = 1):

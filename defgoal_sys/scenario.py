@@ -327,6 +327,9 @@ class ServoConfig:
     # With keep_out: each arm's commanded tool tip also stays within +-keep_out_axial_band_m
     # along the fitted axis of where it grasped (< 0: no band).
     keep_out_axial_band_m: float = -1.0
+    # With keep_out: each arm's commanded tool tip also stays at or above its grasp height
+    # less keep_out_floor_below_grasp_m (< 0: no floor).
+    keep_out_floor_below_grasp_m: float = -1.0
     # A refinement stage after DeformerNet's large motion. refine_method
     # "centroid_jacobian" (one arm only): steer the cloud centroid onto the goal's with an online Jacobian
     # (defgoal_sys/control/jacobian_refinement.py) once the goal mean-NN distance is below
@@ -654,6 +657,9 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.keep_out_clearance_m", servo.keep_out_clearance_m, "a distance >= 0")
     if not math.isfinite(servo.keep_out_axial_band_m):
         _fail("servo.keep_out_axial_band_m", servo.keep_out_axial_band_m, "a finite distance (< 0: no band)")
+    if not math.isfinite(servo.keep_out_floor_below_grasp_m):
+        _fail("servo.keep_out_floor_below_grasp_m", servo.keep_out_floor_below_grasp_m,
+              "a finite distance (< 0: no floor)")
     if not (math.isfinite(servo.refine_switch_distance_m) and servo.refine_switch_distance_m > 0):
         _fail("servo.refine_switch_distance_m", servo.refine_switch_distance_m, "a distance > 0")
     if not (math.isfinite(servo.refine_gain) and 0 < servo.refine_gain <= 1):

@@ -6,7 +6,7 @@
 # middle 70 % of the tube's surface that hit the tissue (defgoal_sys/tasks/coverage.py).
 # Context = the cylinder's partial-view cloud. Loaded by defgoal_sys.scenario.load_scenario;
 # unknown keys are rejected. Units are in the key names (m, deg, s, Pa, kg/m^3).
-time_step_s: 0.02
+time_step_s: 0.01              # 0.02: contact spikes diverged 3 of 96 validation servo episodes (with the floor), 0 at 0.01
 discrete_contact_approximation: sap
 gravity_m_s2: [0.0, 0.0, -9.81]
 gravity_enabled: true          # false: simulate without gravity (gravity_m_s2 ignored)
@@ -93,6 +93,9 @@ servo:                         # the learned bimanual loop (other keys: ServoCon
   keep_out_axial_band_m: 0.01  # and each within +-1 cm along the tube's axis of its grasp (without it the two
                                #   edges drifted apart along the axis and sheared the layer off the tube's
                                #   ends: 3 of 38 validation episodes diverged, 0 with it; 5 mm: 3, 2 cm: 3)
+  keep_out_floor_below_grasp_m: 0.002  # and each no lower than 2 mm under its grasp, the bound of the servo's
+                               #   training paths (a tool driven lower drags its edge into the base; at dt 0.02
+                               #   5 of 96 validation episodes diverged without it, 3 with it)
   refine: true                 # the compass search on the goal distance after DeformerNet (both arms, probes
   refine_method: compass_search  #   4 mm then 2 mm; control/compass_refinement.py), cut short by the 8-step
                                #   stall rule: validation 5.53 mm median, 0 of 38 diverged (6.39 mm without;

@@ -69,6 +69,8 @@ def test_an_unregistered_task_is_refused_with_the_list():
         ({"servo.keep_out": True}, "servo.keep_out", "false outside the wrapping task"),
         ({"servo.keep_out_clearance_m": -0.001}, "servo.keep_out_clearance_m", "a distance >= 0"),
         ({"servo.keep_out_axial_band_m": float("nan")}, "servo.keep_out_axial_band_m", "a finite distance"),
+        ({"servo.keep_out_floor_below_grasp_m": float("inf")}, "servo.keep_out_floor_below_grasp_m",
+         "a finite distance"),
         ({"servo.refine_method": "newton"}, "servo.refine_method", "one of"),
         ({"servo.refine_min_step_m": 0.0}, "servo.refine_min_step_m", "a length > 0"),
         ({"servo.refine_step_m": 0.0019}, "servo.refine_step_m", ">= servo.refine_min_step_m"),

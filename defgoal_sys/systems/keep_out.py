@@ -7,7 +7,10 @@ commanded tool-tip position radially out to the tube's fitted radius plus a clea
 With an axial band (:meth:`CylinderKeepOut.WithAxialBand`) each arm's commanded tool tip
 also stays within a band along the axis around where it grasped: a wrap moves the edges
 round the tube, in the plane across it, and the learned servo's drift of the two edges
-along the axis in opposite directions shears the layer off the tube's ends.
+along the axis in opposite directions shears the layer off the tube's ends. With a floor
+(:meth:`CylinderKeepOut.WithFloor`) each arm's commanded tool tip also stays at or above
+its grasp height less a margin, as the servo's training paths do: a tool driven below it
+drags the grasped edge into the compliant base.
 
 The tube is estimated from the perceived context cloud (its partial view), not from the
 simulator's ground truth: the axis is the cloud's principal direction, and the circle in
@@ -39,6 +42,8 @@ class CylinderKeepOut:
         band_centres_m: ``(A,)`` per arm, the centre of its axial band: the position
             along the axis (from ``p_WA``) of its grasp, metres; empty: no band.
         band_half_width_m: Half the width of every arm's axial band, metres.
+        floor_heights_m: ``(A,)`` per arm, the lowest world height ``z`` its commanded
+            tool tip may take, metres; empty: no floor.
     """
 
     p_WA: np.ndarray
@@ -46,6 +51,7 @@ class CylinderKeepOut:
     radius_m: float
     band_centres_m: tuple[float, ...] = ()
     band_half_width_m: float = 0.0
+    floor_heights_m: tuple[float, ...] = ()
 
     @classmethod
     def FromCloud(cls, cloud_W: np.ndarray, *, clearance_m: float) -> CylinderKeepOut:
@@ -97,15 +103,26 @@ class CylinderKeepOut:
         Raises:
             ValueError: On grasp points of the wrong shape or non-finite, or a negative width.
         """
-        grasps = np.asarray(grasp_points_W, float)
-        if grasps.ndim != 2 or grasps.shape[1] != 3 or len(grasps) == 0:
-            raise ValueError(f"CylinderKeepOut: expected (A, 3) grasp points, got shape {grasps.shape}")
-        if not np.all(np.isfinite(grasps)):
-            raise ValueError("CylinderKeepOut: expected finite grasp points, got NaN or inf")
-        if not (np.isfinite(half_width_m) and half_width_m >= 0):
-            raise ValueError(f"CylinderKeepOut: half_width_m: expected >= 0, got {half_width_m}")
+        grasps = _checked_grasps(grasp_points_W, half_width_m=half_width_m)
         centres = tuple(float(c) for c in (grasps - self.p_WA) @ self.axis_W)
         return dataclasses.replace(self, band_centres_m=centres, band_half_width_m=float(half_width_m))
+
+    def WithFloor(self, grasp_points_W: np.ndarray, *, below_grasp_m: float) -> CylinderKeepOut:
+        """This region plus, for each arm, a floor ``below_grasp_m`` under its grasp height.
+
+        Args:
+            grasp_points_W: ``(A, 3)`` the arms' grasp points, world frame, metres.
+            below_grasp_m: How far below its grasp an arm's tool tip may go, metres, ``>= 0``.
+
+        Returns:
+            The region with the floors (``project(p_W, arm)`` keeps ``arm`` above its floor).
+
+        Raises:
+            ValueError: On grasp points of the wrong shape or non-finite, or a negative margin.
+        """
+        grasps = _checked_grasps(grasp_points_W, below_grasp_m=below_grasp_m)
+        floors = tuple(float(z) - float(below_grasp_m) for z in grasps[:, 2])
+        return dataclasses.replace(self, floor_heights_m=floors)
 
     def distance_to_axis(self, p_W: np.ndarray) -> float:
         """Distance of a point from the axis, metres."""
@@ -113,8 +130,10 @@ class CylinderKeepOut:
         return float(np.linalg.norm(offset - (offset @ self.axis_W) * self.axis_W))
 
     def project(self, p_W: np.ndarray, arm: int = 0) -> np.ndarray:
-        """The point itself if it lies outside the region (and in ``arm``'s axial band), else
-        moved radially onto the region's surface (and along the axis into the band).
+        """The point itself if it lies outside the region (in ``arm``'s axial band and above its
+        floor), else moved radially onto the region's surface (along the axis into the band,
+        and up onto the floor; a point the radial move would take below the floor goes to
+        the region's surface at the floor's height instead).
 
         Args:
             p_W: ``(3,)`` a commanded position, world frame, metres.
@@ -125,9 +144,12 @@ class CylinderKeepOut:
             on the axis moves straight up, +z).
 
         Raises:
-            IndexError: If there are bands and ``arm`` has none.
+            IndexError: If there are bands or floors and ``arm`` has none.
         """
-        p_W = np.asarray(p_W, float)
+        p_W = np.array(p_W, float)
+        floor = self.floor_heights_m[arm] if self.floor_heights_m else None
+        if floor is not None and p_W[2] < floor:
+            p_W[2] = floor
         offset = p_W - self.p_WA
         if self.band_centres_m:
             position = float(offset @ self.axis_W)
@@ -139,13 +161,47 @@ class CylinderKeepOut:
         along = (offset @ self.axis_W) * self.axis_W
         radial = offset - along
         distance = float(np.linalg.norm(radial))
-        if distance >= self.radius_m:
-            return p_W.copy()
-        if distance < 1e-9:
-            up = np.array([0.0, 0.0, 1.0])
-            radial = up - (up @ self.axis_W) * self.axis_W
-            distance = float(np.linalg.norm(radial))
-        return self.p_WA + along + radial * (self.radius_m / distance)
+        projected = p_W
+        if distance < self.radius_m:
+            if distance < 1e-9:
+                up = np.array([0.0, 0.0, 1.0])
+                radial = up - (up @ self.axis_W) * self.axis_W
+                distance = float(np.linalg.norm(radial))
+            projected = self.p_WA + along + radial * (self.radius_m / distance)
+            if floor is not None and projected[2] < floor - 1e-12:
+                projected = self._on_surface_at_height(p_W, floor)
+        return projected
+
+    def _on_surface_at_height(self, p_W: np.ndarray, height_m: float) -> np.ndarray:
+        """The point of the region's surface at world height ``height_m`` in ``p_W``'s
+        cross-section, on ``p_W``'s side of the axis (``p_W`` itself where the height lies
+        outside the region's vertical extent)."""
+        offset = p_W - self.p_WA
+        along = (offset @ self.axis_W) * self.axis_W
+        z = np.array([0.0, 0.0, 1.0])
+        up = z - (z @ self.axis_W) * self.axis_W
+        up /= np.linalg.norm(up)
+        side = np.cross(self.axis_W, up)
+        vertical = (height_m - self.p_WA[2] - along[2]) / up[2]
+        across = float((offset - along) @ side)
+        if vertical * vertical < self.radius_m ** 2:
+            reach = float(np.sqrt(self.radius_m ** 2 - vertical * vertical))
+            across = max(abs(across), reach) * (1.0 if across >= 0 else -1.0)
+        return self.p_WA + along + across * side + vertical * up
+
+
+def _checked_grasps(grasp_points_W: np.ndarray, **lengths_m: float) -> np.ndarray:
+    """``(A, 3)`` float64 grasp points, A >= 1, finite, after checking that each named
+    length is finite and ``>= 0``; else ValueError naming the problem."""
+    grasps = np.asarray(grasp_points_W, float)
+    if grasps.ndim != 2 or grasps.shape[1] != 3 or len(grasps) == 0:
+        raise ValueError(f"CylinderKeepOut: expected (A, 3) grasp points, got shape {grasps.shape}")
+    if not np.all(np.isfinite(grasps)):
+        raise ValueError("CylinderKeepOut: expected finite grasp points, got NaN or inf")
+    for name, value in lengths_m.items():
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"CylinderKeepOut: {name}: expected >= 0, got {value}")
+    return grasps
 
 
 def _refine(cloud: np.ndarray, p_WA: np.ndarray, axis: np.ndarray, radius: float

@@ -152,3 +152,64 @@ def test_each_arm_keeps_to_its_own_band() -> None:
     servo, context = _run_two_arms(BothPush(), duration_s=1.05, keep_out=banded)
     assert servo.GetOutputPort("X_WE_desired_left").Eval(context).translation()[0] == pytest.approx(0.01)
     assert servo.GetOutputPort("X_WE_desired_right").Eval(context).translation()[0] == pytest.approx(0.06)
+
+
+def test_floors_hold_each_arm_above_its_grasp_height() -> None:
+    """Floors 2 mm under each grasp; a point the radial move would push below the floor
+    goes to the tube's surface at the floor's height, on its own side of the axis."""
+    tube = CylinderKeepOut(p_WA=np.array([0.0, 0.0, 0.026]), axis_W=np.array([1.0, 0.0, 0.0]), radius_m=0.0134)
+    grasps = np.array([[0.0, -0.07, 0.016], [0.0, 0.07, 0.010]])
+    floored = tube.WithFloor(grasps, below_grasp_m=0.002)
+    assert floored.floor_heights_m == pytest.approx((0.014, 0.008))
+    np.testing.assert_allclose(floored.project(np.array([0.0, -0.05, -0.01]), 0), [0.0, -0.05, 0.014], atol=1e-12)
+    np.testing.assert_allclose(floored.project(np.array([0.0, -0.05, -0.01]), 1), [0.0, -0.05, 0.008], atol=1e-12)
+    above = np.array([0.0, 0.05, 0.02])
+    np.testing.assert_array_equal(floored.project(above, 0), above)
+    low_in_tube = floored.project(np.array([0.0, -0.005, 0.02]), 0)  # radially out would end at z = 15.7 mm
+    assert low_in_tube[2] >= 0.014 - 1e-12 and floored.distance_to_axis(low_in_tube) >= 0.0134 - 1e-12
+    under = floored.project(np.array([0.0, 0.001, 0.015]), 0)  # under the axis: sideways out, at the floor
+    assert under[2] == pytest.approx(0.014) and under[1] > 0.0 and floored.distance_to_axis(under) == pytest.approx(0.0134)
+    for grasps, margin, fragment in [(np.zeros(3), 0.0, r"\(A, 3\)"), (np.full((1, 3), np.inf), 0.0, "finite"),
+                                     (np.zeros((1, 3)), -0.001, "below_grasp_m")]:
+        with pytest.raises(ValueError, match=fragment):
+            tube.WithFloor(grasps, below_grasp_m=margin)
+
+
+def test_shape_servo_stops_a_downward_push_at_the_floor() -> None:
+    """A push down and along +x (a tube far off the path): with a floor 1 cm under the
+    grasp the commands never go lower; without it they sink 3 cm in three periods."""
+    lowest: list[float] = []
+
+    class PushDown:
+        def predict(self, current_W, goal_W, p_manip_W):
+            lowest.append(float(p_manip_W[0][2]))  # measured = last command
+            return np.array([[0.005, 0.0, -0.01]]), np.eye(3)[None]
+
+    tube = CylinderKeepOut(p_WA=np.array([0.0, 1.0, 0.0]), axis_W=np.array([1.0, 0.0, 0.0]), radius_m=0.01)
+    _run(PushDown(), keep_out=tube.WithFloor(np.zeros((1, 3)), below_grasp_m=0.01), stall_steps=6)
+    assert min(lowest) == pytest.approx(-0.01, abs=1e-9)
+    lowest.clear()
+    _run(PushDown(), keep_out=tube, stall_steps=6)
+    assert min(lowest) < -0.025
+
+
+
+def test_the_wrapping_scenario_builds_its_region_with_band_and_floor() -> None:
+    """``keep_out_region`` from the shipped wrapping servo config: the fitted tube plus a
+    1 cm band and a floor 2 mm under each grasp; with both switched off, neither."""
+    import dataclasses as dc
+
+    from defgoal_sys.episode import keep_out_region
+    from defgoal_sys.scenario import load_scenario
+
+    config = load_scenario(task="wrapping").servo
+    cloud = _tube_points(np.random.default_rng(1), radius=0.0125, length=0.15, yaw=0.3,
+                         centre=np.array([0.0, 0.0, 0.028]))
+    grasps = np.array([[0.0, -0.07, 0.016], [0.01, 0.07, 0.009]])
+    region = keep_out_region(config, cloud, grasps)
+    assert region.radius_m == pytest.approx(0.0125 + config.keep_out_clearance_m, abs=3e-4)
+    assert region.band_half_width_m == 0.01 and len(region.band_centres_m) == 2
+    assert region.floor_heights_m == pytest.approx((0.014, 0.007))
+    bare = keep_out_region(dc.replace(config, keep_out_axial_band_m=-1.0, keep_out_floor_below_grasp_m=-1.0),
+                           cloud, grasps)
+    assert bare.band_centres_m == () and bare.floor_heights_m == ()

@@ -92,7 +92,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
 
 @pytest.fixture(scope="module")
 def scenario():
-    return load_scenario(task="wrapping", overrides={**COARSE, "servo.max_steps": 14})
+    return load_scenario(task="wrapping", overrides={**COARSE, "servo.max_steps": 18})
 
 
 def _limits() -> tuple[np.ndarray, np.ndarray]:
@@ -226,7 +226,9 @@ def test_axial_band_holds_the_shipped_servo_to_the_wrapping_plane() -> None:
         assert not result.diverged, result.reason
         drifts[band] = max(float(np.abs((path - artifacts.arm_grasp_points_W[name]) @ axis).max())
                            for name, path in artifacts.arm_tool_tip_trajectories_W.items())
-    assert load_scenario(task="wrapping").servo.keep_out_axial_band_m == 0.01
+    shipped = load_scenario(task="wrapping")
+    assert shipped.servo.keep_out_axial_band_m == 0.01 and shipped.servo.keep_out_floor_below_grasp_m == 0.002
+    assert shipped.time_step_s == 0.01
     assert drifts[0.01] < 0.012, drifts  # the fitted axis is within about a degree of the true one
     assert drifts[-1.0] > 0.03, drifts
 
