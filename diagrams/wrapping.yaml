@@ -97,6 +97,6 @@ servo:                         # the learned bimanual loop (other keys: ServoCon
                                #   training paths (a tool driven lower drags its edge into the base; at dt 0.02
                                #   5 of 96 validation episodes diverged without it, 3 with it)
   refine: true                 # the compass search on the goal distance after DeformerNet (both arms, probes
-  refine_method: compass_search  #   4 mm then 2 mm; control/compass_refinement.py), cut short by the 8-step
-                               #   stall rule: validation 5.53 mm median, 0 of 38 diverged (6.39 mm without;
-                               #   with a 15-step stall 5.02 mm, 3 diverged)
+  refine_method: compass_search  #   4 mm then 2 mm; control/compass_refinement.py), cut short by the stall rule
+  stall_steps: 15              # at dt 0.01: 5.84 mm median on 96 validation seeds, 0 diverged (8 steps: 6.14 mm, 0;
+                               #   at dt 0.02 the 15-step search diverged 3 of 38, the 8-step one 0)
