@@ -89,14 +89,17 @@ def test_worker_death_is_attributed_in_isolation_and_stale_temporaries_removed(
     stale = out / DEMOS_DIR / f".{demo_file_name(1)}.4242.tmp"
     stale.write_bytes(b"half a file")
     args = ("--workers", "2", "--set", "crash_seeds=[2, 5]", "--set", "sleep_s=0.2")
-    result = run_cli(out, *args, demos=4)
-    assert result.returncode == 0, result.stderr[-3000:]
+    # Seeds 0-6 hold only 4 good demos (3 is rejected; 2 and 5 crash), so a target of 5
+    # cannot be met and every suspect is resolved before the bound stops the run. With a
+    # reachable target the run may end before a suspect's re-run does, by timing.
+    result = run_cli(out, *args, "--max-attempts", "7", demos=5)
+    assert result.returncode == 3, result.stderr[-3000:]
     # Innocent seeds in flight with a crashing one are re-run alone, never marked failed
     # (check_directory asserts every failed seed is a predicted failure).
     state = check_directory(out, overrides)
-    assert len(state["demos"]) == 4 and 2 in state["failed"] and 1 in state["demos"]
-    entry = next(e for e in read_jsonl(out / FAILED_LOG) if e["seed"] == 2)
-    assert "died running this seed alone" in entry["error"]
+    assert state["demos"] == {0, 1, 4, 6} and state["failed"] == {2, 5}
+    entries = {e["seed"]: e for e in read_jsonl(out / FAILED_LOG)}
+    assert all("died running this seed alone" in entries[s]["error"] for s in (2, 5))
     assert "re-running it in isolation" in result.stderr
     assert not stale.exists()
 
