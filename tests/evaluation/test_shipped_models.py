@@ -2,7 +2,7 @@
 not trained on (test-split seeds, from ``TEST_SEED_OFFSET`` on).
 
 DefGoalNet: the recorded goal evaluations in ``results/*goal_eval/`` (100 held-out
-configurations for retraction and wrapping, 20 for the hand task). Their data sets
+configurations per task). Their data sets
 (``data/``) are not shipped, so the evaluations are read, not rerun: each entry is tied to
 the shipped file by its training seeds and training step, the default checkpoint is
 byte-identical to one evaluated file, and the verdict is recomputed from the per-sample
@@ -72,7 +72,7 @@ def _check_held_out(summary: dict, values: dict, key: str, num_test: int) -> Non
     assert all(len(values[key][method][metric]) == num_test for method in METHODS for metric in METRICS)
 
 
-@pytest.mark.parametrize("task", ["retraction", "wrapping"])
+@pytest.mark.parametrize("task", ["retraction", "wrapping", "hand_retraction"])
 def test_shipped_default_defgoalnet_beats_both_baselines_on_held_out_configurations(task: str) -> None:
     summary, values = _evaluation(task)
     key = _shipped_default(task, summary)
@@ -80,6 +80,8 @@ def test_shipped_default_defgoalnet_beats_both_baselines_on_held_out_configurati
     lower = _lower_medians(values[key])
     assert all(lower.values()), {pair: won for pair, won in lower.items() if not won}
     assert summary["checkpoints"][key]["comparison"]["beats_both_baselines"] is True
+    if task == "hand_retraction":  # no 10-demo subsets: its smallest model has 15 demos
+        return
     # The five 10-demo subsets pooled (500 test errors per method) beat both as well.
     pooled = {method: {metric: sum((values[f"10_{subset}"][method][metric] for subset in range(5)), [])
                        for metric in METRICS} for method in METHODS}
@@ -97,18 +99,6 @@ def test_recorded_verdicts_match_their_per_sample_values() -> None:
             assert entry["comparison"]["beats_both_baselines"] is all(lower.values()), (task, key)
 
 
-def test_shipped_hand_defgoalnet_beats_the_nearest_demo_on_its_held_out_configurations() -> None:
-    """On the hand task's 20 test configurations the shipped (100-demo) model beats the
-    nearest demonstration on every metric and the mean training goal on Chamfer (m^2) and
-    EMD, but not on the mean nearest-neighbour distance (5.49 against 5.22 mm median)."""
-    summary, values = _evaluation("hand_retraction")
-    key = _shipped_default("hand_retraction", summary)
-    _check_held_out(summary, values, key, 20)
-    lower = _lower_medians(values[key])
-    assert all(lower[(metric, "nn_demo")] for metric in METRICS), lower
-    assert lower[("emd_mm", "mean_goal")] and lower[("chamfer_m2", "mean_goal")], lower
-
-
 def _held_out_scene(scenario, seed: int, workdir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(current, context, demonstrated grasp points (A, 3))`` of one scene before anything
     moves (tools parked): the sensing pass of the learned loop."""
@@ -120,8 +110,8 @@ def _held_out_scene(scenario, seed: int, workdir: Path) -> tuple[np.ndarray, np.
 @pytest.mark.parametrize("task", ["retraction", "wrapping", "hand_retraction"])
 def test_shipped_grasp_predictor_beats_the_centroid_point_on_held_out_scenes(task: str, tmp_path: Path) -> None:
     """Measured (mm, 8 scenes): retraction 2.5-13.9 against 49-56; wrapping 1.2-16.3 per arm
-    against 57-88; hand 6-99 (median 18; two scenes, where the predicted goal misleads it,
-    80 and 99) against 46-62 (median 50)."""
+    against 57-88; hand 4.6-38 (median 12.8, with the 800-demo goal model; 6-99, median 18,
+    with the 100-demo one) against 46-62 (median 50)."""
     torch.set_num_threads(1)
     scenario = load_scenario(task=task)
     pipelines = load_pipelines(task, CHECKPOINT_DIR, services=("goal", "grasp_point"))

@@ -157,19 +157,30 @@ def test_sim_cli_runs_the_learned_hand_pipeline_and_reports_the_goal_distance(tm
 
 @pytest.mark.skipif(not shipped_checkpoints_exist("hand_retraction", CHECKPOINT_DIR),
                     reason="the hand task's DefGoalNet checkpoint is not in models/checkpoints")
-def test_turning_the_hand_turns_the_predicted_goal(tmp_path):
-    """The shipped DefGoalNet, fed the rendered clouds of one scene with the hand turned
-    -20 deg and +20 deg, lifts the side the rule says (see the heading test above)."""
-    from defgoal_sys.episode import sense_initial_clouds
-    from defgoal_sys.nets.processor import GoalPredictorPipeline
+def test_the_shipped_goal_model_reads_the_hand():
+    """On six held-out scenes (test-split seeds; the demonstrator's records as ``collect``
+    writes them), the shipped DefGoalNet's goal is closer to the demonstrated shape with the
+    scene's own hand than with the next scene's hand (tissue cloud kept, hand cloud swapped).
+    A context-blind model (the mean goal, a model that ignores its context encoder) gives the
+    same goal both ways and fails. On the 100 test scenes the shipped model's median mean NN
+    distance is 4.2 mm with its own hand and 7.3 mm with another's, closer on 87 of them
+    (docs/results.md#hand-conditioned-retraction)."""
+    from defgoal_sys.constants import TEST_SEED_OFFSET
+    from defgoal_sys.data.demonstrations import run_hand_retraction_demonstration
+    from defgoal_sys.nets.processor import GoalPredictorPipeline, downsample_cloud
 
     pipeline = GoalPredictorPipeline.from_checkpoint(CHECKPOINT_DIR / "hand_retraction_defgoalnet.pt")
-    lifted = {}
-    for yaw in (-20.0, 20.0):
-        scenario = load_scenario(task="hand_retraction", overrides=_fixed(yaw, 0.0))
-        params = sample_hand_retraction_params(scenario, 1)
-        layout = make_hand_retraction_layout(scenario, params)
-        current, context = sense_initial_clouds(scenario, layout, tmp_path / str(yaw))
-        goal = _local(np.asarray(pipeline.predict(current, context), float).reshape(-1, 3), layout)
-        lifted[yaw] = goal[goal[:, 0] < 0, 2].mean() - goal[goal[:, 0] > 0, 2].mean()
-    assert lifted[20.0] > lifted[-20.0] + 0.002
+    records = [run_hand_retraction_demonstration(TEST_SEED_OFFSET + index) for index in range(6)]
+
+    def mean_nn_mm(goal_W: np.ndarray, reference_W: np.ndarray) -> float:
+        pair = [torch.from_numpy(np.asarray(c, np.float64).reshape(1, -1, 3)) for c in (goal_W, reference_W)]
+        return 1e3 * float(chamfer_distance_naive(*pair)[1][0])
+
+    own, other = [], []
+    for index, record in enumerate(records):
+        reference = downsample_cloud(record.final_object_cloud, pipeline.num_points)
+        swapped = records[(index + 1) % len(records)].context_cloud
+        own.append(mean_nn_mm(pipeline.predict(record.initial_object_cloud, record.context_cloud), reference))
+        other.append(mean_nn_mm(pipeline.predict(record.initial_object_cloud, swapped), reference))
+    assert sum(a < b for a, b in zip(own, other)) >= 5, (own, other)
+    assert np.median(own) < 0.8 * np.median(other), (own, other)
