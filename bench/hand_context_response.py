@@ -26,33 +26,16 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.nets.processor import GoalPredictorPipeline, downsample_cloud
-from defgoal_sys.ops.chamfer import chamfer_distance
+from defgoal_sys.ops.chamfer import mean_nn_distance_m
 from defgoal_sys.scenario import load_scenario
-from defgoal_sys.tasks.hand_retraction import make_hand_retraction_layout, sample_hand_retraction_params
+from defgoal_sys.tasks.hand_retraction import make_hand_retraction_layout, sample_hand_retraction_params, side_lift_m
 
 LOGGER = logging.getLogger("bench.hand_context_response")
 MM_PER_M = 1000.0
 BOOTSTRAP_RESAMPLES = 2000
-
-
-def mean_nn_mm(a_W: np.ndarray, b_W: np.ndarray) -> float:
-    """Symmetric mean nearest-neighbour distance of two (N, 3) clouds in metres, in mm."""
-    a, b = (torch.from_numpy(np.asarray(c, np.float64).reshape(1, -1, 3)) for c in (a_W, b_W))
-    return MM_PER_M * float(chamfer_distance(a, b).mean_nn_m[0])
-
-
-def side_lift_mm(cloud_W: np.ndarray, layout) -> float:
-    """Mean height of the cloud's -x half minus its +x half, tissue frame (mm); NaN if a
-    half is empty."""
-    local = (np.asarray(cloud_W, float).reshape(-1, 3) - layout.X_WT.translation()) @ layout.X_WT.rotation().matrix()
-    left, right = local[local[:, 0] < 0, 2], local[local[:, 0] > 0, 2]
-    if len(left) == 0 or len(right) == 0:
-        return float("nan")
-    return MM_PER_M * float(left.mean() - right.mean())
 
 
 def slope_summary(yaw_deg: np.ndarray, lift_mm: np.ndarray, reference_mm: np.ndarray) -> dict:
@@ -83,9 +66,10 @@ def main() -> None:
     if len(records) < 3:
         raise SystemExit(f"{args.data}: expected at least 3 demos, got {len(records)}")
     scenario = load_scenario(task="hand_retraction")
-    layouts = [make_hand_retraction_layout(scenario, sample_hand_retraction_params(scenario, r.seed)) for r in records]
-    yaw_deg = np.array([np.degrees(sample_hand_retraction_params(scenario, r.seed).hand_yaw_rad) for r in records])
-    demonstrated = np.array([side_lift_mm(r.final_object_cloud, lay) for r, lay in zip(records, layouts)])
+    params = [sample_hand_retraction_params(scenario, r.seed) for r in records]
+    layouts = [make_hand_retraction_layout(scenario, p) for p in params]
+    yaw_deg = np.degrees([p.hand_yaw_rad for p in params])
+    demonstrated = MM_PER_M * np.array([side_lift_m(r.final_object_cloud, lay) for r, lay in zip(records, layouts)])
     print(json.dumps({"what": "demonstrator", "data": str(args.data), "demos": len(records),
                       **slope_summary(yaw_deg, demonstrated, demonstrated)}), flush=True)
     for path in args.checkpoints:
@@ -95,10 +79,10 @@ def main() -> None:
             reference = downsample_cloud(record.final_object_cloud, pipeline.num_points)
             goal = pipeline.predict(record.initial_object_cloud, record.context_cloud)
             swapped = pipeline.predict(record.initial_object_cloud, records[(index + 1) % len(records)].context_cloud)
-            own.append(mean_nn_mm(goal, reference))
-            other.append(mean_nn_mm(swapped, reference))
-            change.append(mean_nn_mm(goal, swapped))
-            lift.append(side_lift_mm(goal, layouts[index]))
+            own.append(MM_PER_M * mean_nn_distance_m(goal, reference))
+            other.append(MM_PER_M * mean_nn_distance_m(swapped, reference))
+            change.append(MM_PER_M * mean_nn_distance_m(goal, swapped))
+            lift.append(MM_PER_M * side_lift_m(goal, layouts[index]))
         own_a, other_a = np.array(own), np.array(other)
         print(json.dumps({
             "what": "checkpoint", "checkpoint": path.name, "demos": len(records),

@@ -25,7 +25,7 @@ import numpy as np
 from defgoal_sys.episode import sense_initial_clouds
 from defgoal_sys.nets.processor import GoalPredictorPipeline
 from defgoal_sys.scenario import load_scenario
-from defgoal_sys.tasks.hand_retraction import make_hand_retraction_layout, sample_hand_retraction_params
+from defgoal_sys.tasks.hand_retraction import make_hand_retraction_layout, sample_hand_retraction_params, side_lift_m
 
 YAWS_DEG = (-20.0, 20.0)
 RESPONSE_THRESHOLD_MM = 2.0
@@ -36,12 +36,6 @@ def scene_overrides(yaw_deg: float) -> dict:
     """Scenario overrides of a scene with the hand at ``yaw_deg`` (coarse mesh)."""
     return {"tissue.divisions": [6, 5, 1], "task.hand_scene.yaw_deg": {"min": yaw_deg, "max": yaw_deg},
             "task.hand_scene.lateral_fraction": {"min": 0.0, "max": 0.0}, "tissue.yaw_deg": {"min": 0.0, "max": 0.0}}
-
-
-def side_lift_m(goal_W: np.ndarray, layout) -> float:
-    """Mean height of the goal's -x half minus its +x half, in the tissue frame (m)."""
-    local = (np.asarray(goal_W, float).reshape(-1, 3) - layout.X_WT.translation()) @ layout.X_WT.rotation().matrix()
-    return float(local[local[:, 0] < 0, 2].mean() - local[local[:, 0] > 0, 2].mean())
 
 
 def main() -> None:

@@ -164,13 +164,17 @@ class CylinderKeepOut:
         projected = p_W
         if distance < self.radius_m:
             if distance < 1e-9:
-                up = np.array([0.0, 0.0, 1.0])
-                radial = up - (up @ self.axis_W) * self.axis_W
+                radial = self._up_across_axis()
                 distance = float(np.linalg.norm(radial))
             projected = self.p_WA + along + radial * (self.radius_m / distance)
             if floor is not None and projected[2] < floor - 1e-12:
                 projected = self._on_surface_at_height(p_W, floor)
         return projected
+
+    def _up_across_axis(self) -> np.ndarray:
+        """World +z with its component along the axis removed (not normalised)."""
+        z = np.array([0.0, 0.0, 1.0])
+        return z - (z @ self.axis_W) * self.axis_W
 
     def _on_surface_at_height(self, p_W: np.ndarray, height_m: float) -> np.ndarray:
         """The point of the region's surface at world height ``height_m`` in ``p_W``'s
@@ -178,8 +182,7 @@ class CylinderKeepOut:
         outside the region's vertical extent)."""
         offset = p_W - self.p_WA
         along = (offset @ self.axis_W) * self.axis_W
-        z = np.array([0.0, 0.0, 1.0])
-        up = z - (z @ self.axis_W) * self.axis_W
+        up = self._up_across_axis()
         up /= np.linalg.norm(up)
         side = np.cross(self.axis_W, up)
         vertical = (height_m - self.p_WA[2] - along[2]) / up[2]

@@ -211,3 +211,21 @@ def make_hand_retraction_layout(scenario: Scenario, params: HandRetractionParams
         hinge_axis_W=R_WT[:, 0].copy(),
         anchor_point_W=X_WT.multiply(np.array([0.0, -0.5 * width + t.anchor_width_m, 0.0])),
         anchor_normal_W=R_WT[:, 1].copy())
+
+
+def side_lift_m(points_W: np.ndarray, layout: HandRetractionLayout) -> float:
+    """Mean height of the points' -x half minus their +x half, tissue frame, metres: how much
+    more a goal lifts the flap's -x side (the rule lifts the side the hand turns towards).
+
+    Args:
+        points_W: ``(N, 3)`` points, world frame, metres.
+        layout: The scene's layout (its tissue pose ``X_WT``).
+
+    Returns:
+        The difference in metres; NaN if either half holds no point.
+    """
+    local = (np.asarray(points_W, float).reshape(-1, 3) - layout.X_WT.translation()) @ layout.X_WT.rotation().matrix()
+    left, right = local[local[:, 0] < 0, 2], local[local[:, 0] > 0, 2]
+    if len(left) == 0 or len(right) == 0:
+        return float("nan")
+    return float(left.mean() - right.mean())
