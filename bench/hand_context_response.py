@@ -9,7 +9,9 @@
   nearest-neighbour distance (mm) of each prediction to the demonstrated final cloud
   (downsampled to the model's point count), the share of demos where the own hand's goal
   is closer, and the median distance between the two predictions (mm). A context-blind
-  model gives the same goal both ways (share 0, change 0).
+  model gives the same goal both ways (share 0, change 0). The same with the next demo's
+  current (tissue) cloud, moved onto this demo's centroid, and this demo's own hand
+  (``other_tissue_*``), and the median distance of the goal from the current cloud.
 * **Heading.** The demonstrated and predicted goals' side lift (mean height of the -x half
   minus the +x half, tissue frame, mm) regressed on the hand's sampled yaw (deg): the
   demonstrator lifts the side the hand turns towards, so a model that reads the hand's
@@ -74,7 +76,7 @@ def main() -> None:
                       **slope_summary(yaw_deg, demonstrated, demonstrated)}), flush=True)
     for path in args.checkpoints:
         pipeline = GoalPredictorPipeline.from_checkpoint(path)
-        own, other, change, lift = [], [], [], []
+        own, other, change, lift, other_tissue, tissue_change, to_current = [], [], [], [], [], [], []
         for index, record in enumerate(records):
             reference = downsample_cloud(record.final_object_cloud, pipeline.num_points)
             goal = pipeline.predict(record.initial_object_cloud, record.context_cloud)
@@ -83,6 +85,12 @@ def main() -> None:
             other.append(MM_PER_M * mean_nn_distance_m(swapped, reference))
             change.append(MM_PER_M * mean_nn_distance_m(goal, swapped))
             lift.append(MM_PER_M * side_lift_m(goal, layouts[index]))
+            next_current = records[(index + 1) % len(records)].initial_object_cloud
+            moved = next_current - next_current.mean(axis=0) + record.initial_object_cloud.mean(axis=0)
+            from_moved = pipeline.predict(moved.astype(np.float32), record.context_cloud)
+            other_tissue.append(MM_PER_M * mean_nn_distance_m(from_moved, reference))
+            tissue_change.append(MM_PER_M * mean_nn_distance_m(goal, from_moved))
+            to_current.append(MM_PER_M * mean_nn_distance_m(goal, record.initial_object_cloud))
         own_a, other_a = np.array(own), np.array(other)
         print(json.dumps({
             "what": "checkpoint", "checkpoint": path.name, "demos": len(records),
@@ -90,6 +98,10 @@ def main() -> None:
             "other_hand_median_mm": round(float(np.median(other_a)), 3),
             "own_hand_closer_share": round(float((own_a < other_a).mean()), 3),
             "prediction_change_median_mm": round(float(np.median(change)), 3),
+            "other_tissue_median_mm": round(float(np.median(other_tissue)), 3),
+            "own_tissue_closer_share": round(float((own_a < np.array(other_tissue)).mean()), 3),
+            "tissue_change_median_mm": round(float(np.median(tissue_change)), 3),
+            "goal_to_current_median_mm": round(float(np.median(to_current)), 3),
             **slope_summary(yaw_deg, np.array(lift), demonstrated)}), flush=True)
         LOGGER.info("%s done", path.name)
 
