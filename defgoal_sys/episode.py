@@ -559,12 +559,15 @@ def _goal_source(goal_source: str | None, oracle_goal_W: np.ndarray | None) -> s
 
 def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_predictor, servo,
                  grasp_selector, policy_name: str, oracle_goal_W: np.ndarray | None, meshcat: Meshcat | None,
-                 progress) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram, np.ndarray, np.ndarray]:
+                 progress, record_every: int = 10,
+                 ) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram, np.ndarray, np.ndarray]:
     """Senses the scene, plans goal and grasp, builds the learned episode's diagram and runs
     it (the part every learned task shares).
 
     Args:
         start: ``time.perf_counter()`` at the episode's start (build time counts from it).
+        record_every: Record a cloud and the tool poses every this many control steps
+            (:func:`run_episode`).
 
     Returns:
         ``(result, artifacts, task, goal_W (K, 3), p_grasp_W (A, 3))`` with the initial
@@ -588,7 +591,7 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
         result, artifacts = run_episode(
             task, seed=seed, policy_name=policy_name, max_steps=scenario.servo.max_steps + 2,
             control_period_s=scenario.servo.control_period_s, settle_time_s=scenario.servo.settle_time_s,
-            status_fn=servo_status_fn(task), progress=progress)
+            status_fn=servo_status_fn(task), progress=progress, record_every=record_every)
     artifacts.initial_object_cloud, artifacts.context_cloud = object_cloud, context_cloud
     if isinstance(servo, (JacobianRefinedServo, CompassSearchRefinedServo)):
         result.extra["refined_steps"] = servo.refined_steps
@@ -629,8 +632,8 @@ def refinement_stage(servo, config, num_arms: int = 1):
 def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
                            policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
                            goal_source: str | None = None, reference_goal_W: np.ndarray | None = None,
-                           meshcat: Meshcat | None = None,
-                           progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
+                           meshcat: Meshcat | None = None, progress=None,
+                           record_every: int = 10) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
     """The learned pipeline: sense, predict the goal (DefGoalNet), pick the grasp (dense
     predictor), then servo (DeformerNet) through differential IK.
 
@@ -652,6 +655,8 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
             :data:`defgoal_sys.tasks.hand_retraction.GOAL_REACHED_MEAN_NN_M`).
         meshcat: Optional live visualisation.
         progress: Optional ``f(step, max_steps)``.
+        record_every: Record a cloud and the tool poses every this many control steps
+            (``artifacts.waypoint_clouds``; 1 for on-policy servo data).
 
     Returns:
         ``(result, artifacts, params)``.
@@ -660,7 +665,8 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     params = sample_task_params(scenario, seed)
     result, artifacts, _, goal, p_grasp = _run_learned(
         scenario, seed, params, start, goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector,
-        policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress)
+        policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress,
+        record_every=record_every)
     result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)
     result.extra["p_grasp_W"] = [float(v) for v in p_grasp[0]]
     report_final_to_goal(result, artifacts.final_object_cloud, goal)
@@ -678,8 +684,8 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
 def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo, grasp_selector,
                          policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
                          goal_source: str | None = None, reference_goal_W: np.ndarray | None = None,
-                         meshcat: Meshcat | None = None,
-                         progress=None) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
+                         meshcat: Meshcat | None = None, progress=None,
+                         record_every: int = 10) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
     """The bimanual learned loop of the wrapping task: sense (both PSMs parked), predict
     the goal (DefGoalNet), pick both manipulation points (2-arm dense predictor), then
     servo both arms (2-arm DeformerNet) through their differential IK.
@@ -705,6 +711,8 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
             world metres.
         meshcat: Optional live visualisation.
         progress: Optional ``f(step, max_steps)``.
+        record_every: Record a cloud and the tool poses every this many control steps
+            (``artifacts.waypoint_clouds``; 1 for on-policy servo data).
 
     Returns:
         ``(result, artifacts, params)`` (:class:`defgoal_sys.tasks.wrapping.WrappingParams`).
@@ -721,7 +729,8 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     params = sample_wrapping_params(scenario, seed)
     result, artifacts, task, goal, p_grasp = _run_learned(
         scenario, seed, params, start, goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector,
-        policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress)
+        policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress,
+        record_every=record_every)
     arm_names = [arm.name for arm in task.station.arms]
     result.extra["coverage_percentage"] = result.success_percentage
     result.extra["arm_names"] = arm_names

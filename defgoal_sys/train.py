@@ -5,6 +5,9 @@
   (m^2 and mm) on other demos of the same training directory (never the test set).
 * ``servo``: DeformerNet on every ``i < j`` waypoint pair of the servo records in
   ``--data`` (:mod:`defgoal_sys.data.servo_pairs`); validation on held-out records.
+  ``--extra-data DIR`` (repeatable) adds every record of DIR to the training pairs only,
+  e.g. on-policy correction records (``collect servo_correction``): by default each of
+  their states paired with their last waypoint (``--extra-pairs to_last``).
 * ``grasp``: the dense grasp predictor on ``--demos`` demonstrations (initial cloud,
   final cloud, demonstrated grasp point); validation on other demos.
 
@@ -264,6 +267,12 @@ def build_parser() -> argparse.ArgumentParser:
     servo = commands.add_parser("servo", help="train DeformerNet")
     _add_common(servo, SERVO_CLOUD_SIZE)
     servo.add_argument("--records", type=_positive_int, default=None, help="servo records (default all)")
+    servo.add_argument("--extra-data", type=Path, action="append", default=None, metavar="DIR",
+                       help="more servo records for the training pairs only (repeatable), e.g. on-policy "
+                            "correction records of collect servo_correction")
+    servo.add_argument("--extra-pairs", choices=("to_last", "all"), default="to_last",
+                       help="--extra-data pairs: to_last, every state with the record's last waypoint (a "
+                            "correction record's goal at the expert pose); all, as --data's records")
     servo.add_argument("--max-pairs-per-record", type=_positive_int, default=40)
     servo.add_argument("--rotation-weight", type=_positive_float, default=None,
                        help="loss = MSE(position, mm^2) + w * angle (rad); default: calibrated on the labels")
@@ -301,18 +310,22 @@ def _add_augmentation(parser: argparse.ArgumentParser) -> None:
 # ------------------------------------------------------------------ data selection
 
 
-def open_dataset(path: Path) -> DemoDataset:
+def open_dataset(path: Path, option: str = "--data") -> DemoDataset:
     """Opens a dataset directory that must hold at least one readable demo.
+
+    Args:
+        path: The directory.
+        option: The command-line option named in errors.
 
     Raises:
         TrainCliError: If the directory is missing or holds no readable demo.
     """
     if not path.is_dir():
-        raise TrainCliError(f"--data: expected an existing dataset directory, got {path} (no such directory)")
+        raise TrainCliError(f"{option}: expected an existing dataset directory, got {path} (no such directory)")
     dataset = DemoDataset(path)
     if len(dataset) == 0:
         raise TrainCliError(
-            f"--data: expected a dataset with at least one readable demo, got none in {path} "
+            f"{option}: expected a dataset with at least one readable demo, got none in {path} "
             f"({len(dataset.skipped)} files skipped)"
         )
     return dataset
@@ -596,6 +609,16 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
              "both_directions": args.pair_directions == "both", "identity_pairs": args.identity_pairs}
     train = servo_training_arrays(dataset, train_records, **pairs)
     val = servo_training_arrays(dataset, val_records, **pairs) if val_records else None
+    extra_records, extra_samples = {}, 0
+    for path in args.extra_data or []:
+        extra = open_dataset(path, "--extra-data")
+        arrays = servo_training_arrays(extra, None, **pairs, to_last=args.extra_pairs == "to_last")
+        if arrays[BATCH_MANIPULATION_POINT].shape[1:] != train[BATCH_MANIPULATION_POINT].shape[1:]:
+            raise TrainCliError(f"--extra-data {path}: expected records with {train[BATCH_MANIPULATION_POINT].shape[1]} "
+                                f"arm(s) as in --data, got {arrays[BATCH_MANIPULATION_POINT].shape[1]}")
+        train = {key: np.concatenate([value, arrays[key]]) for key, value in train.items()}
+        extra_records[str(path)] = sorted(int(seed) for seed in extra.seeds)
+        extra_samples += len(arrays[BATCH_SEEDS])
     # The arm count comes from the data: (P, A, 3) manipulation points (wrapping: A = 2).
     layers = (compact_encoder_layers(args.num_points, args.encoder_widths) if args.encoder == "compact"
               else scaled_encoder_layers(args.num_points))
@@ -613,7 +636,8 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
               len(train_records), len(train[BATCH_SEEDS]), len(val_records),
               0 if val is None else len(val[BATCH_SEEDS]), schedule["steps"])
     identity = _common_identity(args, config)
-    identity.update(records=args.records, train_records=train_records, val_records=val_records, **pairs)
+    identity.update(records=args.records, train_records=train_records, val_records=val_records,
+                    extra_records=extra_records, extra_pairs=args.extra_pairs if extra_records else None, **pairs)
     # The constant-push baseline: the mean tool motion of the forward pairs i < j (with
     # pairs walked back the mean of all labels is near zero).
     forward_mean = forward_mean_translation_m(dataset, train_records, max_pairs_per_record=args.max_pairs_per_record,
@@ -622,7 +646,7 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
                       extra={"label_mean_translation_m": forward_mean})
     info = {"available_records": len(dataset.seeds), "train_samples": int(len(train[BATCH_SEEDS])),
             "val_samples": 0 if val is None else int(len(val[BATCH_SEEDS])),
-            "label_mean_translation_m": forward_mean}
+            "label_mean_translation_m": forward_mean, "extra_train_samples": extra_samples}
     if val is not None:
         info["baselines"] = servo_baseline_errors(train, val)
         _LOG.info("servo baselines on the validation pairs: %s", info["baselines"])

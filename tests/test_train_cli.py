@@ -264,6 +264,27 @@ def test_grasp_trains_dense_predictor(datasets: dict[str, Path], tmp_path: Path)
     assert np.linalg.norm(record.initial_object_cloud - point, axis=1).min() < 1e-6  # argmax: a cloud point
 
 
+def test_servo_extra_data_adds_training_pairs_only(datasets: dict[str, Path], tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture) -> None:
+    extra = write_servo_dataset(tmp_path / "corrections", [100, 101], num_waypoints=3)
+    out = tmp_path / "with_extra.pt"
+    args = ["servo", "--data", str(datasets["servo"]), "--out", str(out), "--steps", "2", "--val-fraction", "0.2", *TINY]
+    assert main([*args, "--extra-data", str(extra)]) == 0
+    summary = json.loads(RunPaths.from_out(out).summary.read_text())
+    # 3 waypoints -> the first two, each paired with the last; validation unchanged.
+    assert summary["extra_train_samples"] == 2 * 2 and summary["train_samples"] == 4 * 16 + 2 * 2
+    assert summary["val_samples"] == 16 and summary["extra_records"] == {str(extra): [100, 101]}
+    assert summary["extra_pairs"] == "to_last"
+    every = tmp_path / "every_pair.pt"
+    assert main([*args[:4], str(every), *args[5:], "--extra-data", str(extra), "--extra-pairs", "all"]) == 0
+    # As --data's records: 3 pairs each way and 3 goal-reached pairs.
+    assert json.loads(RunPaths.from_out(every).summary.read_text())["extra_train_samples"] == 2 * 9
+    assert main([*args[:4], str(tmp_path / "bad.pt"), *args[5:], "--extra-data", str(tmp_path / "missing")]) == 2
+    assert "--extra-data: expected an existing dataset directory" in capsys.readouterr().err
+    assert main([*args[:4], str(tmp_path / "goal.pt"), *args[5:], "--extra-data", str(datasets["train"])]) == 2
+    assert "expected extras['recorded_tool_poses_W']" in capsys.readouterr().err
+
+
 def test_servo_rejects_records_without_tool_poses(datasets: dict[str, Path], tmp_path: Path,
                                                   capsys: pytest.CaptureFixture) -> None:
     args = ["servo", "--data", str(datasets["train"]), "--out", str(tmp_path / "d.pt"), "--steps", "1", *TINY]

@@ -28,6 +28,9 @@ DEMO_FUNCTIONS: dict[str, str] = {
     "servo": "defgoal_sys.data.demonstrations:run_servo_demonstration",
     # The same for the two wrapping PSMs (also: task servo with --scenario diagrams/wrapping.yaml).
     "wrapping_servo": "defgoal_sys.data.demonstrations:run_wrapping_servo_demonstration",
+    # The shipped loop run to the demonstrated shape of a training scene, every step recorded:
+    # on-policy DeformerNet data in the servo record format (any task's --scenario).
+    "servo_correction": "defgoal_sys.data.corrections:run_correction_demonstration",
 }
 # Where the registered functions lived before: datasets name them in meta.json and
 # ``--demo-fn`` may too; both still mean the same function.

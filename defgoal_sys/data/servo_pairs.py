@@ -172,6 +172,7 @@ def servo_pairs_from_record(
     pair_seed: int = 0,
     both_directions: bool = False,
     identity_pairs: int = 0,
+    to_last: bool = False,
 ) -> dict[str, np.ndarray]:
     """DeformerNet samples of one servo record (see the module docstring).
 
@@ -181,6 +182,10 @@ def servo_pairs_from_record(
         max_pairs: Cap on the pairs taken from this record (random subset), or ``None``.
         pair_seed: Seed of the pair draw (combined with the record's seed).
         both_directions, identity_pairs: As :func:`pair_indices`.
+        to_last: Instead, every waypoint ``i < T - 1`` paired with the last one (a
+            correction record's goal at the expert pose,
+            :mod:`defgoal_sys.data.corrections`); ``max_pairs``, ``both_directions`` and
+            ``identity_pairs`` are then not used.
 
     Returns:
         ``BATCH_CURRENT``/``BATCH_GOAL`` ``(P, N, 3)`` float32 m,
@@ -197,8 +202,12 @@ def servo_pairs_from_record(
     if poses.ndim == 3:
         poses = poses[:, None]  # (T, A = 1, 4, 4)
     num_arms = poses.shape[1]
-    pairs = pair_indices(record.num_waypoints, max_pairs, seed=_pair_seed(pair_seed, record.seed),
-                         both_directions=both_directions, identity_pairs=identity_pairs)
+    if to_last:
+        count = record.num_waypoints
+        pairs = np.stack([np.arange(count - 1), np.full(max(count - 1, 0), count - 1)], axis=1).astype(np.int64)
+    else:
+        pairs = pair_indices(record.num_waypoints, max_pairs, seed=_pair_seed(pair_seed, record.seed),
+                             both_directions=both_directions, identity_pairs=identity_pairs)
     clouds = [_resampled(cloud, num_points) for cloud in record.waypoint_clouds]
     first, second = pairs[:, 0], pairs[:, 1]
     positions = poses[:, :, :3, 3]
@@ -251,6 +260,7 @@ def servo_training_arrays(
     pair_seed: int = 0,
     both_directions: bool = False,
     identity_pairs: int = 0,
+    to_last: bool = False,
 ) -> dict[str, np.ndarray]:
     """DeformerNet training arrays of several servo records (concatenated in seed order).
 
@@ -261,6 +271,7 @@ def servo_training_arrays(
         max_pairs_per_record: Cap on the pairs per record, or ``None`` for all pairs.
         pair_seed: Seed of the per-record pair draws.
         both_directions, identity_pairs: Per record, as :func:`pair_indices`.
+        to_last: Per record, as :func:`servo_pairs_from_record`.
 
     Returns:
         The keys of :func:`servo_pairs_from_record` with ``S`` = total pairs;
@@ -278,7 +289,7 @@ def servo_training_arrays(
         parts.append(
             servo_pairs_from_record(
                 record, num_points=num_points, max_pairs=max_pairs_per_record, pair_seed=pair_seed,
-                both_directions=both_directions, identity_pairs=identity_pairs,
+                both_directions=both_directions, identity_pairs=identity_pairs, to_last=to_last,
             )
         )
     return _concatenate(parts, f"servo records in {dataset.path}")

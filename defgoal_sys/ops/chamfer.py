@@ -89,9 +89,9 @@ def mean_nn_distance_m(a: np.ndarray, b: np.ndarray) -> float:
     Raises:
         PointCloudError: On invalid clouds (shape, NaN/inf, empty).
     """
-    result = chamfer_distance(
-        torch.from_numpy(np.ascontiguousarray(a, np.float32))[None],
-        torch.from_numpy(np.ascontiguousarray(b, np.float32))[None],
+    result = chamfer_distance(  # torch.tensor copies: read-only record arrays are fine
+        torch.tensor(np.asarray(a, np.float32))[None],
+        torch.tensor(np.asarray(b, np.float32))[None],
     )
     return float(result.mean_nn_m[0])
 

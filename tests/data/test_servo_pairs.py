@@ -59,6 +59,20 @@ def test_pairs_follow_the_rigid_tool_motion() -> None:
         assert np.abs(moved - arrays[BATCH_GOAL][sample]).max() < 1e-5
 
 
+def test_pairs_to_the_last_waypoint_only() -> None:
+    record = servo_record(3, num_waypoints=5)
+    arrays = servo_pairs_from_record(record, num_points=32, max_pairs=2, both_directions=True, identity_pairs=3,
+                                     to_last=True)
+    poses = record.extras["recorded_tool_poses_W"].astype(np.float64)
+    assert arrays[BATCH_CURRENT].shape == (4, 32, 3)
+    for sample in range(4):
+        assert np.array_equal(arrays[BATCH_CURRENT][sample], downsample_cloud(record.waypoint_clouds[sample], 32))
+        assert np.array_equal(arrays[BATCH_GOAL][sample], downsample_cloud(record.waypoint_clouds[4], 32))
+        assert np.allclose(arrays[BATCH_TRANSLATION][sample, 0], poses[4, :3, 3] - poses[sample, :3, 3], atol=1e-7)
+    one = _with_extras(record, {"recorded_tool_poses_W": record.extras["recorded_tool_poses_W"][:1]}, waypoints=1)
+    assert len(servo_pairs_from_record(one, to_last=True)[BATCH_SEEDS]) == 0
+
+
 def test_pair_indices_all_and_capped() -> None:
     assert pair_indices(4).tolist() == [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]
     assert pair_indices(1).shape == (0, 2) and pair_indices(0).shape == (0, 2)
