@@ -118,7 +118,7 @@ def run_correction_demonstration(
         raise CorrectionError(f"seed {seed}: the demonstrator diverged (no goal)")
     rest_vertices = make_task_layout(scenario, params).tissue_mesh_W.vertices
     pipelines = _pipelines(scenario.task_name, str(checkpoint_dir.resolve()))
-    result, artifacts, params = run_learned_episode(
+    result, artifacts, _ = run_learned_episode(
         scenario, seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
         grasp_selector=pipelines["grasp_point"], policy_name="on_policy", oracle_goal_W=goal,
         reference_goal_W=goal, record_every=1)
@@ -148,7 +148,7 @@ def run_correction_demonstration(
              "steps": result.steps, "reason": result.reason}
     if several:
         scene["arm_names"] = list(result.extra["arm_names"])
-        extras["grasp_points_W"] = np.array(list(artifacts.arm_grasp_points_W.values()), np.float32)
+        extras["grasp_points_W"] = grasps.astype(np.float32)
     else:
         extras["grasp_point_W"] = artifacts.grasp_point_W.astype(np.float32)
     return DemoRecord(

@@ -168,19 +168,16 @@ def test_the_shipped_goal_model_reads_the_hand():
     from defgoal_sys.constants import TEST_SEED_OFFSET
     from defgoal_sys.data.demonstrations import run_hand_retraction_demonstration
     from defgoal_sys.nets.processor import GoalPredictorPipeline, downsample_cloud
+    from defgoal_sys.ops.chamfer import mean_nn_distance_m
 
     pipeline = GoalPredictorPipeline.from_checkpoint(CHECKPOINT_DIR / "hand_retraction_defgoalnet.pt")
     records = [run_hand_retraction_demonstration(TEST_SEED_OFFSET + index) for index in range(6)]
-
-    def mean_nn_mm(goal_W: np.ndarray, reference_W: np.ndarray) -> float:
-        pair = [torch.from_numpy(np.asarray(c, np.float64).reshape(1, -1, 3)) for c in (goal_W, reference_W)]
-        return 1e3 * float(chamfer_distance_naive(*pair)[1][0])
 
     own, other = [], []
     for index, record in enumerate(records):
         reference = downsample_cloud(record.final_object_cloud, pipeline.num_points)
         swapped = records[(index + 1) % len(records)].context_cloud
-        own.append(mean_nn_mm(pipeline.predict(record.initial_object_cloud, record.context_cloud), reference))
-        other.append(mean_nn_mm(pipeline.predict(record.initial_object_cloud, swapped), reference))
+        own.append(1e3 * mean_nn_distance_m(pipeline.predict(record.initial_object_cloud, record.context_cloud), reference))
+        other.append(1e3 * mean_nn_distance_m(pipeline.predict(record.initial_object_cloud, swapped), reference))
     assert sum(a < b for a, b in zip(own, other)) >= 5, (own, other)
     assert np.median(own) < 0.8 * np.median(other), (own, other)
