@@ -371,6 +371,9 @@ def remove_stale_temporaries(out_dir: Path) -> None:
 def collect(config: CollectConfig) -> CollectSummary:
     """Collects demonstrations until ``config.out_dir`` holds ``config.num_demos``.
 
+    A run that reaches the target while seeds in flight at a worker death still await
+    their isolated re-run re-runs those first, so every worker death is attributed.
+
     Args:
         config: The run's settings.
 
@@ -407,6 +410,8 @@ class _CollectionRun:
         self.in_flight: dict[Any, DemoJob] = {}
         # Seeds in flight when a local pool lost a worker: re-run alone to find the culprit.
         self.suspects: deque[int] = deque()
+        # Handles (keys of in_flight) of the suspects' isolated re-runs.
+        self.reruns: set[Any] = set()
         self.seed_source = self._seed_source()
         self.stop_reason = "target_reached"
         self.backend_name = "none"
@@ -467,8 +472,7 @@ class _CollectionRun:
         """Submits jobs up to the capacity, the attempt bound and the available seeds."""
         while len(self.in_flight) < self._capacity():
             if self.suspects and backend.can_isolate():
-                job = self._job(self.suspects.popleft())
-                self.in_flight[backend.submit_isolated(job)] = job
+                self._submit_suspect(backend)
                 continue
             if self.submitted < self.max_attempts:
                 seed = next(self.seed_source, None)
@@ -479,6 +483,14 @@ class _CollectionRun:
                 return
             job = self._job(seed)
             self.in_flight[backend.submit(job)] = job
+
+    def _submit_suspect(self, backend: LocalBackend | RayBackend) -> Any:
+        """Re-runs the oldest suspect alone; returns its handle."""
+        job = self._job(self.suspects.popleft())
+        handle = backend.submit_isolated(job)
+        self.in_flight[handle] = job
+        self.reruns.add(handle)
+        return handle
 
     def _make_backend(self) -> LocalBackend | RayBackend:
         config = self.config
@@ -496,7 +508,8 @@ class _CollectionRun:
         return backend
 
     def execute(self) -> CollectSummary:
-        """Runs the loop until the target, the bound or the seeds are reached."""
+        """Runs the loop until the target (then the suspects' re-runs), the bound or the
+        seeds are reached."""
         if self.missing == 0:
             self.stop_reason = "already_complete"
             return self._summary()
@@ -535,6 +548,7 @@ class _CollectionRun:
                 return
             for handle in backend.wait(list(self.in_flight), _WAIT_TIMEOUT_S):
                 job = self.in_flight.pop(handle)
+                self.reruns.discard(handle)
                 self._consume(backend, job, handle)
                 progress.n = len(self.demo_seeds)
                 progress.set_postfix(
@@ -543,7 +557,28 @@ class _CollectionRun:
                 )
                 progress.refresh()
                 if self.missing == 0:
-                    return
+                    break
+        self._attribute_remaining_suspects(backend)
+
+    def _attribute_remaining_suspects(self, backend: LocalBackend | RayBackend) -> None:
+        """Re-runs alone, one at a time, the suspects left when the target is reached.
+
+        A worker died with these seeds in flight; without their re-runs the death would
+        go unrecorded and its seed be tried again by the next run. Other jobs in flight
+        are not waited for here (their results are dropped at shutdown), and a re-run
+        that yields a demo is dropped too, so the directory keeps exactly the target.
+        """
+        pending = [handle for handle in self.in_flight if handle in self.reruns]
+        if self.suspects or pending:
+            logger.info("target reached; re-running %d suspect seed(s) alone before stopping",
+                        len(self.suspects) + len(pending))
+        while self.suspects or pending:
+            if self.suspects and backend.can_isolate():
+                pending.append(self._submit_suspect(backend))
+            for handle in backend.wait(pending, _WAIT_TIMEOUT_S):
+                pending.remove(handle)
+                self.reruns.discard(handle)
+                self._consume(backend, self.in_flight.pop(handle), handle)
 
     def _consume(self, backend: LocalBackend | RayBackend, job: DemoJob, handle: Any) -> None:
         """Makes one outcome durable."""
@@ -561,6 +596,9 @@ class _CollectionRun:
             raise CollectError(
                 f"demo function {job.demo_function!r} cannot be loaded: {outcome['error']}"
             )
+        if status == STATUS_OK and self.missing == 0:  # a suspect's re-run after the target
+            logger.info("seed %d: demo dropped (target already reached)", job.seed)
+            return
         self.counts["attempts"] += 1
         if status == STATUS_OK:
             target = self.out_dir / DEMOS_DIR / demo_file_name(job.seed)

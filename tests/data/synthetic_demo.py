@@ -7,7 +7,8 @@ determined by the seed and the overrides, so tests can predict every outcome:
 
 * ``seed % reject_every == 3``: the demonstrator's verdict is false (rejected);
 * ``seed % fail_every == 7``: it raises ``RuntimeError``;
-* ``seed in crash_seeds``: the worker process dies (``os._exit``), like a segfault.
+* ``seed in crash_seeds``: the worker process dies (``os._exit``), like a segfault;
+* ``seed in slow_seeds``: it sleeps ``slow_sleep_s`` instead of ``sleep_s``.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ DEFAULTS: dict[str, Any] = {
     "reject_every": 5,
     "fail_every": 11,
     "crash_seeds": [],
+    "slow_seeds": [],
+    "slow_sleep_s": 3.0,
     "max_points": 600,
 }
 
@@ -108,7 +111,7 @@ def run_demonstration(
         RuntimeError: For seeds whose predicted outcome is ``"failed"``.
     """
     opts = options(overrides)
-    time.sleep(float(opts["sleep_s"]))
+    time.sleep(float(opts["slow_sleep_s"] if seed in opts["slow_seeds"] else opts["sleep_s"]))
     outcome = outcome_of(seed, overrides)
     if outcome == "crash":
         os._exit(17)

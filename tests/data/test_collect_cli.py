@@ -90,8 +90,7 @@ def test_worker_death_is_attributed_in_isolation_and_stale_temporaries_removed(
     stale.write_bytes(b"half a file")
     args = ("--workers", "2", "--set", "crash_seeds=[2, 5]", "--set", "sleep_s=0.2")
     # Seeds 0-6 hold only 4 good demos (3 is rejected; 2 and 5 crash), so a target of 5
-    # cannot be met and every suspect is resolved before the bound stops the run. With a
-    # reachable target the run may end before a suspect's re-run does, by timing.
+    # cannot be met and every suspect is resolved before the bound stops the run.
     result = run_cli(out, *args, "--max-attempts", "7", demos=5)
     assert result.returncode == 3, result.stderr[-3000:]
     # Innocent seeds in flight with a crashing one are re-run alone, never marked failed
@@ -102,6 +101,29 @@ def test_worker_death_is_attributed_in_isolation_and_stale_temporaries_removed(
     assert all("died running this seed alone" in entries[s]["error"] for s in (2, 5))
     assert "re-running it in isolation" in result.stderr
     assert not stale.exists()
+
+
+def test_worker_deaths_are_attributed_before_a_reached_target_stops_the_run(
+    tmp_path: Path,
+) -> None:
+    # Seed 1 kills the first pool while slow seed 0 (5 s) is in flight: both are suspects
+    # (with any seed queued there), re-run alone in that order. While seed 0's re-run
+    # sleeps, the new pool collects 4 demos (of seeds 2-7; 3 is rejected) and reaches the
+    # target with seed 1 still waiting: the run must re-run it alone (and so record its
+    # crash) before it stops.
+    out = tmp_path / "crashy_reached"
+    overrides = {"crash_seeds": [1], "slow_seeds": [0], "slow_sleep_s": 5.0, "sleep_s": 0.2, "fail_every": 0}
+    args = ("--workers", "2", "--set", "crash_seeds=[1]", "--set", "slow_seeds=[0]", "--set", "slow_sleep_s=5.0",
+            "--set", "sleep_s=0.2", "--set", "fail_every=0")
+    result = run_cli(out, *args, demos=4)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = check_directory(out, overrides)
+    # Exactly the target: seed 0's demo, after the target, is dropped.
+    assert len(state["demos"]) == 4 and 0 not in state["demos"] and summary_of(result)["demos"] == 4
+    assert "seed 0: demo dropped (target already reached)" in result.stderr
+    entries = {e["seed"]: e for e in read_jsonl(out / FAILED_LOG)}
+    assert set(entries) == {1}, (sorted(entries), result.stderr[-3000:])
+    assert "died running this seed alone" in entries[1]["error"]
 
 
 def test_attempt_bound_stops_short_and_says_so(tmp_path: Path) -> None:
