@@ -7,7 +7,9 @@
   ``--data`` (:mod:`defgoal_sys.data.servo_pairs`); validation on held-out records.
   ``--extra-data DIR`` (repeatable) adds every record of DIR to the training pairs only,
   e.g. on-policy correction records (``collect servo_correction``): by default each of
-  their states paired with their last waypoint (``--extra-pairs to_last``).
+  their states paired with their last waypoint (``--extra-pairs to_last``);
+  ``--extra-rotation hold`` labels their pairs with no rotation (the loop holds the tool's
+  orientation, so their measured rotation offsets are tracking error, not an action).
 * ``grasp``: the dense grasp predictor on ``--demos`` demonstrations (initial cloud,
   final cloud, demonstrated grasp point); validation on other demos.
 
@@ -57,6 +59,7 @@ import torch
 from defgoal_sys.constants import (
     BATCH_CURRENT,
     BATCH_MANIPULATION_POINT,
+    BATCH_ROTATION,
     BATCH_SEEDS,
     CLOUD_SIZE,
     MANIPULATION_POINT_NEIGHBOURS,
@@ -273,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     servo.add_argument("--extra-pairs", choices=("to_last", "all"), default="to_last",
                        help="--extra-data pairs: to_last, every state with the record's last waypoint (a "
                             "correction record's goal at the expert pose); all, as --data's records")
+    servo.add_argument("--extra-rotation", choices=("label", "hold"), default="label",
+                       help="--extra-data rotation labels: label, the measured tool rotation between the two "
+                            "poses; hold, the identity (the shipped loop holds the orientation)")
     servo.add_argument("--max-pairs-per-record", type=_positive_int, default=40)
     servo.add_argument("--rotation-weight", type=_positive_float, default=None,
                        help="loss = MSE(position, mm^2) + w * angle (rad); default: calibrated on the labels")
@@ -600,6 +606,27 @@ def _data_num_arms(train: dict[str, np.ndarray], val: dict[str, np.ndarray] | No
     return num_arms
 
 
+def extra_servo_arrays(dataset: DemoDataset, pairs: dict[str, Any], extra_pairs: str,
+                       extra_rotation: str) -> dict[str, np.ndarray]:
+    """The training arrays of one ``--extra-data`` dataset.
+
+    Args:
+        dataset: Servo or correction records.
+        pairs: Keyword arguments of :func:`servo_training_arrays` (points, pair caps, seed).
+        extra_pairs: ``to_last`` (every state with the last waypoint) or ``all``.
+        extra_rotation: ``label`` (the measured rotation between the poses) or ``hold``
+            (every rotation label the identity).
+
+    Returns:
+        The arrays of :func:`servo_training_arrays`.
+    """
+    arrays = servo_training_arrays(dataset, None, **pairs, to_last=extra_pairs == "to_last")
+    if extra_rotation == "hold":
+        rotation = arrays[BATCH_ROTATION]
+        arrays[BATCH_ROTATION] = np.broadcast_to(np.eye(3, dtype=rotation.dtype), rotation.shape).copy()
+    return arrays
+
+
 def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]]:
     """Data, config and training call of ``train servo``."""
     dataset = open_dataset(args.data)
@@ -612,7 +639,7 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
     extra_records, extra_samples = {}, 0
     for path in args.extra_data or []:
         extra = open_dataset(path, "--extra-data")
-        arrays = servo_training_arrays(extra, None, **pairs, to_last=args.extra_pairs == "to_last")
+        arrays = extra_servo_arrays(extra, pairs, args.extra_pairs, args.extra_rotation)
         if arrays[BATCH_MANIPULATION_POINT].shape[1:] != train[BATCH_MANIPULATION_POINT].shape[1:]:
             raise TrainCliError(f"--extra-data {path}: expected records with {train[BATCH_MANIPULATION_POINT].shape[1]} "
                                 f"arm(s) as in --data, got {arrays[BATCH_MANIPULATION_POINT].shape[1]}")
@@ -637,7 +664,8 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
               0 if val is None else len(val[BATCH_SEEDS]), schedule["steps"])
     identity = _common_identity(args, config)
     identity.update(records=args.records, train_records=train_records, val_records=val_records,
-                    extra_records=extra_records, extra_pairs=args.extra_pairs if extra_records else None, **pairs)
+                    extra_records=extra_records, extra_pairs=args.extra_pairs if extra_records else None,
+                    extra_rotation=args.extra_rotation if extra_records else None, **pairs)
     # The constant-push baseline: the mean tool motion of the forward pairs i < j (with
     # pairs walked back the mean of all labels is near zero).
     forward_mean = forward_mean_translation_m(dataset, train_records, max_pairs_per_record=args.max_pairs_per_record,

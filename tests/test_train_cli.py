@@ -29,9 +29,17 @@ from defgoal_sys.nets.defgoalnet import DefGoalNet
 from defgoal_sys.nets.deformernet import ServoPipeline
 from defgoal_sys.nets.dense_predictor import GraspPipeline
 from defgoal_sys.nets.processor import GoalPredictorPipeline
-from defgoal_sys.constants import BATCH_CONTEXT, BATCH_CURRENT, BATCH_GOAL, BATCH_MANIPULATION_POINT, BATCH_SEEDS
+from defgoal_sys.constants import (
+    BATCH_CONTEXT,
+    BATCH_CURRENT,
+    BATCH_GOAL,
+    BATCH_MANIPULATION_POINT,
+    BATCH_ROTATION,
+    BATCH_SEEDS,
+    BATCH_TRANSLATION,
+)
 from defgoal_sys.nets.training import GoalDataset, TrainingSpec, goal_metrics, predict_goal_dataset
-from defgoal_sys.train import RunPaths, main, scaled_neighbours, validation_size, yaw_augmented
+from defgoal_sys.train import RunPaths, extra_servo_arrays, main, scaled_neighbours, validation_size, yaw_augmented
 from tests.train_eval_data import write_goal_dataset, write_servo_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -274,15 +282,33 @@ def test_servo_extra_data_adds_training_pairs_only(datasets: dict[str, Path], tm
     # 3 waypoints -> the first two, each paired with the last; validation unchanged.
     assert summary["extra_train_samples"] == 2 * 2 and summary["train_samples"] == 4 * 16 + 2 * 2
     assert summary["val_samples"] == 16 and summary["extra_records"] == {str(extra): [100, 101]}
-    assert summary["extra_pairs"] == "to_last"
+    assert summary["extra_pairs"] == "to_last" and summary["extra_rotation"] == "label"
     every = tmp_path / "every_pair.pt"
     assert main([*args[:4], str(every), *args[5:], "--extra-data", str(extra), "--extra-pairs", "all"]) == 0
     # As --data's records: 3 pairs each way and 3 goal-reached pairs.
     assert json.loads(RunPaths.from_out(every).summary.read_text())["extra_train_samples"] == 2 * 9
     assert main([*args[:4], str(tmp_path / "bad.pt"), *args[5:], "--extra-data", str(tmp_path / "missing")]) == 2
     assert "--extra-data: expected an existing dataset directory" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args[:4], str(tmp_path / "bad.pt"), *args[5:], "--extra-rotation", "spin"])
+    assert exit_info.value.code == 2 and "argument --extra-rotation: invalid choice" in capsys.readouterr().err
     assert main([*args[:4], str(tmp_path / "goal.pt"), *args[5:], "--extra-data", str(datasets["train"])]) == 2
     assert "expected extras['recorded_tool_poses_W']" in capsys.readouterr().err
+
+
+def test_extra_rotation_hold_labels_no_rotation_and_keeps_the_translations(tmp_path: Path) -> None:
+    dataset = DemoDataset(write_servo_dataset(tmp_path / "corrections", [100, 101], num_waypoints=4))
+    pairs = {"num_points": 32, "max_pairs_per_record": None, "pair_seed": 0, "both_directions": False,
+             "identity_pairs": 0}
+    measured = extra_servo_arrays(dataset, pairs, "to_last", "label")
+    held = extra_servo_arrays(dataset, pairs, "to_last", "hold")
+    # The records' tool turns about z between waypoints: the measured labels rotate.
+    angles = np.arccos(np.clip((np.trace(measured[BATCH_ROTATION], axis1=-2, axis2=-1) - 1) / 2, -1, 1))
+    assert angles.min() > 1e-3
+    assert held[BATCH_ROTATION].dtype == measured[BATCH_ROTATION].dtype
+    np.testing.assert_array_equal(held[BATCH_ROTATION], np.broadcast_to(np.eye(3), held[BATCH_ROTATION].shape))
+    np.testing.assert_array_equal(held[BATCH_TRANSLATION], measured[BATCH_TRANSLATION])
+    np.testing.assert_array_equal(held[BATCH_CURRENT], measured[BATCH_CURRENT])
 
 
 def test_servo_rejects_records_without_tool_poses(datasets: dict[str, Path], tmp_path: Path,
