@@ -30,15 +30,15 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from defgoal_sys.constants import BATCH_ROTATION, BATCH_SEEDS, BATCH_TRANSLATION
+from defgoal_sys.constants import BATCH_ROTATION, BATCH_TRANSLATION
 from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.data.servo_pairs import servo_training_arrays
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.datasets import ServoDataset
 from defgoal_sys.nets.servo_baselines import centroid_features
+from defgoal_sys.train import servo_validation_pairs
 
 LOGGER = logging.getLogger("bench.servo_rotation_signal")
-VALIDATION_PAIRS = 256
 
 
 def rotation_vectors(matrices: np.ndarray) -> np.ndarray:
@@ -93,10 +93,7 @@ def main() -> None:
     pairs["pair_seed"] = run["pair_seed"]
     start = time.perf_counter()
     train = servo_training_arrays(dataset, run["train_records"], **pairs)
-    val = servo_training_arrays(dataset, run["val_records"], **pairs)
-    if len(val[BATCH_SEEDS]) > VALIDATION_PAIRS:
-        keep = np.sort(np.random.default_rng(run["seed"]).choice(len(val[BATCH_SEEDS]), VALIDATION_PAIRS, replace=False))
-        val = {key: value[keep] for key, value in val.items()}
+    val = servo_validation_pairs(servo_training_arrays(dataset, run["val_records"], **pairs), run["seed"])
     train_rotation, labels = rotation_vectors(train[BATCH_ROTATION]), rotation_vectors(val[BATCH_ROTATION])
     predictions = {
         "identity": np.zeros_like(labels),

@@ -606,6 +606,16 @@ def _data_num_arms(train: dict[str, np.ndarray], val: dict[str, np.ndarray] | No
     return num_arms
 
 
+def servo_validation_pairs(val: dict[str, np.ndarray], seed: int) -> dict[str, np.ndarray]:
+    """At most ``8 * MAX_VALIDATION`` of ``train servo``'s validation pairs, drawn with ``seed``
+    (kept in their order); all of them when there are no more."""
+    count = len(val[BATCH_SEEDS])
+    if count <= 8 * MAX_VALIDATION:
+        return val
+    keep = np.sort(np.random.default_rng(seed).choice(count, 8 * MAX_VALIDATION, replace=False))
+    return {key: value[keep] for key, value in val.items()}
+
+
 def extra_servo_arrays(dataset: DemoDataset, pairs: dict[str, Any], extra_pairs: str,
                        extra_rotation: str) -> dict[str, np.ndarray]:
     """The training arrays of one ``--extra-data`` dataset.
@@ -655,9 +665,8 @@ def prepare_servo(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
         num_arms=_data_num_arms(train, val, "servo"), linear_skip=args.linear_skip,
         patch_features=args.patch_features,
     )
-    if val is not None and len(val[BATCH_SEEDS]) > 8 * MAX_VALIDATION:
-        keep = np.sort(np.random.default_rng(args.seed).choice(len(val[BATCH_SEEDS]), 8 * MAX_VALIDATION, replace=False))
-        val = {key: value[keep] for key, value in val.items()}
+    if val is not None:
+        val = servo_validation_pairs(val, args.seed)
     schedule = _schedule(args, DEFAULT_SERVO_STEPS)
     _LOG.info("servo: %d records (%d pairs) for training, %d records (%d pairs) for validation, %d steps",
               len(train_records), len(train[BATCH_SEEDS]), len(val_records),
