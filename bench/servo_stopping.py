@@ -3,6 +3,7 @@
     .venv/bin/python bench/servo_stopping.py [--task retraction|hand_retraction] [--seeds 5000 5001 ...]
         [--grid small_step_m=0.006,0.002 stall_steps=8,4 ...] [--set key=value ...]
         [--servo constant] [--goal oracle|other] [--cache DIR]
+        [--grasp model|demonstrator] [--grasp-selection argmax|weighted|region]
 
 Validation scenes are training-range seeds (default 5000-5007), never the held-out test
 configurations. For each seed the scripted demonstrator runs once (its final camera
@@ -17,6 +18,11 @@ gives each seed the next seed's oracle goal (a wrong input: the distance is stil
 to the seed's own demonstrated shape, ``final_to_reference_mean_nn_mm``). ``--task
 wrapping`` runs the bimanual loop (with the refinement stage where the scenario switches
 it on). Seeds whose demonstrator diverges (no goal) are skipped with a warning.
+``--grasp demonstrator`` grasps where the scripted demonstrator does (a diagnostic: how
+much of the final distance the dense predictor's grasp error costs);
+``--grasp-selection`` reads the dense predictor's probabilities with that mode instead of
+its checkpoint's ``grasp_selection``. Each episode line carries ``p_grasp_W`` and the
+grasps' distance to the demonstrator's, ``grasp_error_mm`` (per arm).
 """
 
 import argparse
@@ -35,7 +41,9 @@ from defgoal_sys.episode import run_learned_episode, run_scripted_episode
 from defgoal_sys.nets.checkpoint import load_checkpoint
 from defgoal_sys.nets.constant_action import ConstantActionPolicy
 from defgoal_sys.nets.pipelines import load_pipelines
+from defgoal_sys.nets.dense_predictor import GRASP_MODES
 from defgoal_sys.scenario import load_scenario, parse_overrides
+from defgoal_sys.tasks.scenes import make_task_layout, plan_demonstration, sample_task_params
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "models" / "checkpoints"
 LOGGER = logging.getLogger("bench.servo_stopping")
@@ -61,6 +69,32 @@ def _oracle(scenario, seed: int, cache: Path | None) -> np.ndarray:
     return goal
 
 
+class _FixedGrasp:
+    """A grasp selector that always answers the given ``(A, 3)`` points (m)."""
+
+    def __init__(self, points_W: np.ndarray) -> None:
+        self._points_W = np.array(points_W, float)
+
+    def predict(self, current_W: np.ndarray, goal_W: np.ndarray) -> np.ndarray:
+        return self._points_W.copy()
+
+
+class _SelectedGrasp:
+    """The dense-predictor pipeline read with another selection mode."""
+
+    def __init__(self, pipeline, mode: str) -> None:
+        self._pipeline, self._mode = pipeline, mode
+
+    def predict(self, current_W: np.ndarray, goal_W: np.ndarray) -> np.ndarray:
+        return self._pipeline.predict(current_W, goal_W, mode=self._mode)
+
+
+def _demonstrator_grasp(scenario, seed: int) -> np.ndarray:
+    """The scripted demonstrator's ``(A, 3)`` grasp points (m) on seed's scene."""
+    layout = make_task_layout(scenario, sample_task_params(scenario, seed))
+    return np.asarray(plan_demonstration(scenario, layout).grasp_points_W, float).reshape(-1, 3)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Runs the grid and prints JSON lines."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -78,6 +112,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gain", type=float, default=0.7, help="--refine: share of the centroid error per step")
     parser.add_argument("--cache", type=Path, default=None, help="folder for the demonstrators' goals")
     parser.add_argument("--checkpoints", type=Path, default=CHECKPOINTS, help="checkpoint folder")
+    parser.add_argument("--grasp", choices=("model", "demonstrator"), default="model",
+                        help="demonstrator: grasp where the scripted demonstrator does (a diagnostic)")
+    parser.add_argument("--grasp-selection", choices=GRASP_MODES, default=None,
+                        help="read the dense predictor with this mode (default: its checkpoint's)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     base = parse_overrides(args.overrides or [])
@@ -102,11 +140,22 @@ def main(argv: list[str] | None = None) -> int:
         for seed in args.seeds:
             policy = (JacobianRefinedServo(servo, switch_distance_m=args.switch_distance, gain=args.gain)
                       if args.refine else servo)
+            demonstrated = _demonstrator_grasp(scenario, seed)
+            selector = pipelines["grasp_point"]
+            if args.grasp == "demonstrator":
+                selector = _FixedGrasp(demonstrated)
+            elif args.grasp_selection is not None:
+                selector = _SelectedGrasp(selector, args.grasp_selection)
             result, _, _ = run_learned_episode(
                 scenario, seed, goal_predictor=pipelines["goal"], servo=policy,
-                grasp_selector=pipelines["grasp_point"], oracle_goal_W=given[seed], reference_goal_W=goals[seed])
+                grasp_selector=selector, oracle_goal_W=given[seed], reference_goal_W=goals[seed])
             row = json.loads(result.to_json())
+            grasp = row.get("p_grasp_W")
+            grasp = np.reshape(list(grasp.values()) if isinstance(grasp, dict) else grasp, (-1, 3))
             line = {"what": "episode", "servo": args.servo, "goal": args.goal, "refine": args.refine,
+                    "grasp": args.grasp, "grasp_selection": args.grasp_selection,
+                    "p_grasp_W": grasp.tolist(),
+                    "grasp_error_mm": (1e3 * np.linalg.norm(grasp - demonstrated, axis=1)).round(3).tolist(),
                     "setting": setting, "seed": seed,
                     "refined_steps": row.get("refined_steps", getattr(policy, "refined_steps", 0)),
                     "success_percentage": row["success_percentage"], "diverged": row["diverged"],
@@ -118,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
                 distances.append(line["final_to_reference_mean_nn_mm"])
         quartiles = statistics.quantiles(distances, n=4) if len(distances) > 1 else [float("nan")] * 3
         print(json.dumps({"what": "summary", "servo": args.servo, "goal": args.goal, "refine": args.refine,
+                          "grasp": args.grasp, "grasp_selection": args.grasp_selection,
                           "setting": setting, "episodes": len(args.seeds), "finished": len(distances),
                           "median_final_to_reference_mean_nn_mm": quartiles[1],
                           "q25_mm": quartiles[0], "q75_mm": quartiles[2]}), flush=True)

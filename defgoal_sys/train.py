@@ -72,7 +72,7 @@ from defgoal_sys.nets.checkpoint import load_checkpoint, save_checkpoint
 from defgoal_sys.nets.config import LR_SCHEDULES, compact_encoder_layers, scaled_encoder_layers
 from defgoal_sys.nets.defgoalnet import DefGoalNetConfig
 from defgoal_sys.nets.deformernet import DeformerNetConfig
-from defgoal_sys.nets.dense_predictor import DensePredictorConfig
+from defgoal_sys.nets.dense_predictor import GRASP_MODES, DensePredictorConfig
 from defgoal_sys.nets.servo_baselines import servo_baseline_errors
 from defgoal_sys.nets.training import train_defgoalnet, train_deformernet, train_dense_predictor
 
@@ -302,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(grasp, SERVO_CLOUD_SIZE)
     grasp.add_argument("--demos", type=_positive_int, required=True, help="training demos")
     grasp.add_argument("--subset-seed", type=_non_negative_int, default=0)
+    grasp.add_argument("--grasp-selection", choices=GRASP_MODES, default="argmax",
+                       help="how the pipeline reads each grasp point off the probabilities (stored in the "
+                            "checkpoint; validation reports every mode, val_grasp_error_mm is this one's)")
     _add_augmentation(grasp)
     return parser
 
@@ -705,6 +708,7 @@ def prepare_grasp(args: argparse.Namespace) -> tuple[PreparedRun, dict[str, int]
     config = DensePredictorConfig.for_num_points(
         args.num_points, batch_size=args.batch_size, learning_rate=args.lr, seed=args.seed,
         grasp_neighbours=neighbours, num_arms=_data_num_arms(train, val, "grasp"),
+        grasp_selection=args.grasp_selection,
     )
     identity = _common_identity(args, config)
     identity.update(demos=args.demos, subset_seed=args.subset_seed, train_seeds=train_seeds, val_seeds=val_seeds,

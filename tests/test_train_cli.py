@@ -246,17 +246,21 @@ def test_servo_trains_deformernet(datasets: dict[str, Path], tmp_path: Path) -> 
     assert load_checkpoint(fixed, "deformernet")[2]["rotation_weight"] == 5.0 != extra["rotation_weight"]
 
 
-def test_grasp_trains_dense_predictor(datasets: dict[str, Path], tmp_path: Path) -> None:
+@pytest.mark.parametrize("selection", ["argmax", "region"])
+def test_grasp_trains_dense_predictor(datasets: dict[str, Path], tmp_path: Path, selection: str) -> None:
     out = tmp_path / "retraction_dense_predictor.pt"
     args = ["grasp", "--data", str(datasets["train"]), "--demos", "6", "--out", str(out), "--steps", "4",
-            "--weights-dtype", "float32", *TINY]
+            "--weights-dtype", "float32", *TINY] + (["--grasp-selection", selection] if selection != "argmax" else [])
     assert main(args) == 0
     summary = json.loads(RunPaths.from_out(out).summary.read_text())
     assert summary["train_seeds"] == subset_seeds(list(range(20)), 6, 0)
     assert summary["val_seeds"] and not set(summary["val_seeds"]) & set(summary["train_seeds"])
-    assert set(summary["final_validation"]) == {"val_accuracy", "val_grasp_error_mm"}
+    assert set(summary["final_validation"]) == {"val_accuracy", "val_grasp_error_mm", "val_grasp_error_argmax_mm",
+                                                "val_grasp_error_weighted_mm", "val_grasp_error_region_mm"}
+    final = summary["final_validation"]
+    assert final["val_grasp_error_mm"] == final[f"val_grasp_error_{selection}_mm"]
     _, config, _ = load_checkpoint(out, "dense_predictor")
-    assert config.num_points == 32 and config.grasp_neighbours == 2
+    assert config.num_points == 32 and config.grasp_neighbours == 2 and config.grasp_selection == selection
     # Held out: the recorded validation is the shipped weights' grasp error on the
     # validation demos, recomputed here. (Four steps on 32-point clouds do not learn the
     # grasp: tests/nets/test_dense_predictor.py and tests/evaluation/test_shipped_models.py
@@ -269,7 +273,7 @@ def test_grasp_trains_dense_predictor(datasets: dict[str, Path], tmp_path: Path)
     record = DemoDataset(datasets["train"]).get(summary["val_seeds"][0])
     point = pipeline.predict(record.initial_object_cloud, record.final_object_cloud)
     assert point.shape == (1, 3)
-    assert np.linalg.norm(record.initial_object_cloud - point, axis=1).min() < 1e-6  # argmax: a cloud point
+    assert np.linalg.norm(record.initial_object_cloud - point, axis=1).min() < 1e-6  # argmax, region: a cloud point
 
 
 def test_servo_extra_data_adds_training_pairs_only(datasets: dict[str, Path], tmp_path: Path,

@@ -65,7 +65,7 @@ from defgoal_sys.nets.processor import (
 from defgoal_sys.ops.errors import PointCloudError, check_points
 from defgoal_sys.ops.knn import knn_gather, knn_points
 
-GRASP_MODES = ("argmax", "weighted")
+GRASP_MODES = ("argmax", "weighted", "region")
 INTERPOLATION_NEIGHBOURS = 3
 
 
@@ -89,6 +89,9 @@ class DensePredictorConfig(ConfigDictMixin):
         batch_size: Samples per training step.
         seed: Parameter-initialisation seed.
         grad_clip_norm: Max global gradient norm, or ``None``.
+        grasp_selection: How :class:`GraspPipeline` reads the grasp point off the
+            probabilities by default, one of :data:`GRASP_MODES`
+            (:func:`select_grasp_points`); post-processing, not part of the network.
     """
 
     num_arms: int = 1
@@ -105,8 +108,10 @@ class DensePredictorConfig(ConfigDictMixin):
     batch_size: int = 8
     seed: int = 0
     grad_clip_norm: float | None = None
+    grasp_selection: str = "argmax"
 
     _TUPLE_FIELDS: ClassVar[tuple[str, ...]] = ("head_hidden",)
+    _LEGACY_DEFAULTS: ClassVar[dict[str, object]] = {"grasp_selection": "argmax"}
 
     def __post_init__(self) -> None:
         check_int(self.num_arms, "num_arms", minimum=1)
@@ -137,6 +142,8 @@ class DensePredictorConfig(ConfigDictMixin):
         check_int(self.seed, "seed", minimum=0)
         if self.grad_clip_norm is not None:
             check_float(self.grad_clip_norm, "grad_clip_norm", strictly_positive=True)
+        if self.grasp_selection not in GRASP_MODES:
+            raise ConfigError(f"grasp_selection: expected one of {GRASP_MODES}, got {self.grasp_selection!r}")
 
     def class_weights(self) -> torch.Tensor:
         """``(num_classes,)`` cross-entropy weights (background 1)."""
@@ -376,9 +383,12 @@ def select_grasp_points(
         cloud: ``(B, N, 3)`` cloud the probabilities refer to (any frame; the result is in
             the same frame).
         probabilities: ``(B, N, A)`` per-arm region probabilities.
-        mode: ``"argmax"`` (the most probable point itself) or ``"weighted"``
-            (probability-weighted mean of the ``num_neighbours`` most probable points).
-        num_neighbours: Points averaged in ``"weighted"`` mode.
+        mode: ``"argmax"`` (the most probable point itself), ``"weighted"``
+            (probability-weighted mean of the ``num_neighbours`` most probable points) or
+            ``"region"`` (:func:`region_grasp_points`: the point whose region holds the
+            most probability).
+        num_neighbours: Points averaged in ``"weighted"`` mode; the region size in
+            ``"region"`` mode (the labels' ``grasp_neighbours``).
 
     Returns:
         ``(B, A, 3)`` grasp points.
@@ -388,12 +398,40 @@ def select_grasp_points(
     """
     if mode not in GRASP_MODES:
         raise NetInputError(f"mode: expected one of {GRASP_MODES}, got {mode!r}")
+    if mode == "region":
+        return region_grasp_points(cloud, probabilities, num_neighbours)
     per_arm = probabilities.transpose(1, 2)  # (B, A, N)
     count = 1 if mode == "argmax" else min(num_neighbours, cloud.shape[1])
     top_probabilities, top_index = per_arm.topk(count, dim=-1)  # (B, A, count)
     points = knn_gather(cloud, top_index)  # (B, A, count, 3)
     weights = top_probabilities / top_probabilities.sum(dim=-1, keepdim=True).clamp_min(1e-12)
     return (points * weights.unsqueeze(-1)).sum(dim=2)
+
+
+def region_grasp_points(cloud: torch.Tensor, probabilities: torch.Tensor, num_neighbours: int) -> torch.Tensor:
+    """Grasp point per arm: the cloud point whose grasp region holds the most probability.
+
+    A label region is the ``num_neighbours`` points nearest the demonstrated grasp
+    (:func:`grasp_labels`), so the point whose own ``num_neighbours`` nearest points (itself
+    included) have the largest summed probability is the one whose region best matches
+    the predicted one. Unlike the argmax, which may be any point of a confidently predicted
+    region (on the wrapping task's 1024-point clouds a half disc of about 2.4 cm radius at
+    the tissue's edge), it is the region's centre; unlike the probability-weighted mean it
+    stays on the cloud, and at an edge it is not pulled inward by the half disc's centroid.
+
+    Args:
+        cloud: ``(B, N, 3)`` cloud the probabilities refer to (any frame; the result is in
+            the same frame).
+        probabilities: ``(B, N, A)`` per-arm region probabilities.
+        num_neighbours: Region size ``K`` (clipped to ``N``).
+
+    Returns:
+        ``(B, A, 3)`` grasp points, points of ``cloud``.
+    """
+    count = min(int(num_neighbours), cloud.shape[1])
+    _, neighbours = knn_points(cloud, cloud, count)  # (B, N, K)
+    best = knn_gather(probabilities, neighbours).sum(dim=2).argmax(dim=1)  # (B, N, K, A) -> (B, A)
+    return knn_gather(cloud, best.unsqueeze(-1))[:, :, 0]
 
 
 class GraspPipeline:
@@ -447,14 +485,17 @@ class GraspPipeline:
             probabilities = arm_probabilities(logits, self.model.config.num_arms)
         return current[0].numpy(), probabilities[0].numpy()
 
-    def predict(self, current_W: np.ndarray, goal_W: np.ndarray, mode: str = "argmax") -> np.ndarray:
+    def predict(self, current_W: np.ndarray, goal_W: np.ndarray, mode: str | None = None) -> np.ndarray:
         """Grasp point of every arm.
 
         Args:
             current_W: ``(M_c, 3)`` float32 current cloud, metres, world frame.
             goal_W: ``(M_g, 3)`` float32 goal cloud, metres, world frame.
-            mode: ``"argmax"`` (most probable current point) or ``"weighted"``
-                (probability-weighted mean of the 50 most probable points).
+            mode: ``"argmax"`` (most probable current point), ``"weighted"``
+                (probability-weighted mean of the 50 most probable points) or
+                ``"region"`` (the point whose 50-point region holds the most probability;
+                :func:`select_grasp_points`); ``None``: the model's
+                ``config.grasp_selection`` (what the checkpoint was trained to be read with).
 
         Returns:
             ``(A, 3)`` float64 grasp points, metres, world frame.
@@ -463,6 +504,8 @@ class GraspPipeline:
             PointCloudError: On invalid clouds.
             NetInputError: On an unknown mode.
         """
+        if mode is None:
+            mode = self.model.config.grasp_selection
         if mode not in GRASP_MODES:
             raise NetInputError(f"mode: expected one of {GRASP_MODES}, got {mode!r}")
         points_W, probabilities = self.probabilities(current_W, goal_W)

@@ -43,6 +43,7 @@ from defgoal_sys.nets.deformernet import (
     geodesic_angle,
 )
 from defgoal_sys.nets.dense_predictor import (
+    GRASP_MODES,
     DensePredictor,
     DensePredictorConfig,
     arm_probabilities,
@@ -503,8 +504,10 @@ def train_dense_predictor(
 ) -> tuple[DensePredictor, History]:
     """Trains the dense grasp predictor (arguments as :func:`train_defgoalnet`; data layout
     in the module docstring). Validation reports ``val_accuracy`` (per point) and, when
-    grasp points are known, ``val_grasp_error_mm`` (distance of the argmax point to the
-    demonstrated grasp point, mean over samples and arms).
+    grasp points are known, ``val_grasp_error_<mode>_mm`` for every selection mode
+    (:data:`~defgoal_sys.nets.dense_predictor.GRASP_MODES`: distance of the selected point
+    to the demonstrated grasp point, mean over samples and arms, mm) and
+    ``val_grasp_error_mm``, the one of ``config.grasp_selection``.
     """
     if not isinstance(config, DensePredictorConfig):
         raise ConfigError(f"config: expected DensePredictorConfig, got {type(config).__name__}")
@@ -522,8 +525,12 @@ def train_dense_predictor(
         metrics = {"val_accuracy": dense_predictor_loss(logits, val.labels)[1]["accuracy"]}
         if val.grasp_world is not None:
             probabilities = arm_probabilities(logits, config.num_arms)
-            chosen = select_grasp_points(val.current_world, probabilities, "argmax", config.grasp_neighbours)
-            metrics["val_grasp_error_mm"] = float((chosen - val.grasp_world).norm(dim=-1).mean()) * 1000.0
+            for mode in GRASP_MODES:
+                chosen = select_grasp_points(val.current_world, probabilities, mode, config.grasp_neighbours)
+                error_mm = float((chosen - val.grasp_world).norm(dim=-1).mean()) * 1000.0
+                metrics[f"val_grasp_error_{mode}_mm"] = error_mm
+                if mode == config.grasp_selection:
+                    metrics["val_grasp_error_mm"] = error_mm
         return metrics
 
     spec = TrainingSpec(

@@ -18,7 +18,7 @@ from defgoal_sys.nets.dense_predictor import (
     grasp_labels,
     select_grasp_points,
 )
-from defgoal_sys.nets.errors import NetInputError
+from defgoal_sys.nets.errors import ConfigError, NetInputError
 from defgoal_sys.nets.synthetic import make_grasp_dataset
 from defgoal_sys.nets.training import train_dense_predictor
 
@@ -55,8 +55,63 @@ def test_arm_probabilities_and_selection_modes():
     weighted = select_grasp_points(cloud, probabilities, "weighted", 2)
     assert weighted[0, 0].tolist() == pytest.approx([2.5] * 3, abs=1e-3)
     assert weighted[0, 1].tolist() == pytest.approx([4.5] * 3, abs=1e-3)
-    with pytest.raises(NetInputError, match=r"mode: expected one of \('argmax', 'weighted'\), got 'mean'"):
+    with pytest.raises(NetInputError, match=r"mode: expected one of \('argmax', 'weighted', 'region'\), got 'mean'"):
         select_grasp_points(cloud, probabilities, "mean", 2)
+
+
+def _naive_region_points(cloud: np.ndarray, probabilities: np.ndarray, k: int) -> np.ndarray:
+    """Reference of the "region" mode: (N, 3), (N, A) -> (A, 3), with explicit loops."""
+    scores = np.zeros(probabilities.shape)
+    for index, point in enumerate(cloud):
+        nearest = np.argsort(np.linalg.norm(cloud - point, axis=1), kind="stable")[:k]
+        scores[index] = probabilities[nearest].sum(axis=0)
+    return cloud[scores.argmax(axis=0)]
+
+
+def test_region_selection_matches_the_naive_reference():
+    rng = np.random.default_rng(3)
+    cloud = rng.uniform(-0.05, 0.05, (2, 200, 3))
+    probabilities = rng.uniform(0.0, 1.0, (2, 200, 2))
+    chosen = select_grasp_points(torch.from_numpy(cloud), torch.from_numpy(probabilities), "region", 12)
+    assert chosen.shape == (2, 2, 3)
+    for batch in range(2):
+        np.testing.assert_array_equal(chosen[batch].numpy(), _naive_region_points(cloud[batch], probabilities[batch], 12))
+
+
+def test_region_selection_finds_the_centre_of_an_edge_region():
+    # A 2 cm grid ending at x = 0 (the edge); the label region of a grasp on the edge at
+    # (0, 0) is a half disc. The argmax may sit anywhere in it (here: its inner rim), the
+    # weighted mean lies inside the sheet, the region mode returns the grasp.
+    xs, ys = np.meshgrid(np.arange(-0.1, 0.0001, 0.005), np.arange(-0.05, 0.0501, 0.005), indexing="ij")
+    cloud = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+    grasp = torch.tensor([[[0.0, 0.0, 0.0]]])
+    cloud_t = torch.from_numpy(cloud)[None]
+    region = grasp_labels(cloud_t, grasp.double(), 20)[0].numpy().astype(float)
+    probabilities = 0.9 * region
+    rim = np.argmax(np.where(region > 0, np.linalg.norm(cloud, axis=1), -1.0))
+    probabilities[rim] = 0.95  # the most probable point is the region's farthest one
+    probabilities = torch.from_numpy(probabilities).view(1, -1, 1)
+    argmax = select_grasp_points(cloud_t, probabilities, "argmax", 20)[0, 0].numpy()
+    weighted = select_grasp_points(cloud_t, probabilities, "weighted", 20)[0, 0].numpy()
+    chosen = select_grasp_points(cloud_t, probabilities, "region", 20)[0, 0].numpy()
+    assert np.linalg.norm(argmax) > 0.009
+    assert weighted[0] < -0.003
+    np.testing.assert_allclose(chosen, [0.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_grasp_selection_is_a_checked_config_field_the_pipeline_defaults_to():
+    with pytest.raises(ConfigError, match=r"grasp_selection: expected one of \('argmax', 'weighted', 'region'\), got 'mean'"):
+        DensePredictorConfig(grasp_selection="mean")
+    # A stored config from before the field reads as the argmax it was used with.
+    legacy = DensePredictorConfig().to_dict()
+    del legacy["grasp_selection"]
+    assert DensePredictorConfig.from_dict(legacy).grasp_selection == "argmax"
+    data = make_grasp_dataset(1, 64, seed=0)
+    current, goal = data[BATCH_CURRENT][0], data[BATCH_GOAL][0]
+    for mode in ("argmax", "weighted", "region"):
+        config = DensePredictorConfig.for_num_points(64, grasp_neighbours=6, seed=0, grasp_selection=mode)
+        pipeline = GraspPipeline(DensePredictor(config))
+        np.testing.assert_array_equal(pipeline.predict(current, goal), pipeline.predict(current, goal, mode=mode))
 
 
 @pytest.mark.parametrize(("num_arms", "classes"), [(1, 2), (2, 4)])
