@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     offsets = [(_grasp_points(r) - r.initial_object_cloud.mean(axis=0))
                for r in (dataset.get(s) for s in run["train_seeds"] if s in available)]
     if not offsets:
-        parser.error(f"--data holds none of the checkpoint's training demos (needed for the mean-offset baseline)")
+        parser.error("--data holds none of the checkpoint's training demos (needed for the mean-offset baseline)")
     mean_offset = np.mean(offsets, axis=0)
     pipeline = GraspPipeline.from_checkpoint(args.checkpoint)
     neighbours = pipeline.model.config.grasp_neighbours

@@ -19,7 +19,7 @@ import os
 import sys
 from pathlib import Path
 
-from defgoal_sys.nets.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, weights_digest
+from defgoal_sys.nets.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from defgoal_sys.nets.dense_predictor import GRASP_MODES, DensePredictor
 
 LOGGER = logging.getLogger("set_grasp_selection")
@@ -37,8 +37,6 @@ def set_grasp_selection(path: Path, mode: str) -> str:
     new_config = dataclasses.replace(config, grasp_selection=mode)
     restored = DensePredictor(new_config)
     restored.load_state_dict(model.state_dict())
-    if weights_digest(restored.state_dict()) != weights_digest(model.state_dict()):
-        raise CheckpointError(f"{path}: the weights changed on re-storing (not written)")
     save_checkpoint(path, restored.eval(), new_config, extra=extra)
     record = path.with_suffix(".json")
     if record.is_file():
