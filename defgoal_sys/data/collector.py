@@ -10,13 +10,13 @@ demos in flight, and a re-run with the same ``out_dir`` resumes without repeatin
 from __future__ import annotations
 
 import fcntl
+import heapq
 import itertools
 import json
 import logging
 import math
 import os
 import time
-from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -408,8 +408,9 @@ class _CollectionRun:
         self.submitted = 0
         self.max_attempts = config.max_attempts or 10 * self.missing + 10
         self.in_flight: dict[Any, DemoJob] = {}
-        # Seeds in flight when a local pool lost a worker: re-run alone to find the culprit.
-        self.suspects: deque[int] = deque()
+        # Seeds in flight when a local pool lost a worker, a heap: re-run alone, lowest
+        # seed first (the same order whatever order the lost futures were reported in).
+        self.suspects: list[int] = []
         # Handles (keys of in_flight) of the suspects' isolated re-runs.
         self.reruns: set[Any] = set()
         self.seed_source = self._seed_source()
@@ -469,11 +470,14 @@ class _CollectionRun:
         )
 
     def _fill(self, backend: LocalBackend | RayBackend) -> None:
-        """Submits jobs up to the capacity, the attempt bound and the available seeds."""
-        while len(self.in_flight) < self._capacity():
-            if self.suspects and backend.can_isolate():
-                self._submit_suspect(backend)
-                continue
+        """Submits jobs up to the capacity, the attempt bound and the available seeds.
+
+        A suspect's re-run runs in its own process beside the pool, so it does not take
+        one of the pool's slots: a long re-run must not leave the pool idle.
+        """
+        while self.suspects and backend.can_isolate():
+            self._submit_suspect(backend)
+        while len(self.in_flight) - len(self.reruns) < self._capacity():
             if self.submitted < self.max_attempts:
                 seed = next(self.seed_source, None)
                 if seed is None:
@@ -485,8 +489,8 @@ class _CollectionRun:
             self.in_flight[backend.submit(job)] = job
 
     def _submit_suspect(self, backend: LocalBackend | RayBackend) -> Any:
-        """Re-runs the oldest suspect alone; returns its handle."""
-        job = self._job(self.suspects.popleft())
+        """Re-runs the lowest suspect seed alone; returns its handle."""
+        job = self._job(heapq.heappop(self.suspects))
         handle = backend.submit_isolated(job)
         self.in_flight[handle] = job
         self.reruns.add(handle)
@@ -587,7 +591,7 @@ class _CollectionRun:
         except WorkerLostError as error:
             if not error.attributed:
                 logger.warning("seed %d: %s; re-running it in isolation", job.seed, error)
-                self.suspects.append(job.seed)
+                heapq.heappush(self.suspects, job.seed)
                 return
             outcome = {"seed": job.seed, "status": STATUS_FAILED, "traceback": None,
                        "error": f"the worker process died running this seed alone: {error}"}

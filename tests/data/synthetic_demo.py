@@ -8,13 +8,17 @@ determined by the seed and the overrides, so tests can predict every outcome:
 * ``seed % reject_every == 3``: the demonstrator's verdict is false (rejected);
 * ``seed % fail_every == 7``: it raises ``RuntimeError``;
 * ``seed in crash_seeds``: the worker process dies (``os._exit``), like a segfault;
-* ``seed in slow_seeds``: it sleeps ``slow_sleep_s`` instead of ``sleep_s``.
+* ``seed in slow_seeds``: it sleeps ``slow_sleep_s`` instead of ``sleep_s``; with
+  ``slow_until_demos`` > 0 it instead waits until that many demo files exist under
+  ``gate_dir`` (``slow_sleep_s`` is then the ceiling of the wait), so a test can order
+  a slow seed after other seeds' results without depending on the machine's speed.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -30,6 +34,8 @@ DEFAULTS: dict[str, Any] = {
     "crash_seeds": [],
     "slow_seeds": [],
     "slow_sleep_s": 3.0,
+    "slow_until_demos": 0,
+    "gate_dir": "",
     "max_points": 600,
 }
 
@@ -94,6 +100,19 @@ def expected_record(seed: int, overrides: dict[str, Any] | None = None) -> DemoR
     )
 
 
+def _wait_for_demos(directory: Path, count: int, ceiling_s: float) -> None:
+    """Polls (every 20 ms) until ``count`` finished demo files are in ``directory``.
+
+    Raises:
+        RuntimeError: If they are not there within ``ceiling_s`` seconds.
+    """
+    deadline = time.monotonic() + ceiling_s
+    while len(list(directory.glob("demo_*.hdf5"))) < count:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{count} demo(s) did not appear in {directory} within {ceiling_s} s")
+        time.sleep(0.02)
+
+
 def run_demonstration(
     seed: int, *, scenario_path: str | None = None, overrides: dict[str, Any] | None = None
 ) -> DemoRecord:
@@ -111,7 +130,10 @@ def run_demonstration(
         RuntimeError: For seeds whose predicted outcome is ``"failed"``.
     """
     opts = options(overrides)
-    time.sleep(float(opts["slow_sleep_s"] if seed in opts["slow_seeds"] else opts["sleep_s"]))
+    if seed in opts["slow_seeds"] and int(opts["slow_until_demos"]) > 0:
+        _wait_for_demos(Path(opts["gate_dir"]), int(opts["slow_until_demos"]), float(opts["slow_sleep_s"]))
+    else:
+        time.sleep(float(opts["slow_sleep_s"] if seed in opts["slow_seeds"] else opts["sleep_s"]))
     outcome = outcome_of(seed, overrides)
     if outcome == "crash":
         os._exit(17)

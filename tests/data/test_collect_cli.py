@@ -106,15 +106,18 @@ def test_worker_death_is_attributed_in_isolation_and_stale_temporaries_removed(
 def test_worker_deaths_are_attributed_before_a_reached_target_stops_the_run(
     tmp_path: Path,
 ) -> None:
-    # Seed 1 kills the first pool while slow seed 0 (5 s) is in flight: both are suspects
-    # (with any seed queued there), re-run alone in that order. While seed 0's re-run
-    # sleeps, the new pool collects 4 demos (of seeds 2-7; 3 is rejected) and reaches the
-    # target with seed 1 still waiting: the run must re-run it alone (and so record its
-    # crash) before it stops.
+    # Seed 1 kills the first pool while slow seed 0 is in flight: both are suspects (with
+    # any seed queued there), re-run alone in that order. Seed 0's re-run waits (on files,
+    # not on time) until 4 demos are written, so the pool, with no seed rejected or
+    # failing, must keep its slots while it runs, reach the target with seed 1 still
+    # waiting, and then re-run seed 1 alone (and so record its crash) before stopping.
     out = tmp_path / "crashy_reached"
-    overrides = {"crash_seeds": [1], "slow_seeds": [0], "slow_sleep_s": 5.0, "sleep_s": 0.2, "fail_every": 0}
-    args = ("--workers", "2", "--set", "crash_seeds=[1]", "--set", "slow_seeds=[0]", "--set", "slow_sleep_s=5.0",
-            "--set", "sleep_s=0.2", "--set", "fail_every=0")
+    gate = out / DEMOS_DIR
+    overrides = {"crash_seeds": [1], "slow_seeds": [0], "slow_until_demos": 4, "gate_dir": str(gate),
+                 "slow_sleep_s": 30.0, "sleep_s": 0.2, "fail_every": 0, "reject_every": 0}
+    args = ("--workers", "2", "--set", "crash_seeds=[1]", "--set", "slow_seeds=[0]",
+            "--set", "slow_until_demos=4", "--set", f"gate_dir={gate}", "--set", "slow_sleep_s=30.0",
+            "--set", "sleep_s=0.2", "--set", "fail_every=0", "--set", "reject_every=0")
     result = run_cli(out, *args, demos=4)
     assert result.returncode == 0, result.stderr[-3000:]
     state = check_directory(out, overrides)
