@@ -5,9 +5,11 @@ never crash the service."""
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import struct
+import threading
 
 import numpy as np
 import pytest
@@ -15,6 +17,7 @@ import zenoh
 from safetensors.numpy import save as safetensors_save
 
 from defgoal_sys.constants import SERVICE_ACTION, SERVICE_GOAL, SERVICE_GRASP_POINT
+from defgoal_sys.services import server as server_module
 from defgoal_sys.services import wire
 from defgoal_sys.services.client import ActionClient, GoalClient, GraspClient, ServiceError, ServiceTimeoutError
 from defgoal_sys.services.keys import SERVICES, service_key
@@ -334,12 +337,53 @@ def test_model_failures_become_error_replies_and_the_service_goes_on(
         assert dict(server.stats[service].errors) == {"model_error": 3, "internal_error": 1}
 
 
-def test_timeout_is_reported_and_service_recovers(goal_client: GoalClient, pipelines: dict) -> None:
+HANG_GUARD_S = 60.0  # only a broken service or test waits this long
+
+
+class _GatedModel:
+    """The goal pipeline behind a gate: its first call blocks until the test opens the gate
+    (so that request outlives any client timeout, whatever the machine's speed); later calls
+    answer at once."""
+
+    def __init__(self, pipeline: object) -> None:
+        self.pipeline = pipeline
+        self.entered = threading.Event()  # set once the first call is computing
+        self.gate = threading.Event()
+        self.calls = 0
+
+    def predict(self, current: np.ndarray, context: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        if self.calls == 1:
+            self.entered.set()
+            if not self.gate.wait(HANG_GUARD_S):
+                raise RuntimeError(f"the test never opened the gate within {HANG_GUARD_S} s")
+        return self.pipeline.predict(current, context)
+
+
+def test_timeout_is_reported_and_service_recovers(
+    service_session: zenoh.Session, client_session: zenoh.Session, pipelines: dict
+) -> None:
     good = _small()
-    with pytest.raises(ServiceTimeoutError, match="did not answer within 0.001 s"):
-        goal_client.predict(good["current_W"], good["context_W"], timeout=0.001)
-    got = goal_client.predict(good["current_W"], good["context_W"], timeout=30.0)
-    assert np.array_equal(got, pipelines["goal"].predict(good["current_W"], good["context_W"]))
+    model = _GatedModel(pipelines["goal"])
+    with ServiceServer(service_session, TASK, {"goal": model}) as server:
+        stats = server.stats["goal"]  # read once the server has stopped
+        client = GoalClient(client_session, TASK, timeout=HANG_GUARD_S)
+        client.wait_until_available(timeout=10.0)
+        try:
+            # The model holds this request until the gate opens, so no answer can come
+            # within the timeout: the client must report a time-out.
+            with pytest.raises(ServiceTimeoutError, match="did not answer within 0.5 s"):
+                client.predict(good["current_W"], good["context_W"], timeout=0.5)
+            # It timed out in computation (not refused or expired in the queue).
+            assert model.entered.wait(HANG_GUARD_S)
+        finally:
+            model.gate.set()
+        # The abandoned request finishes (its reply has no querier left) and the service
+        # answers the same client again.
+        got = client.predict(good["current_W"], good["context_W"], timeout=HANG_GUARD_S)
+        assert np.array_equal(got, pipelines["goal"].predict(good["current_W"], good["context_W"]))
+        assert model.calls == 2
+    assert stats.ok == 2 and not stats.errors, stats
 
 
 def test_header_length_lie_is_caught(
@@ -368,25 +412,57 @@ def _ask_with_timeout(
     return list(session.get(GOAL_KEY, payload=payload, encoding=wire.ENCODING, timeout=timeout_s))
 
 
+class _ManualClock:
+    """A monotonic clock the test moves by hand, for the service's rejection-log rate
+    limiter: its one-second windows then open where the test says, not where the
+    machine's speed puts them."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
 def test_bad_requests_log_one_rate_limited_line_each_and_no_traceback(
     service_session: zenoh.Session,
     client_session: zenoh.Session,
     pipelines: dict,
     caplog: pytest.LogCaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     bad = [payload for _id, _key, payload, _enc, _code, _needle in _cases(SERVICE_GOAL)[:3]]
     caplog.set_level(logging.INFO, logger="defgoal_sys.services.server")
+    clock = _ManualClock()
+    # The real limiter, on the test's clock (RateLimitedLog's injectable clock); the rest of
+    # the service keeps the real one.
+    monkeypatch.setattr(
+        server_module, "RateLimitedLog", functools.partial(server_module.RateLimitedLog, clock=clock)
+    )
+    per_window = server_module.REJECTION_LOG_LINES_PER_S
+    first_window, second_window = 3 * per_window, 3  # requests sent in each window
     with ServiceServer(service_session, TASK, {"goal": pipelines["goal"]}) as server:
         GoalClient(client_session, TASK, timeout=10.0).wait_until_available(timeout=10.0)
-        for index in range(30):
+        for index in range(first_window + second_window):
+            if index == first_window:
+                clock.now += 1.0  # the next rejection opens a new window
             replies = _ask(client_session, GOAL_KEY, bad[index % len(bad)], wire.ENCODING)
             assert _error_body(replies[0])["error"] == "malformed"
-        assert server.stats["goal"].errors["malformed"] == 30
+        assert server.stats["goal"].errors["malformed"] == first_window + second_window
     records = [r for r in caplog.records if r.name == "defgoal_sys.services.server"]
     assert not [r for r in records if r.exc_info], "a bad request logged a traceback"
     assert "Traceback" not in caplog.text
     lines = [r for r in records if "rejected request" in r.getMessage()]
-    assert 1 <= len(lines) <= 10 + 10  # 10 per one-second window; the loop may span two
     assert all(len(r.getMessage()) < 600 for r in lines)
+    # One line per rejection up to the window's budget, then one summary line counting the
+    # rest when the next window opens; every line of the new window is logged.
     summary = [r.getMessage() for r in records if "suppressed" in r.getMessage()]
-    assert summary and sum(int(text.split()[0]) for text in summary) == 30 - len(lines)
+    assert len(lines) == per_window + second_window, [r.getMessage() for r in lines]
+    assert len(summary) == 1, summary
+    assert summary[0].startswith(f"{first_window - per_window} further rejected-request lines")
+    kinds = [
+        "line" if "rejected request" in r.getMessage() else "summary"
+        for r in records
+        if "rejected request" in r.getMessage() or "suppressed" in r.getMessage()
+    ]
+    assert kinds == ["line"] * per_window + ["summary"] + ["line"] * second_window

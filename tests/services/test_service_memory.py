@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import logging
 from pathlib import Path
 
 from defgoal_sys.services.config import build_config
 
 BENCH = Path(__file__).resolve().parents[2] / "bench" / "services.py"
+_LOG = logging.getLogger(__name__)
 
 
 def _bench_module() -> object:
@@ -29,6 +31,6 @@ def test_shipped_configs_turn_shared_memory_off() -> None:
 
 def test_service_rss_is_bounded_over_20_client_sessions() -> None:
     result = _bench_module().measure_session_memory(sessions=20, points=50_000)
-    print(result)
+    _LOG.info("service memory over 20 client sessions: %s", result)
     assert result["growth_mb_per_session"] <= 2.0, result
     assert result["growth_mb_per_session_second_half"] <= 2.0, result

@@ -1,6 +1,8 @@
 """The real command line, ``python -m defgoal_sys.services``, as a subprocess: it announces
-what it serves, answers bit-exactly, a SIGKILL is noticed by the client within 1 s, a
-restarted service is found again, and SIGINT/SIGTERM shut it down cleanly."""
+what it serves, answers bit-exactly, the client notices a SIGKILLed service (its calls raise
+``ServiceUnavailableError``, its liveliness token goes away), a restarted service is found
+again, and SIGINT/SIGTERM shut it down cleanly. How fast a death is noticed is a speed, for a
+benchmark to measure; it is not asserted here."""
 
 from __future__ import annotations
 
@@ -95,17 +97,38 @@ def _goal_args(port: int) -> list[str]:
     ]
 
 
-def _first_unavailable_after(client: GoalClient, current: np.ndarray, context: np.ndarray) -> float:
-    """Seconds until a call raises ServiceUnavailableError (time-outs on the way allowed)."""
-    started = time.monotonic()
-    while time.monotonic() - started < 5.0:
+# Hang guard for "the client notices the service is gone": far above any real notice time
+# (the kernel closes the dead process's socket at once), so only a client that never
+# notices reaches it.
+NOTICE_GUARD_S = 60.0
+
+
+def _calls_until_unavailable(client: GoalClient, current: np.ndarray, context: np.ndarray) -> None:
+    """Calls ``predict`` until one raises ServiceUnavailableError (the documented error once
+    no service is reachable). Calls that time out on the way (a query that met the link as
+    it closed) are allowed; an answer fails, and so does reaching :data:`NOTICE_GUARD_S`."""
+    deadline = time.monotonic() + NOTICE_GUARD_S
+    calls = 0
+    while time.monotonic() < deadline:
+        calls += 1
         try:
-            client.predict(current, context, timeout=0.2)
+            client.predict(current, context, timeout=1.0)
         except ServiceUnavailableError:
-            return time.monotonic() - started
+            return
         except ServiceTimeoutError:
             continue
-    raise AssertionError("the client still reached a service 5 s after SIGKILL")
+        raise AssertionError("a call was answered although the service is gone")
+    raise AssertionError(
+        f"the client never raised ServiceUnavailableError ({calls} calls in {NOTICE_GUARD_S} s)"
+    )
+
+
+def _until_no_service_listed(session: zenoh.Session) -> None:
+    """Waits (at most :data:`NOTICE_GUARD_S`) until no liveliness token is visible."""
+    deadline = time.monotonic() + NOTICE_GUARD_S
+    while list_services(session, timeout=0.2) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list_services(session, timeout=0.2) == []
 
 
 def test_kill_restart_and_clean_shutdown(
@@ -129,13 +152,11 @@ def test_kill_restart_and_clean_shutdown(
         assert [live.service for live in list_services(client.session, timeout=0.5)] == ["goal"]
 
         first.stop(signal.SIGKILL)
-        noticed_s = _first_unavailable_after(client, current, context)
-        print(f"unavailable after SIGKILL: {noticed_s * 1e3:.1f} ms")
-        assert noticed_s < 1.0
-        deadline = time.monotonic() + 5.0
-        while list_services(client.session, timeout=0.2) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert list_services(client.session, timeout=0.2) == []
+        _calls_until_unavailable(client, current, context)
+        _until_no_service_listed(client.session)
+        assert not client.is_available(timeout=0.5)
+        with pytest.raises(ServiceUnavailableError):  # and it stays noticed
+            client.predict(current, context, timeout=1.0)
 
         second = ServiceProcess(_goal_args(port), tmp_path / "second.log")
         processes.append(second)

@@ -5,7 +5,6 @@ import json
 import socket
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -46,7 +45,6 @@ def test_sim_runs_the_loop_with_goals_and_actions_from_the_services(service_endp
     command = [sys.executable, "-m", "defgoal_sys.sim", "retraction", "--policy", "zenoh", "--seed", "2",
                "--zenoh-connect", service_endpoint, "--json", "--no-progress",
                "--set", "tissue.divisions=[6,5,1]", "--set", "task.kidney.resolution=6", "--set", "servo.max_steps=3"]
-    start = time.monotonic()
     completed = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
     assert completed.returncode == 0, completed.stderr[-3000:]
     result = json.loads(completed.stdout.strip().splitlines()[-1])
@@ -58,7 +56,6 @@ def test_sim_runs_the_loop_with_goals_and_actions_from_the_services(service_endp
         # the shipped weights the loop must run cleanly.
         assert not result["diverged"], result["reason"]
     assert result["steps"] <= 3
-    assert time.monotonic() - start < 300
 
 
 def test_sim_reports_missing_services_clearly():
