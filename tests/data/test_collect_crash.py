@@ -78,7 +78,6 @@ def test_sigkill_at_random_moments_loses_only_in_flight_demos(tmp_path: Path) ->
         assert previous <= state["demos"]  # nothing finished was lost
         previous = state["demos"]
         history.append(len(previous))
-    print("demos after each kill:", history)
     assert real_kills == KILLS, history
     assert 0 < len(previous) < TARGET, history  # the kills interrupted real work
 
