@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/servo_stopping.py [--task retraction|hand_retraction] [--seeds 5000 5001 ...]
         [--grid small_step_m=0.006,0.002 stall_steps=8,4 ...] [--set key=value ...]
-        [--servo constant] [--goal oracle|other] [--cache DIR]
+        [--servo learned|constant|final_pose|learned_then_final_pose] [--goal oracle|other] [--cache DIR]
         [--grasp model|demonstrator] [--grasp-selection argmax|weighted|region]
 
 Validation scenes are training-range seeds (default 5000-5007), never the held-out test
@@ -13,7 +13,17 @@ learned loop (shipped checkpoints) servos to it once per setting of the grid of
 ``final_to_goal_mean_nn_mm``, steps, termination reason) and one summary line per
 setting (median and quartiles of the final mean NN distance to the goal, mm).
 ``--servo constant`` replaces DeformerNet by the training labels' mean action
-(stored in the checkpoint by ``train servo``), the control baseline. ``--goal other``
+(stored in the checkpoint by ``train servo``), the control baseline. Two diagnostics know
+the scripted demonstrator's plan: ``--servo final_pose`` commands every tool tip straight
+for the demonstrator's final tool tip from the start (bent only by the keep-out);
+``--servo learned_then_final_pose`` runs DeformerNet until its step is small, then does
+the same (the end-pose stage, ``control/end_pose.py``, told the demonstrated tips). They
+measure how close a loop that ends at the demonstrated tool pose gets (set
+``servo.small_step_m`` low, e.g. 0.001, so that the small-step rule does not stop them
+short of the pose). The learned end-pose stage itself is a scenario setting
+(``--set servo.end_pose=true --set servo.small_step_m=0.001``); each episode line carries
+its ``switched_at`` step and its targets' distance to the demonstrator's final tool tips,
+``target_error_mm``. ``--goal other``
 gives each seed the next seed's oracle goal (a wrong input: the distance is still measured
 to the seed's own demonstrated shape, ``final_to_reference_mean_nn_mm``). ``--task
 wrapping`` runs the bimanual loop (with the refinement stage where the scenario switches
@@ -22,7 +32,8 @@ it on). Seeds whose demonstrator diverges (no goal) are skipped with a warning.
 much of the final distance the dense predictor's grasp error costs);
 ``--grasp-selection`` reads the dense predictor's probabilities with that mode instead of
 its checkpoint's ``grasp_selection``. Each episode line carries ``p_grasp_W`` and the
-grasps' distance to the demonstrator's, ``grasp_error_mm`` (per arm).
+grasps' distance to the demonstrator's, ``grasp_error_mm`` (per arm), and the last
+commanded tool tips' distance to the demonstrator's final ones, ``final_tool_error_mm``.
 """
 
 import argparse
@@ -36,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from defgoal_sys.control.end_pose import EndPoseStage
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.episode import run_learned_episode, run_scripted_episode
 from defgoal_sys.nets.checkpoint import load_checkpoint
@@ -89,10 +101,53 @@ class _SelectedGrasp:
         return self._pipeline.predict(current_W, goal_W, mode=self._mode)
 
 
+class _StraightTo:
+    """Commands every tool tip straight for its ``(A, 3)`` target (m): each call answers
+    the target less the tool tip, with identity rotations."""
+
+    def __init__(self, targets_W: np.ndarray) -> None:
+        self._targets_W = np.asarray(targets_W, float)
+
+    def predict(self, current_W: np.ndarray, goal_W: np.ndarray,
+                p_manip_W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (self._targets_W - np.asarray(p_manip_W, float),
+                np.broadcast_to(np.eye(3), (len(self._targets_W), 3, 3)).copy())
+
+
+class _KnownTips:
+    """Stands in for the end-pose regressor with the demonstrator's ``(A, 3)`` final tool tips (m)."""
+
+    def __init__(self, tips_W: np.ndarray) -> None:
+        self._tips_W = np.asarray(tips_W, float)
+
+    def predict(self, goal_W: np.ndarray, grasps_W: np.ndarray) -> np.ndarray:
+        return self._tips_W.copy()
+
+
+def _demonstrator_plan(scenario, seed: int):
+    """The scripted demonstrator's plan on seed's scene (grasps ``(A, 3)``, paths ``(A, K, 3)``, m)."""
+    return plan_demonstration(scenario, make_task_layout(scenario, sample_task_params(scenario, seed)))
+
+
 def _demonstrator_grasp(scenario, seed: int) -> np.ndarray:
     """The scripted demonstrator's ``(A, 3)`` grasp points (m) on seed's scene."""
-    layout = make_task_layout(scenario, sample_task_params(scenario, seed))
-    return np.asarray(plan_demonstration(scenario, layout).grasp_points_W, float).reshape(-1, 3)
+    return np.asarray(_demonstrator_plan(scenario, seed).grasp_points_W, float).reshape(-1, 3)
+
+
+def _final_tool_error_mm(artifacts, final_demo_W: np.ndarray) -> list[float] | None:
+    """Per arm, the last commanded tool tip's distance (mm) to the demonstrator's final one."""
+    trajectories = artifacts.arm_tool_tip_trajectories_W or {"arm": artifacts.tool_tip_trajectory_W}
+    last = [np.asarray(path, float)[-1] for path in trajectories.values() if len(path)]
+    if len(last) != len(final_demo_W):
+        return None
+    return (1e3 * np.linalg.norm(np.array(last) - final_demo_W, axis=1)).round(3).tolist()
+
+
+def _target_error_mm(targets_W, final_demo_W: np.ndarray) -> list[float] | None:
+    """Per arm, an end-pose stage's target distance (mm) to the demonstrator's final tool tip."""
+    if targets_W is None:
+        return None
+    return (1e3 * np.linalg.norm(np.asarray(targets_W, float) - final_demo_W, axis=1)).round(3).tolist()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,7 +157,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=list(range(5000, 5008)))
     parser.add_argument("--grid", nargs="*", default=[], metavar="KEY=V1,V2")
     parser.add_argument("--set", dest="overrides", action="append", default=None, metavar="KEY=VALUE")
-    parser.add_argument("--servo", choices=("learned", "constant"), default="learned")
+    parser.add_argument("--servo", choices=("learned", "constant", "final_pose", "learned_then_final_pose"),
+                        default="learned", help="final_pose, learned_then_final_pose: diagnostics that know the "
+                        "demonstrator's plan")
     parser.add_argument("--goal", choices=("oracle", "other"), default="oracle",
                         help="other: each seed gets the next seed's demonstrated goal (a wrong input)")
     parser.add_argument("--refine", action="store_true",
@@ -138,15 +195,22 @@ def main(argv: list[str] | None = None) -> int:
         distances = []
         scenario = load_scenario(task=args.task, overrides={**base, **setting})
         for seed in args.seeds:
-            policy = (JacobianRefinedServo(servo, switch_distance_m=args.switch_distance, gain=args.gain)
-                      if args.refine else servo)
+            policy = servo
+            path = np.asarray(_demonstrator_plan(scenario, seed).waypoints_W, float)
+            if args.servo == "final_pose":
+                policy = _StraightTo(path[:, -1])
+            elif args.servo == "learned_then_final_pose":
+                policy = EndPoseStage(servo, _KnownTips(path[:, -1]))
+            if args.refine:
+                policy = JacobianRefinedServo(policy, switch_distance_m=args.switch_distance, gain=args.gain)
             demonstrated = _demonstrator_grasp(scenario, seed)
             selector = pipelines["grasp_point"]
             if args.grasp == "demonstrator":
                 selector = _FixedGrasp(demonstrated)
             elif args.grasp_selection is not None:
                 selector = _SelectedGrasp(selector, args.grasp_selection)
-            result, _, _ = run_learned_episode(
+            final_demo = np.asarray(_demonstrator_plan(scenario, seed).waypoints_W, float)[:, -1]
+            result, artifacts, _ = run_learned_episode(
                 scenario, seed, goal_predictor=pipelines["goal"], servo=policy,
                 grasp_selector=selector, oracle_goal_W=given[seed], reference_goal_W=goals[seed])
             row = json.loads(result.to_json())
@@ -156,6 +220,10 @@ def main(argv: list[str] | None = None) -> int:
                     "grasp": args.grasp, "grasp_selection": args.grasp_selection,
                     "p_grasp_W": grasp.tolist(),
                     "grasp_error_mm": (1e3 * np.linalg.norm(grasp - demonstrated, axis=1)).round(3).tolist(),
+                    "final_tool_error_mm": _final_tool_error_mm(artifacts, final_demo),
+                    "switched_at": row.get("end_pose_switched_at", getattr(policy, "switched_at", None)),
+                    "target_error_mm": _target_error_mm(row.get("end_pose_targets_W", getattr(policy, "targets_W", None)),
+                                                        final_demo),
                     "setting": setting, "seed": seed,
                     "refined_steps": row.get("refined_steps", getattr(policy, "refined_steps", 0)),
                     "success_percentage": row["success_percentage"], "diverged": row["diverged"],

@@ -26,6 +26,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from defgoal_sys.control.compass_refinement import CompassSearchRefinedServo
+from defgoal_sys.control.end_pose import EndPoseRegressor, EndPoseStage, end_pose_model_path
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.diagram import AddLearnedPolicy, AddScriptedDemonstrator, MakeTaskDiagram, TaskDiagram
 from defgoal_sys.models import ModelCallError
@@ -580,6 +581,10 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
         goal, p_grasp = plan_goal_and_grasp(goal_predictor, grasp_selector, object_cloud, context_cloud,
                                             fixed_goal_W=oracle_goal_W, num_arms=num_arms)
         keep_out = keep_out_region(scenario.servo, context_cloud, p_grasp) if scenario.servo.keep_out else None
+        end_pose = None
+        if scenario.servo.end_pose:
+            end_pose = servo = EndPoseStage(servo, EndPoseRegressor.load(end_pose_model_path(scenario.servo.end_pose_model)),
+                                            switch_step_m=scenario.servo.end_pose_switch_step_m)
         if scenario.servo.refine:
             servo = refinement_stage(servo, scenario.servo, num_arms)
         task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir / "episode", grasp_points_W=p_grasp,
@@ -595,6 +600,9 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
     artifacts.initial_object_cloud, artifacts.context_cloud = object_cloud, context_cloud
     if isinstance(servo, (JacobianRefinedServo, CompassSearchRefinedServo)):
         result.extra["refined_steps"] = servo.refined_steps
+    if end_pose is not None:
+        result.extra["end_pose_switched_at"] = end_pose.switched_at
+        result.extra["end_pose_targets_W"] = None if end_pose.targets_W is None else end_pose.targets_W.tolist()
     result.build_time_s = build_time
     result.wall_time_s = time.perf_counter() - start
     return result, artifacts, task, goal, p_grasp

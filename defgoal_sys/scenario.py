@@ -344,6 +344,15 @@ class ServoConfig:
     refine_gain: float = 0.7
     refine_step_m: float = 0.004
     refine_min_step_m: float = 0.002
+    # An end-pose stage between DeformerNet and the refinement (defgoal_sys/control/end_pose.py):
+    # once every component of DeformerNet's step is within end_pose_switch_step_m, each tool
+    # heads straight for the tool tip that a regression (end_pose_model: an .npz of
+    # `python -m defgoal_sys.control.end_pose`, a path relative to models/checkpoints or
+    # absolute) reads off the goal cloud. With it, small_step_m is the refinement's switch only
+    # (0.001 on validation), as the stage makes DeformerNet's small step its own switch.
+    end_pose: bool = False
+    end_pose_model: str = "wrapping_end_pose.npz"
+    end_pose_switch_step_m: float = 0.006
 
 
 @dataclasses.dataclass
@@ -670,6 +679,10 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.refine_min_step_m", servo.refine_min_step_m, "a length > 0")
     if not (math.isfinite(servo.refine_step_m) and servo.refine_step_m >= servo.refine_min_step_m):
         _fail("servo.refine_step_m", servo.refine_step_m, "a length >= servo.refine_min_step_m")
+    if not (math.isfinite(servo.end_pose_switch_step_m) and servo.end_pose_switch_step_m > 0):
+        _fail("servo.end_pose_switch_step_m", servo.end_pose_switch_step_m, "a length > 0")
+    if servo.end_pose and not servo.end_pose_model:
+        _fail("servo.end_pose_model", servo.end_pose_model, "a regressor file (with servo.end_pose)")
     if servo.keep_out and not isinstance(task, WrappingTask):
         _fail("servo.keep_out", servo.keep_out, "false outside the wrapping task (it fits the tube)")
     return scenario

@@ -100,3 +100,6 @@ servo:                         # the learned bimanual loop (other keys: ServoCon
   refine_method: compass_search  #   4 mm then 2 mm; control/compass_refinement.py), cut short by the stall rule
   stall_steps: 15              # at dt 0.01: 5.84 mm median on 96 validation seeds, 0 diverged (8 steps: 6.14 mm, 0;
                                #   at dt 0.02 the 15-step search diverged 3 of 38, the 8-step one 0)
+  end_pose: true               # once DeformerNet's step is small, each tool heads for the tip a regression reads off
+  end_pose_model: wrapping_end_pose.npz  #   the goal cloud (control/end_pose.py), then the compass search
+  small_step_m: 0.001          # with end_pose, the compass search's switch only (the stage switches at 6 mm)

@@ -75,6 +75,8 @@ import numpy as np
 from tqdm import tqdm
 
 from defgoal_sys.constants import MEAN_GOAL_ITERATIONS, TEST_SEED_OFFSET
+from defgoal_sys.control.end_pose import end_pose_model_path
+from defgoal_sys.data.dataset import file_sha256
 from defgoal_sys.scenario import WrappingTask, load_scenario, parse_overrides, scenario_to_yaml
 
 LOGGER = logging.getLogger("defgoal_sys.evaluate.retraction")
@@ -640,9 +642,18 @@ def main(argv: list[str] | None = None) -> int:
                                         goal_digests=goal_digests, servo_digests=servo_digests)
     # The scenario (with overrides) is part of what an episode ran: a changed one is stale too.
     scenario_digest = hashlib.sha256(scenario_to_yaml(scenario).encode()).hexdigest()
+    # With the end-pose stage, its regressor file is a model of the loop as well.
+    end_pose_digest = None
+    if scenario.servo.end_pose:
+        end_pose_file = end_pose_model_path(scenario.servo.end_pose_model)
+        if not end_pose_file.is_file():
+            parser.error(f"servo.end_pose_model: no such file {end_pose_file}")
+        end_pose_digest = file_sha256(end_pose_file)
     for variant, fingerprint in fingerprints.items():
         if variant != "scripted":
             fingerprint["scenario"] = scenario_digest
+            if end_pose_digest is not None:
+                fingerprint["end_pose"] = end_pose_digest
     done = _read_done(episodes_path, fingerprints, required=(REFERENCE_KEY,))
     servo = ServoPipeline.from_checkpoint(servo_path)
     grasp = GraspPipeline.from_checkpoint(grasp_path)

@@ -186,6 +186,37 @@ def test_bimanual_loop_raises_coverage_within_psm_limits(trained: dict, scenario
     assert np.all(artifacts.joint_positions >= lower - 0.02) and np.all(artifacts.joint_positions <= upper + 0.02)
 
 
+def test_end_pose_stage_drives_both_tools_to_the_regressed_tips(trained: dict, scenario, tmp_path: Path) -> None:
+    """``servo.end_pose`` in the real wrapping diagram: the stage's targets are the
+    regression's reading of the goal at the grasps, and the differential IK takes both tool
+    tips most of the way there (switch at once here: the fixture's servo is a weak push)."""
+    from defgoal_sys.control.end_pose import EndPoseRegressor, demo_arrays
+
+    goals, grasps, tips, seeds = demo_arrays(trained["demo_data"])
+    regressor = EndPoseRegressor.fit(goals, grasps, tips, seeds=seeds)
+    path = regressor.save(tmp_path / "end_pose.npz")
+    seed = 3
+    _, demo, _ = run_scripted_wrapping(scenario, seed)
+    layout = make_wrapping_layout(scenario, sample_wrapping_params(scenario, seed))
+    staged = dataclasses.replace(scenario, servo=dataclasses.replace(
+        scenario.servo, end_pose=True, end_pose_model=str(path), end_pose_switch_step_m=1.0, small_step_m=0.001,
+        refine=False))
+    servo = ServoPipeline.from_checkpoint(trained["checkpoints"] / "wrapping_deformernet.pt")
+    result, artifacts, _ = run_learned_wrapping(
+        staged, seed, goal_predictor=None, servo=servo, grasp_selector=EdgeGrasp(layout.edge_grasp_points_W),
+        oracle_goal_W=demo.final_object_cloud)
+    assert not result.diverged, result.reason
+    targets = np.array(result.extra["end_pose_targets_W"])
+    start = np.array([artifacts.arm_tool_tip_trajectories_W[name][0] for name in ("left", "right")])
+    # Read at the measured tool tips of the first control step, the grasps to within a mm.
+    np.testing.assert_allclose(targets, regressor.predict(demo.final_object_cloud, layout.edge_grasp_points_W),
+                               atol=1e-3)
+    assert result.extra["end_pose_switched_at"] == 1
+    end = np.array([artifacts.arm_tool_tip_trajectories_W[name][-1] for name in ("left", "right")])
+    before, after = np.linalg.norm(start - targets, axis=1), np.linalg.norm(end - targets, axis=1)
+    assert (before > 0.03).all() and (after < 0.5 * before).all(), (before, after)
+
+
 @pytest.mark.skipif(not shipped_checkpoints_exist("wrapping", CHECKPOINT_DIR),
                     reason="trained wrapping checkpoints are not in models/checkpoints")
 def test_shipped_models_wrap_the_tube() -> None:
