@@ -18,11 +18,13 @@ the scripted demonstrator's plan: ``--servo final_pose`` commands every tool tip
 for the demonstrator's final tool tip from the start (bent only by the keep-out);
 ``--servo learned_then_final_pose`` runs DeformerNet until its step is small, then does
 the same (the end-pose stage, ``control/end_pose.py``, told the demonstrated tips). They
-measure how close a loop that ends at the demonstrated tool pose gets (set
-``servo.small_step_m`` low, e.g. 0.001, so that the small-step rule does not stop them
-short of the pose). The learned end-pose stage itself is a scenario setting
-(``--set servo.end_pose=true --set servo.small_step_m=0.001``); each episode line carries
-its ``switched_at`` step and its targets' distance to the demonstrator's final tool tips,
+measure how close a loop that ends at the demonstrated tool pose gets (they switch the
+scenario's end-pose stage off; set ``servo.small_step_m`` low, e.g. 0.001, as the shipped
+wrapping scenario does, so that the small-step rule does not stop them short of the pose).
+The learned end-pose stage itself is a scenario setting (``servo.end_pose``, on in the
+shipped wrapping scenario; ``--set servo.end_pose=false --set servo.small_step_m=0.006``
+runs the wrapping loop as it was before it); each episode line carries its
+``switched_at`` step and its targets' distance to the demonstrator's final tool tips,
 ``target_error_mm``. ``--goal other``
 gives each seed the next seed's oracle goal (a wrong input: the distance is still measured
 to the seed's own demonstrated shape, ``final_to_reference_mean_nn_mm``). ``--task
@@ -176,6 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     base = parse_overrides(args.overrides or [])
+    if args.servo in ("final_pose", "learned_then_final_pose"):
+        # They stand in for the end-pose stage (told the demonstrated tips): the scenario's own stage stays off.
+        base["servo.end_pose"] = False
     pipelines = load_pipelines(args.task, args.checkpoints)
     servo = pipelines["action"]
     if args.servo == "constant":
