@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from defgoal_sys.control.end_pose import EndPoseStage
+from defgoal_sys.control.end_pose import EndPoseStage, load_end_pose_regressor
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.episode import run_learned_episode, run_scripted_episode
 from defgoal_sys.nets.checkpoint import load_checkpoint
@@ -199,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     for setting in _grid(args.grid):
         distances = []
         scenario = load_scenario(task=args.task, overrides={**base, **setting})
+        end_pose = load_end_pose_regressor(scenario.servo, args.checkpoints)
         for seed in args.seeds:
             policy = servo
             path = np.asarray(_demonstrator_plan(scenario, seed).waypoints_W, float)
@@ -217,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
             final_demo = np.asarray(_demonstrator_plan(scenario, seed).waypoints_W, float)[:, -1]
             result, artifacts, _ = run_learned_episode(
                 scenario, seed, goal_predictor=pipelines["goal"], servo=policy,
-                grasp_selector=selector, oracle_goal_W=given[seed], reference_goal_W=goals[seed])
+                grasp_selector=selector, oracle_goal_W=given[seed], reference_goal_W=goals[seed],
+                end_pose_regressor=end_pose)
             row = json.loads(result.to_json())
             grasp = row.get("p_grasp_W")
             grasp = np.reshape(list(grasp.values()) if isinstance(grasp, dict) else grasp, (-1, 3))
@@ -234,7 +236,9 @@ def main(argv: list[str] | None = None) -> int:
                     "success_percentage": row["success_percentage"], "diverged": row["diverged"],
                     "final_to_goal_mean_nn_mm": row.get("final_to_goal_mean_nn_mm"),
                     "final_to_reference_mean_nn_mm": row.get("final_to_reference_mean_nn_mm"),
-                    "steps": row.get("steps"), "reason": row.get("reason"), "wall_time_s": row["wall_time_s"]}
+                    "steps": row.get("steps"), "reason": row.get("reason"),
+                    "max_tissue_vertex_speed_m_s": row.get("max_tissue_vertex_speed_m_s"),
+                    "wall_time_s": row["wall_time_s"]}
             print(json.dumps(line), flush=True)
             if line["final_to_reference_mean_nn_mm"] is not None and not row["diverged"]:
                 distances.append(line["final_to_reference_mean_nn_mm"])

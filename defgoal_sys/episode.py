@@ -26,7 +26,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from defgoal_sys.control.compass_refinement import CompassSearchRefinedServo
-from defgoal_sys.control.end_pose import EndPoseRegressor, EndPoseStage, end_pose_model_path
+from defgoal_sys.control.end_pose import EndPoseRegressor, EndPoseStage, load_end_pose_regressor
 from defgoal_sys.control.jacobian_refinement import JacobianRefinedServo
 from defgoal_sys.diagram import AddLearnedPolicy, AddScriptedDemonstrator, MakeTaskDiagram, TaskDiagram
 from defgoal_sys.models import ModelCallError
@@ -154,8 +154,9 @@ def episode_workdir(prefix: str = "defgoal_episode_") -> Iterator[Path]:
         shutil.rmtree(path, ignore_errors=True)
 
 
-def check_tissue_state(task: TaskDiagram, plant_context) -> None:
-    """Raises :class:`Divergence` on NaN, exploding speeds or runaway vertices."""
+def check_tissue_state(task: TaskDiagram, plant_context) -> float:
+    """The tissue's fastest vertex speed (m/s); raises :class:`Divergence` on NaN,
+    exploding speeds or runaway vertices."""
     tissue = task.station.tissue
     model = task.station.plant.deformable_model()
     positions = model.GetPositions(plant_context, tissue.body_id)
@@ -168,6 +169,7 @@ def check_tissue_state(task: TaskDiagram, plant_context) -> None:
     displacement = np.linalg.norm(positions.T - tissue.reference_vertices_W, axis=1).max()
     if displacement > MAX_VERTEX_DISPLACEMENT_M:
         raise Divergence(f"tissue vertex moved {displacement:.2f} m from its rest position")
+    return speed
 
 
 def tissue_vertices(task: TaskDiagram, context) -> np.ndarray:
@@ -213,6 +215,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     arm_tool_poses = [_arm_tool_poses(task, context)]
     trajectory = []
     reason, diverged, steps = "step_budget", False, 0
+    max_speed = 0.0  # the fastest tissue vertex at any control-period boundary (m/s)
     sim_start = time.perf_counter()
     arms = station.arms
     arm_ports = [task.policy.GetOutputPort(arm.pose_command_name) for arm in arms]
@@ -224,7 +227,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     try:
         for step in range(max_steps + 1):
             simulator.AdvanceTo(context.get_time() + control_period_s)
-            check_tissue_state(task, plant.GetMyContextFromRoot(context))
+            max_speed = max(max_speed, check_tissue_state(task, plant.GetMyContextFromRoot(context)))
             for port, arm_trajectory in zip(arm_ports, arm_trajectories):
                 arm_trajectory.append(port.Eval(policy_context).translation().copy())
             trajectory.append(arm_trajectories[0][-1])
@@ -244,7 +247,7 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         end_time = context.get_time() + settle_time_s
         while context.get_time() < end_time - 1e-9:
             simulator.AdvanceTo(min(end_time, context.get_time() + control_period_s))
-            check_tissue_state(task, plant.GetMyContextFromRoot(context))
+            max_speed = max(max_speed, check_tissue_state(task, plant.GetMyContextFromRoot(context)))
     except Divergence as error:
         diverged, reason = True, f"diverged: {error}"
     except ModelCallError as error:  # A remote policy failed: the episode ends, the physics was fine.
@@ -270,6 +273,8 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         wall_time_s=0.0, n_tetrahedra=station.tissue.num_tetrahedra, diverged=diverged, reason=reason,
         steps=int(steps), sim_wall_time_s=sim_wall)
     result.wall_time_s = time.perf_counter() - start
+    # How close the run came to the divergence bound (the speed that tripped it is in ``reason``).
+    result.extra["max_tissue_vertex_speed_m_s"] = max_speed
     joint_count = sum(arm.q0.size for arm in arms)
     artifacts = EpisodeArtifacts(
         initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
@@ -560,7 +565,7 @@ def _goal_source(goal_source: str | None, oracle_goal_W: np.ndarray | None) -> s
 
 def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_predictor, servo,
                  grasp_selector, policy_name: str, oracle_goal_W: np.ndarray | None, meshcat: Meshcat | None,
-                 progress, record_every: int = 10,
+                 progress, record_every: int = 10, end_pose_regressor: EndPoseRegressor | None = None,
                  ) -> tuple[EpisodeResult, EpisodeArtifacts, TaskDiagram, np.ndarray, np.ndarray]:
     """Senses the scene, plans goal and grasp, builds the learned episode's diagram and runs
     it (the part every learned task shares).
@@ -583,8 +588,8 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
         keep_out = keep_out_region(scenario.servo, context_cloud, p_grasp) if scenario.servo.keep_out else None
         end_pose = None
         if scenario.servo.end_pose:
-            end_pose = servo = EndPoseStage(servo, EndPoseRegressor.load(end_pose_model_path(scenario.servo.end_pose_model)),
-                                            switch_step_m=scenario.servo.end_pose_switch_step_m)
+            regressor = end_pose_regressor if end_pose_regressor is not None else load_end_pose_regressor(scenario.servo)
+            end_pose = servo = EndPoseStage(servo, regressor, switch_step_m=scenario.servo.end_pose_switch_step_m)
         if scenario.servo.refine:
             servo = refinement_stage(servo, scenario.servo, num_arms)
         task = MakeTaskDiagram(scenario, layout, mesh_dir=workdir / "episode", grasp_points_W=p_grasp,
@@ -641,7 +646,8 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
                            policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
                            goal_source: str | None = None, reference_goal_W: np.ndarray | None = None,
                            meshcat: Meshcat | None = None, progress=None,
-                           record_every: int = 10) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
+                           record_every: int = 10, end_pose_regressor: EndPoseRegressor | None = None,
+                           ) -> tuple[EpisodeResult, EpisodeArtifacts, RetractionParams]:
     """The learned pipeline: sense, predict the goal (DefGoalNet), pick the grasp (dense
     predictor), then servo (DeformerNet) through differential IK.
 
@@ -665,6 +671,10 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
         progress: Optional ``f(step, max_steps)``.
         record_every: Record a cloud and the tool poses every this many control steps
             (``artifacts.waypoint_clouds``; 1 for on-policy servo data).
+        end_pose_regressor: The end-pose stage's regressor while ``servo.end_pose`` is on
+            (default: the file ``servo.end_pose_model`` names, relative to
+            ``models/checkpoints``; callers with another checkpoint folder pass
+            :func:`~defgoal_sys.control.end_pose.load_end_pose_regressor`'s).
 
     Returns:
         ``(result, artifacts, params)``.
@@ -674,7 +684,7 @@ def run_learned_retraction(scenario: Scenario, seed: int, *, goal_predictor, ser
     result, artifacts, _, goal, p_grasp = _run_learned(
         scenario, seed, params, start, goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector,
         policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress,
-        record_every=record_every)
+        record_every=record_every, end_pose_regressor=end_pose_regressor)
     result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)
     result.extra["p_grasp_W"] = [float(v) for v in p_grasp[0]]
     report_final_to_goal(result, artifacts.final_object_cloud, goal)
@@ -693,7 +703,8 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
                          policy_name: str = "learned", oracle_goal_W: np.ndarray | None = None,
                          goal_source: str | None = None, reference_goal_W: np.ndarray | None = None,
                          meshcat: Meshcat | None = None, progress=None,
-                         record_every: int = 10) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
+                         record_every: int = 10, end_pose_regressor: EndPoseRegressor | None = None,
+                         ) -> tuple[EpisodeResult, EpisodeArtifacts, object]:
     """The bimanual learned loop of the wrapping task: sense (both PSMs parked), predict
     the goal (DefGoalNet), pick both manipulation points (2-arm dense predictor), then
     servo both arms (2-arm DeformerNet) through their differential IK.
@@ -721,6 +732,10 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
         progress: Optional ``f(step, max_steps)``.
         record_every: Record a cloud and the tool poses every this many control steps
             (``artifacts.waypoint_clouds``; 1 for on-policy servo data).
+        end_pose_regressor: The end-pose stage's regressor while ``servo.end_pose`` is on
+            (default: the file ``servo.end_pose_model`` names, relative to
+            ``models/checkpoints``; callers with another checkpoint folder pass
+            :func:`~defgoal_sys.control.end_pose.load_end_pose_regressor`'s).
 
     Returns:
         ``(result, artifacts, params)`` (:class:`defgoal_sys.tasks.wrapping.WrappingParams`).
@@ -738,7 +753,7 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     result, artifacts, task, goal, p_grasp = _run_learned(
         scenario, seed, params, start, goal_predictor=goal_predictor, servo=servo, grasp_selector=grasp_selector,
         policy_name=policy_name, oracle_goal_W=oracle_goal_W, meshcat=meshcat, progress=progress,
-        record_every=record_every)
+        record_every=record_every, end_pose_regressor=end_pose_regressor)
     arm_names = [arm.name for arm in task.station.arms]
     result.extra["coverage_percentage"] = result.success_percentage
     result.extra["arm_names"] = arm_names

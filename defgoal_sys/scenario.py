@@ -347,7 +347,8 @@ class ServoConfig:
     # An end-pose stage between DeformerNet and the refinement (defgoal_sys/control/end_pose.py):
     # once every component of DeformerNet's step is within end_pose_switch_step_m, each tool
     # heads straight for the tool tip that a regression (end_pose_model: an .npz of
-    # `python -m defgoal_sys.control.end_pose`, a path relative to models/checkpoints or
+    # `python -m defgoal_sys.control.end_pose`, a path relative to the checkpoint folder in use,
+    # models/checkpoints unless --checkpoints names another, or
     # absolute) reads off the goal cloud. With it, small_step_m is the refinement's switch only
     # (0.001 on validation), as the stage makes DeformerNet's small step its own switch.
     end_pose: bool = False

@@ -59,8 +59,13 @@ def missing_checkpoints(task: str, checkpoint_dir: Path = CHECKPOINT_DIR) -> lis
             if not path.is_file()]
 
 
+# Fits the wrapping end-pose stage's regressor (servo.end_pose) on the wrapping demos.
+END_POSE_COMMAND = ".venv/bin/python -m defgoal_sys.control.end_pose --data data/wrapping_train"
+
+
 def wrapping_checkpoint_commands(checkpoint_dir: Path = CHECKPOINT_DIR) -> list[str]:
-    """The commands that make the wrapping task's three checkpoints (data, then training)."""
+    """The commands that make the wrapping task's three checkpoints and the end-pose
+    regressor (data, then training)."""
     python = ".venv/bin/python -m defgoal_sys"
     out = Path(checkpoint_dir)
     return [
@@ -70,6 +75,7 @@ def wrapping_checkpoint_commands(checkpoint_dir: Path = CHECKPOINT_DIR) -> list[
         f"{python}.train goal --data data/wrapping_train --demos 100 --out {out / 'wrapping_defgoalnet.pt'}",
         f"{python}.train servo --data data/wrapping_servo_train --out {out / 'wrapping_deformernet.pt'}",
         f"{python}.train grasp --data data/wrapping_train --demos 100 --out {out / 'wrapping_dense_predictor.pt'}",
+        f"{END_POSE_COMMAND} --train 80 --out {out / 'wrapping_end_pose.npz'}",
     ]
 
 
@@ -271,6 +277,22 @@ def _run_over_zenoh(args, run_episode_fn):
             raise PolicyUnavailable(f"Zenoh service failed: {error}") from error
 
 
+def _load_end_pose(args, scenario):
+    """The end-pose stage's regressor from ``args.checkpoints`` (``None`` while
+    ``servo.end_pose`` is off).
+
+    Raises:
+        PolicyUnavailable: If the file is missing or not a regressor file.
+    """
+    from defgoal_sys.control.end_pose import EndPoseError, load_end_pose_regressor
+
+    try:
+        return load_end_pose_regressor(scenario.servo, args.checkpoints)
+    except EndPoseError as error:
+        raise PolicyUnavailable(f"servo.end_pose_model: {error}; fit it with:\n  {END_POSE_COMMAND} --out PATH\n"
+                                "(or --set servo.end_pose=false)") from error
+
+
 def _run_wrapping(args, scenario, policy: str, meshcat, progress, goal_file_W: np.ndarray | None):
     """``sim wrapping``: the bimanual demonstrator, or the bimanual learned loop (local or Zenoh)
     -> ``(result, artifacts)``."""
@@ -294,17 +316,20 @@ def _run_wrapping(args, scenario, policy: str, meshcat, progress, goal_file_W: n
                 f"the learned wrapping loop needs 3 checkpoints, missing {len(missing)}: "
                 f"{', '.join(str(path) for path in missing)}; make them with:\n  {commands}\n"
                 "(or run the demonstrator: --policy scripted)")
+        end_pose = _load_end_pose(args, scenario)
         pipelines = _load_learned(args)
         try:
             return run_learned_wrapping(
                 scenario, args.seed, goal_predictor=pipelines["goal"], servo=pipelines["action"],
                 grasp_selector=pipelines["grasp_point"], oracle_goal_W=oracle, goal_source=goal_source,
-                meshcat=meshcat, progress=progress)[:2]
+                meshcat=meshcat, progress=progress, end_pose_regressor=end_pose)[:2]
         except ValueError as error:  # E.g. a 1-arm checkpoint under a wrapping_*.pt name.
             raise PolicyUnavailable(f"the learned wrapping loop cannot run: {error}") from error
+    end_pose = _load_end_pose(args, scenario)
     return _run_over_zenoh(args, lambda goal, servo, grasp: run_learned_wrapping(
         scenario, args.seed, goal_predictor=goal, servo=servo, grasp_selector=grasp, policy_name="zenoh",
-        oracle_goal_W=oracle, goal_source=goal_source, meshcat=meshcat, progress=progress)[:2])
+        oracle_goal_W=oracle, goal_source=goal_source, meshcat=meshcat, progress=progress,
+        end_pose_regressor=end_pose)[:2])
 
 
 def main(argv: list[str] | None = None) -> int:

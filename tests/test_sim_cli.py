@@ -66,6 +66,10 @@ def test_bad_arguments_fail_without_traceback(tmp_path, capsys):
     assert f"--save-clouds {regular}: expected a folder, got an existing file" in capsys.readouterr().err
     assert main(["wrapping", "--goal", "orcale", "--no-progress"]) == 2
     assert "--goal orcale: expected a file ending in '.npy'" in capsys.readouterr().err
+    empty = tmp_path / "checkpoints"
+    empty.mkdir()
+    assert main(["wrapping", "--checkpoints", str(empty), "--no-progress"]) == 2  # the end-pose file is read there
+    assert str(empty / "wrapping_end_pose.npz") in capsys.readouterr().err
     # The real command line: exit status 2, one message, no traceback.
     completed = subprocess.run([sys.executable, "-m", "defgoal_sys.sim", "retraction", "--goal",
                                 str(tmp_path / "absent.npy"), "--no-progress"],

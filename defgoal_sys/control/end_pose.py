@@ -48,10 +48,24 @@ class EndPoseError(ValueError):
     """A bad input, file or fit of the end-pose regressor."""
 
 
-def end_pose_model_path(name: str | Path) -> Path:
-    """``servo.end_pose_model``: an absolute path as given, else relative to ``models/checkpoints``."""
+def end_pose_model_path(name: str | Path, checkpoints_dir: str | Path | None = None) -> Path:
+    """``servo.end_pose_model``: an absolute path as given, else relative to the checkpoint
+    folder in use (``checkpoints_dir``; default ``models/checkpoints``)."""
     path = Path(name)
-    return path if path.is_absolute() else SHIPPED_DIR / path
+    return path if path.is_absolute() else Path(checkpoints_dir or SHIPPED_DIR) / path
+
+
+def load_end_pose_regressor(servo_config, checkpoints_dir: str | Path | None = None) -> EndPoseRegressor | None:
+    """The regressor of ``servo_config`` (a :class:`~defgoal_sys.scenario.ServoConfig`):
+    ``None`` while ``servo.end_pose`` is off, else the file ``servo.end_pose_model`` names
+    (:func:`end_pose_model_path`, relative to ``checkpoints_dir``).
+
+    Raises:
+        EndPoseError: If the file is missing or not a regressor file (the message names it).
+    """
+    if not servo_config.end_pose:
+        return None
+    return EndPoseRegressor.load(end_pose_model_path(servo_config.end_pose_model, checkpoints_dir))
 
 
 def _cloud(array: np.ndarray, name: str) -> np.ndarray:
@@ -140,10 +154,7 @@ class EndPoseRegressor:
         if not ridge > 0:
             raise EndPoseError(f"ridge: expected > 0, got {ridge}")
         x = np.stack([end_pose_features(goal, grasp, slice_half_width_m) for goal, grasp in zip(goals_W, grasps)])
-        mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-9
-        design = np.c_[(x - mean) / scale, np.ones(len(x))]
-        penalty = ridge * np.eye(design.shape[1])
-        weights = np.linalg.solve(design.T @ design + penalty, design.T @ tips.reshape(len(tips), -1))
+        mean, scale, weights = _fit_ridge(x, tips.reshape(len(tips), -1), ridge)
         chosen = np.asarray(seeds if seeds is not None else np.arange(len(x)), np.int64)
         return cls(mean, scale, weights, grasps.shape[1], float(slice_half_width_m), float(ridge), chosen)
 
@@ -272,13 +283,20 @@ def tip_errors_mm(predicted_W: np.ndarray, true_W: np.ndarray) -> dict[str, floa
     return row
 
 
+def _fit_ridge(x: np.ndarray, y: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Ridge regression on standardised features: ``x (S, F)``, ``y (S, D)`` ->
+    ``(mean (F,), scale (F,), weights (F + 1, D))``, the last row the intercept (also
+    penalised, as the shipped file was fitted)."""
+    mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-9
+    design = np.c_[(x - mean) / scale, np.ones(len(x))]
+    weights = np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ y)
+    return mean, scale, weights
+
+
 def _grasps_only(train_grasps: np.ndarray, train_tips: np.ndarray, grasps: np.ndarray, ridge: float) -> np.ndarray:
     """Baseline: a ridge map from the grasps alone (standardised) to the tips."""
-    x = train_grasps.reshape(len(train_grasps), -1)
-    mean, scale = x.mean(0), x.std(0) + 1e-9
-    design = np.c_[(x - mean) / scale, np.ones(len(x))]
-    weights = np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]),
-                              design.T @ train_tips.reshape(len(train_tips), -1))
+    mean, scale, weights = _fit_ridge(train_grasps.reshape(len(train_grasps), -1),
+                                      train_tips.reshape(len(train_tips), -1), ridge)
     return (np.c_[(grasps.reshape(len(grasps), -1) - mean) / scale, np.ones(len(grasps))] @ weights).reshape(grasps.shape)
 
 

@@ -75,7 +75,7 @@ import numpy as np
 from tqdm import tqdm
 
 from defgoal_sys.constants import MEAN_GOAL_ITERATIONS, TEST_SEED_OFFSET
-from defgoal_sys.control.end_pose import end_pose_model_path
+from defgoal_sys.control.end_pose import EndPoseError, end_pose_model_path, load_end_pose_regressor
 from defgoal_sys.data.dataset import file_sha256
 from defgoal_sys.scenario import WrappingTask, load_scenario, parse_overrides, scenario_to_yaml
 
@@ -643,11 +643,13 @@ def main(argv: list[str] | None = None) -> int:
     # The scenario (with overrides) is part of what an episode ran: a changed one is stale too.
     scenario_digest = hashlib.sha256(scenario_to_yaml(scenario).encode()).hexdigest()
     # With the end-pose stage, its regressor file is a model of the loop as well.
-    end_pose_digest = None
+    end_pose_digest = end_pose = None
     if scenario.servo.end_pose:
-        end_pose_file = end_pose_model_path(scenario.servo.end_pose_model)
-        if not end_pose_file.is_file():
-            parser.error(f"servo.end_pose_model: no such file {end_pose_file}")
+        end_pose_file = end_pose_model_path(scenario.servo.end_pose_model, args.checkpoints)
+        try:
+            end_pose = load_end_pose_regressor(scenario.servo, args.checkpoints)
+        except EndPoseError as error:
+            parser.error(f"servo.end_pose_model: {error}")
         end_pose_digest = file_sha256(end_pose_file)
     for variant, fingerprint in fingerprints.items():
         if variant != "scripted":
@@ -688,7 +690,7 @@ def main(argv: list[str] | None = None) -> int:
                 extra["constant_action"] = {"delta_p_W_m": constant.delta_p_W.tolist(),
                                             "delta_R_W": constant.delta_R_W.tolist(), "source": constant.source}
             result, _, _ = run_learned_episode(scenario, seed, grasp_selector=grasp, reference_goal_W=reference,
-                                               **inputs)
+                                               end_pose_regressor=end_pose, **inputs)
             row = {"variant": variant, **json.loads(result.to_json()), **extra}
         row["models"] = fingerprints[variant]
         _append(episodes_path, row)

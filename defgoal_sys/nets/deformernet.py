@@ -657,9 +657,9 @@ class ServoPipeline:
         # goal every control step, so its FPS is done once per goal. One tuple, replaced
         # whole, so concurrent callers see either the old or the new pair.
         self._goal_cache: tuple[np.ndarray, np.ndarray] | None = None
-        # (downsampled goal, the normaliser centre (1, 1, 3) float64 it was centred with,
-        # the goal encoder's geometries of it): the goal's FPS/kNN/density work, once per
-        # goal; later steps move the centroids by the change of centre (see predict).
+        # (downsampled goal, its own mean (1, 1, 3) float64, the goal encoder's geometries
+        # of the goal centred on that mean): the goal's FPS/kNN/density work, once per goal;
+        # every step moves the centroids to its own centring (see _goal_geometries).
         self._geometry_cache: tuple[np.ndarray, torch.Tensor, list] | None = None
 
     @classmethod
@@ -713,20 +713,25 @@ class ServoPipeline:
     def _goal_geometries(self, goal_sampled: np.ndarray, goal_c: torch.Tensor, normalizer: CloudNormalizer):
         """The goal encoder's geometries of this step's centred goal (inference mode).
 
-        Computed once per goal (while ``cache_goal``); for later steps the cached ones are
-        moved by ``(mu_first - mu_now) / s``, the change of the normalised goal's position
-        (FPS, kNN and densities are translation invariant). The outputs agree with
-        computing them afresh to float rounding (``tests/nets/test_deformernet.py``).
+        Computed once per goal (while ``cache_goal``) from the goal centred on its own mean
+        ``mu_g``, then moved by ``(mu_g - mu_now) / s`` to this step's centring (FPS, kNN and
+        densities are translation invariant). The first step of a goal takes the same path
+        as the later ones, so the action is a function of this call's inputs alone, bit for
+        bit, whatever goals and clouds came before (an episode's result does not depend on
+        the one run before it in the same process). The outputs agree with computing the
+        geometries from ``goal_c`` to float rounding (``tests/nets/test_deformernet.py``).
         """
         if not self._cache_goal:
             return None
         cached = self._geometry_cache
-        if cached is not None and cached[0].shape == goal_sampled.shape and np.array_equal(cached[0], goal_sampled):
-            offset = ((cached[1] - normalizer.centre) / normalizer.scale).to(torch.float32)
-            return [geometry.translated(offset) for geometry in cached[2]]
-        geometries = self.model.goal_encoder.compute_geometries(goal_c)
-        self._geometry_cache = (goal_sampled.copy(), normalizer.centre.clone(), geometries)
-        return geometries
+        if cached is None or cached[0].shape != goal_sampled.shape or not np.array_equal(cached[0], goal_sampled):
+            goal64 = torch.from_numpy(goal_sampled).to(torch.float64)[None]
+            anchor = goal64.mean(dim=1, keepdim=True)
+            own = ((goal64 - anchor) / normalizer.scale).to(goal_c.dtype)
+            cached = (goal_sampled.copy(), anchor, self.model.goal_encoder.compute_geometries(own))
+            self._geometry_cache = cached
+        offset = ((cached[1] - normalizer.centre) / normalizer.scale).to(torch.float32)
+        return [geometry.translated(offset) for geometry in cached[2]]
 
     def _downsampled_goal(self, goal_W: np.ndarray, num_points: int) -> np.ndarray:
         """``goal_W`` downsampled to ``num_points`` (FPS), reused while the goal is unchanged.

@@ -16,9 +16,11 @@ from defgoal_sys.control.end_pose import (
     EndPoseStage,
     end_pose_features,
     end_pose_model_path,
+    load_end_pose_regressor,
     main,
 )
 from defgoal_sys.data.record import DemoRecord
+from defgoal_sys.scenario import load_scenario
 from tests.train_eval_data import write_records
 
 SHIPPED = end_pose_model_path("wrapping_end_pose.npz")
@@ -198,3 +200,19 @@ def test_fit_cli_reports_the_baselines_and_refuses_bad_data(tmp_path: Path, caps
         DemoRecord(**{**_record(seed).__dict__, "extras": {}}) for seed in range(3)])
     assert main(["--data", str(bare), "--out", str(tmp_path / "bare.npz"), "--train", "2"]) == 2
     assert not (tmp_path / "bare.npz").exists()
+
+
+def test_the_regressor_file_is_read_from_the_checkpoint_folder_in_use(tmp_path: Path) -> None:
+    """A relative ``servo.end_pose_model`` names a file in the checkpoint folder given
+    (``--checkpoints``), not always the shipped one; an absolute one is read as given."""
+    servo = load_scenario(task="wrapping").servo
+    assert servo.end_pose and not Path(servo.end_pose_model).is_absolute()
+    with pytest.raises(EndPoseError, match=str(tmp_path / servo.end_pose_model)):
+        load_end_pose_regressor(servo, tmp_path)  # an empty folder: no fallback to the shipped file
+    shipped = EndPoseRegressor.load(SHIPPED)
+    (tmp_path / servo.end_pose_model).write_bytes(SHIPPED.read_bytes())
+    loaded = load_end_pose_regressor(servo, tmp_path)
+    np.testing.assert_array_equal(loaded.weights, shipped.weights)
+    assert end_pose_model_path(SHIPPED, tmp_path) == SHIPPED
+    off = load_scenario(task="wrapping", overrides={"servo.end_pose": False}).servo
+    assert load_end_pose_regressor(off, tmp_path / "absent") is None

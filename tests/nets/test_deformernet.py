@@ -218,7 +218,7 @@ def test_servo_pipeline_units_frames_and_checks():
     np.testing.assert_allclose(np.linalg.det(delta_r), 1.0, atol=1e-12)
     with torch.inference_mode():
         raw = pipeline.model(*pipeline.prepare(current, goal, manip))
-    np.testing.assert_allclose(delta_p, raw.translation_mm[0].double().numpy() / 1000.0)
+    np.testing.assert_allclose(delta_p, raw.translation_mm[0].double().numpy() / 1000.0, rtol=0, atol=1e-9)
     shift = np.array([0.5, -0.25, 0.125], dtype=np.float32)
     moved_p, moved_r = pipeline.predict(current + shift, goal + shift, manip + shift)
     np.testing.assert_allclose(moved_p, delta_p, atol=1e-6)  # a pure scene shift changes no action
@@ -265,7 +265,7 @@ def test_servo_pipeline_goal_cache_matches_recomputing_and_follows_goal_edits():
     original = model.goal_encoder.compute_geometries
     model.goal_encoder.compute_geometries = lambda xyz: computed.append(1) or original(xyz)
     first = cached.predict(current, goal, manip)
-    np.testing.assert_array_equal(first[0], uncached.predict(current, goal, manip)[0])  # first step: same work
+    np.testing.assert_allclose(first[0], uncached.predict(current, goal, manip)[0], rtol=0, atol=1e-8)
     for shift in (0.001, 0.02, -0.03):  # served from the cache, the current cloud moving
         moved = current + np.float32(shift) * np.array([1.0, -0.5, 0.3], np.float32)
         again = cached.predict(moved, goal, manip)
@@ -277,11 +277,33 @@ def test_servo_pipeline_goal_cache_matches_recomputing_and_follows_goal_edits():
     goal[:75] += np.float32(0.02)  # edited in place: the cache must not serve the old goal
     edited = cached.predict(current, goal, manip)
     expected = uncached.predict(current, goal, manip)
-    np.testing.assert_array_equal(edited[0], expected[0])
+    np.testing.assert_allclose(edited[0], expected[0], rtol=0, atol=1e-8)
     assert len(computed) == 2 and not np.allclose(edited[0], first[0])
     _, goal_n, _ = cached.prepare(current, goal, manip)
     goal_n.add_(1.0)  # a caller editing its tensor leaves the cache intact
     np.testing.assert_allclose(cached.predict(current, goal, manip)[0], expected[0], rtol=0, atol=1e-8)
+
+
+def test_servo_pipeline_action_does_not_depend_on_the_calls_before_it():
+    """The same inputs give the same action bit for bit, whatever the pipeline served before.
+
+    An evaluation runs one variant's episode after another's in one process; when the first
+    episode's goal (another configuration's shape) is the next episode's oracle goal, the
+    goal cache used to serve geometries centred on the first episode's cloud, so the
+    second episode's actions (and, the loop being chaotic, its end) differed in the last
+    bits from the same episode run alone."""
+    model, current, goal, manip = _servo_scene(seed=4, current_points=200)
+    _, _, other_goal, _ = _servo_scene(seed=5, current_points=200)
+    fresh = ServoPipeline(model).predict(current, goal, manip)
+    used = ServoPipeline(model)
+    used.predict(current + np.float32(0.013), goal, manip)  # the same goal, another cloud first
+    after_same_goal = used.predict(current, goal, manip)
+    used.predict(current, other_goal, manip)
+    used.predict(current + np.float32(-0.021), goal, manip)
+    after_other_goals = used.predict(current, goal, manip)
+    for again in (after_same_goal, after_other_goals):
+        np.testing.assert_array_equal(again[0], fresh[0])
+        np.testing.assert_array_equal(again[1], fresh[1])
 
 
 def test_encoder_with_translated_geometries_matches_computing_them():

@@ -27,6 +27,7 @@ from defgoal_sys.constants import (
     BATCH_SEEDS,
     BATCH_TRANSLATION,
 )
+from defgoal_sys.control.end_pose import EndPoseRegressor, demo_arrays
 from defgoal_sys.data import demonstrations
 from defgoal_sys.data.dataset import DemoDataset
 from defgoal_sys.data.demo_functions import resolve_demo_function
@@ -86,6 +87,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict:
             str(checkpoints / "wrapping_dense_predictor.pt"), "--steps", "5"])
     _train(["goal", "--data", str(demo_data), "--demos", "2", "--out", str(checkpoints / "wrapping_defgoalnet.pt"),
             "--steps", "2"])
+    # The end-pose stage's regressor (on in the shipped scenario), read from the same folder.
+    goals, grasps, tips, seeds = demo_arrays(demo_data)
+    EndPoseRegressor.fit(goals, grasps, tips, seeds=seeds).save(checkpoints / "wrapping_end_pose.npz")
     return {"root": root, "records": records, "servo_data": servo_data, "demo_data": demo_data,
             "checkpoints": checkpoints}
 
@@ -288,6 +292,19 @@ def test_wrong_arm_counts_fail_clearly(tmp_path: Path) -> None:
                              grasp_selector=None)
 
 
+def test_sim_cli_names_a_missing_end_pose_file(trained: dict, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture) -> None:
+    """The three networks but no regressor in --checkpoints: exit 2, naming the file and
+    the command that fits it, before any simulation."""
+    from defgoal_sys.sim import main as sim_main
+
+    for path in trained["checkpoints"].glob("*.pt"):
+        shutil.copy(path, tmp_path / path.name)
+    assert sim_main(["wrapping", "--checkpoints", str(tmp_path), "--no-progress", *COARSE_SET]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "wrapping_end_pose.npz") in err and "defgoal_sys.control.end_pose" in err, err
+
+
 def test_sim_cli_runs_the_learned_wrapping_loop(trained: dict) -> None:
     command = [sys.executable, "-m", "defgoal_sys.sim", "wrapping", "--no-progress", "--checkpoints",
                str(trained["checkpoints"]), "--goal", "oracle", "--seed", "3", "--json", *COARSE_SET,
@@ -314,7 +331,7 @@ def test_evaluate_wrapping_reports_coverage_and_resumes(trained: dict) -> None:
     test = write_records(root / "test", "wrapping", "test", test_demos)
     checkpoints = root / "eval_checkpoints"
     checkpoints.mkdir()
-    for name in ("wrapping_deformernet.pt", "wrapping_dense_predictor.pt"):
+    for name in ("wrapping_deformernet.pt", "wrapping_dense_predictor.pt", "wrapping_end_pose.npz"):
         shutil.copy(trained["checkpoints"] / name, checkpoints / name)
     shutil.copy(trained["checkpoints"] / "wrapping_defgoalnet.pt", checkpoints / "wrapping_defgoalnet_2_0.pt")
     out = root / "eval"

@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 from pydrake.systems.analysis import Simulator
 
-from defgoal_sys.episode import make_demonstration_diagram, run_scripted_retraction, tissue_vertices
+from defgoal_sys.episode import (
+    MAX_VERTEX_SPEED_M_S,
+    make_demonstration_diagram,
+    run_scripted_retraction,
+    tissue_vertices,
+)
 from defgoal_sys.scenario import load_scenario
 from defgoal_sys.scene.mesh_io import boundary_triangles
 from defgoal_sys.station import InitializeStation
@@ -120,6 +125,8 @@ def test_segmentation_gives_tissue_only_and_unoccluded_kidney_only(coarse_scenar
 def test_scripted_demonstrator_succeeds_on_coarse_mesh(coarse_scenario):
     result, artifacts, params = run_scripted_retraction(coarse_scenario, seed=3)
     assert not result.diverged, result.reason
+    # The fastest tissue vertex seen at the control-period checks: moving, and under the bound.
+    assert 1e-4 < result.extra["max_tissue_vertex_speed_m_s"] < MAX_VERTEX_SPEED_M_S
     assert result.success_percentage >= 90.0
     assert result.success_percentage_cloud >= 80.0
     assert success_percentage(artifacts.initial_object_cloud, _layout_of(coarse_scenario, params)) < 60.0
