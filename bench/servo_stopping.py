@@ -238,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
                     "final_to_reference_mean_nn_mm": row.get("final_to_reference_mean_nn_mm"),
                     "steps": row.get("steps"), "reason": row.get("reason"),
                     "max_tissue_vertex_speed_m_s": row.get("max_tissue_vertex_speed_m_s"),
+                    "held_steps": row.get("held_steps"),
                     "wall_time_s": row["wall_time_s"]}
             print(json.dumps(line), flush=True)
             if line["final_to_reference_mean_nn_mm"] is not None and not row["diverged"]:

@@ -130,8 +130,13 @@ def AddLearnedPolicy(builder: DiagramBuilder, station: Station, *, servo, servo_
         shape_tolerance_m=c.shape_tolerance_m, max_steps=c.max_steps, min_steps=c.min_steps,
         stall_steps=c.stall_steps, stall_tolerance_m=c.stall_tolerance_m,
         overshoot_tolerance_m=c.overshoot_tolerance_m, return_to_best=c.return_to_best,
-        arm_names=[arm.name for arm in arms] if len(arms) > 1 else None, keep_out=keep_out))
+        arm_names=[arm.name for arm in arms] if len(arms) > 1 else None, keep_out=keep_out,
+        settle_speed_m_s=c.settle_speed_m_s, tissue_geometry_id=station.tissue.geometry_id,
+        settle_sample_period_s=plant.time_step()))
     builder.Connect(extractor.GetOutputPort("object_cloud_W"), shape_servo.GetInputPort("object_cloud_W"))
+    if c.settle_speed_m_s > 0:
+        builder.Connect(plant.get_deformable_body_configuration_output_port(),
+                        shape_servo.GetInputPort("tissue_configuration"))
     builder.Connect(goal.get_output_port(0), shape_servo.GetInputPort("goal_cloud_W"))
     for arm in arms:
         tool_pose = builder.AddNamedSystem(f"tool_tip_pose{arm.port_suffix}", FramePose(

@@ -272,6 +272,8 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
         success_percentage_cloud=cloud_success, sim_time_s=float(context.get_time()),
         wall_time_s=0.0, n_tetrahedra=station.tissue.num_tetrahedra, diverged=diverged, reason=reason,
         steps=int(steps), sim_wall_time_s=sim_wall)
+    if task.policy.HasOutputPort("held_steps"):  # ShapeServo: periods held while the tissue settled
+        result.extra["held_steps"] = int(task.policy.GetOutputPort("held_steps").Eval(policy_context)[0])
     result.wall_time_s = time.perf_counter() - start
     # How close the run came to the divergence bound (the speed that tripped it is in ``reason``).
     result.extra["max_tissue_vertex_speed_m_s"] = max_speed

@@ -354,6 +354,10 @@ class ServoConfig:
     end_pose: bool = False
     end_pose_model: str = "wrapping_end_pose.npz"
     end_pose_switch_step_m: float = 0.006
+    # Quasi-static settling (ShapeServo): while the tissue's fastest vertex moves faster than
+    # this (m/s, measured on the simulated tissue each control period), the tools hold their
+    # poses and DeformerNet is not asked; 0 disables.
+    settle_speed_m_s: float = 0.0
 
 
 @dataclasses.dataclass
@@ -682,6 +686,8 @@ def validate_scenario(scenario: Scenario) -> Scenario:
         _fail("servo.refine_step_m", servo.refine_step_m, "a length >= servo.refine_min_step_m")
     if not (math.isfinite(servo.end_pose_switch_step_m) and servo.end_pose_switch_step_m > 0):
         _fail("servo.end_pose_switch_step_m", servo.end_pose_switch_step_m, "a length > 0")
+    if not (math.isfinite(servo.settle_speed_m_s) and servo.settle_speed_m_s >= 0):
+        _fail("servo.settle_speed_m_s", servo.settle_speed_m_s, "a speed >= 0 (0: off)")
     if servo.end_pose and not servo.end_pose_model:
         _fail("servo.end_pose_model", servo.end_pose_model, "a regressor file (with servo.end_pose)")
     if servo.keep_out and not isinstance(task, WrappingTask):

@@ -76,6 +76,7 @@ def test_an_unregistered_task_is_refused_with_the_list():
         ({"servo.refine_step_m": 0.0019}, "servo.refine_step_m", ">= servo.refine_min_step_m"),
         ({"servo.end_pose_switch_step_m": 0.0}, "servo.end_pose_switch_step_m", "a length > 0"),
         ({"servo.end_pose": True, "servo.end_pose_model": ""}, "servo.end_pose_model", "a regressor file"),
+        ({"servo.settle_speed_m_s": -0.1}, "servo.settle_speed_m_s", "a speed >= 0"),
     ],
 )
 def test_invalid_values_name_key_value_and_expectation(overrides, key, fragment):

@@ -4,6 +4,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.geometry import GeometryConfigurationVector
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.framework import EventStatus, LeafSystem
@@ -33,9 +34,11 @@ class ShapeServo(LeafSystem):
         - object_cloud_W
         - goal_cloud_W
         - X_WE_measured (several arms: X_WE_measured_<arm> each)
+        - tissue_configuration (only with settle_speed_m_s > 0)
         output_ports:
         - X_WE_desired (several arms: X_WE_desired_<arm> each)
         - status
+        - held_steps
 
     Each period the policy (``predict(current_W, goal_W, p_manip_W (A, 3)) ->
     (delta_p_W (A, 3) m, delta_R_W (A, 3, 3))``, e.g.
@@ -55,6 +58,14 @@ class ShapeServo(LeafSystem):
     goes back to the measured tool pose at which the goal distance was smallest.
     ``status`` = ``[steps, done (0/1), reason code, goal mean-NN distance (m)]``.
 
+    **Settling** (``settle_speed_m_s`` > 0; DeformerNet's servo is quasi-static): each period
+    the fastest vertex speed of the tissue is measured from ``tissue_configuration`` (the
+    plant's deformable configuration, sampled every ``settle_sample_period_s``, the plant's
+    time step: the vertices' displacement over the last sample period, m/s). While it is above ``settle_speed_m_s`` the tools hold their measured
+    poses (kept out of the keep-out region) and the policy is not asked; the period counts
+    toward ``max_steps`` and the stall rule but never as a small step. ``held_steps`` counts
+    those periods.
+
     **Several arms** (``arm_names``, e.g. ``("left", "right")`` for the wrapping PSMs): the
     ports are per arm, ``X_WE_measured_<arm>`` and ``X_WE_desired_<arm>`` (in arm order,
     then ``status``); the policy gets the ``(A, 3)`` measured tool-tip positions and must
@@ -69,7 +80,9 @@ class ShapeServo(LeafSystem):
                  shape_tolerance_m: float = 0.002, max_steps: int = 100, min_steps: int = 3,
                  stall_steps: int = 0, stall_tolerance_m: float = 0.001, overshoot_tolerance_m: float = 0.0,
                  return_to_best: bool = False, use_rotation: bool = False,
-                 arm_names: Sequence[str] | None = None, keep_out=None) -> None:
+                 arm_names: Sequence[str] | None = None, keep_out=None,
+                 settle_speed_m_s: float = 0.0, tissue_geometry_id=None,
+                 settle_sample_period_s: float | None = None) -> None:
         """Declares ports, state and the periodic update.
 
         Args:
@@ -96,9 +109,17 @@ class ShapeServo(LeafSystem):
                 :class:`~defgoal_sys.systems.keep_out.CylinderKeepOut`, the wrapping tube),
                 applied to every arm's bounded command; a command it moves more than
                 ``max_step_m`` from a tool already inside it is cut to that bound.
+            settle_speed_m_s: Hold the tools while the tissue's fastest vertex moves faster
+                than this (m/s; 0 disables, and then there is no ``tissue_configuration`` port).
+            tissue_geometry_id: The tissue's ``GeometryId`` in ``tissue_configuration``
+                (needed with ``settle_speed_m_s``).
+            settle_sample_period_s: How often the tissue's vertices are sampled for that
+                speed (s; the plant's time step; default a tenth of the control period).
 
         Raises:
-            ValueError: If ``arm_names`` is empty, repeats a name or holds a non-string.
+            ValueError: If ``arm_names`` is empty, repeats a name or holds a non-string, or
+                ``settle_speed_m_s`` is negative or set without ``tissue_geometry_id``, or
+                ``settle_sample_period_s`` is not positive.
         """
         super().__init__()
         if arm_names is None:
@@ -122,6 +143,17 @@ class ShapeServo(LeafSystem):
         self._overshoot_tolerance = float(overshoot_tolerance_m)
         self._return_to_best = bool(return_to_best)
         self._keep_out = keep_out
+        self._control_period = float(control_period_s)
+        self._settle_speed = float(settle_speed_m_s)
+        if not self._settle_speed >= 0.0:
+            raise ValueError(f"ShapeServo: settle_speed_m_s: expected >= 0, got {settle_speed_m_s}")
+        if self._settle_speed > 0.0 and tissue_geometry_id is None:
+            raise ValueError("ShapeServo: settle_speed_m_s > 0 needs tissue_geometry_id")
+        self._tissue_geometry_id = tissue_geometry_id
+        self._sample_period = (self._control_period / 10.0 if settle_sample_period_s is None
+                               else float(settle_sample_period_s))
+        if not self._sample_period > 0.0:
+            raise ValueError(f"ShapeServo: settle_sample_period_s: expected > 0, got {settle_sample_period_s}")
         empty = AbstractValue.Make(np.zeros((0, 3), np.float32))
         self.DeclareAbstractInputPort("object_cloud_W", empty.Clone())
         self.DeclareAbstractInputPort("goal_cloud_W", empty.Clone())
@@ -135,12 +167,25 @@ class ShapeServo(LeafSystem):
         self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0, np.inf, np.nan]))
         # Measured tool pose(s) at the smallest goal distance.
         self._best_pose_indices = [self.DeclareAbstractState(AbstractValue.Make(RigidTransform())) for _ in suffixes]
+        # Settling: the tissue's vertices at the last period (m; empty before the first) and
+        # the number of periods held.
+        self._tissue_port = None
+        if self._settle_speed > 0.0:
+            self._tissue_port = self.DeclareAbstractInputPort(
+                "tissue_configuration", AbstractValue.Make(GeometryConfigurationVector()))
+        self._previous_vertices_index = self.DeclareAbstractState(AbstractValue.Make(np.zeros((0, 3))))
+        self._held_index = self.DeclareDiscreteState(1)
         for suffix, command_index in zip(suffixes, self._command_indices):
             self.DeclareStateOutputPort(f"X_WE_desired{suffix}", command_index)
         self.DeclareStateOutputPort("status", self._status_index)
+        self.DeclareStateOutputPort("held_steps", self._held_index)
         self.DeclareInitializationUnrestrictedUpdateEvent(self.Initialize)
         self.DeclarePeriodicUnrestrictedUpdateEvent(period_sec=control_period_s, offset_sec=control_period_s,
                                                     update=self.UpdateCommand)
+        if self._tissue_port is not None:
+            # At a time both fire, UpdateCommand reads the sample taken one sample period before.
+            self.DeclarePeriodicUnrestrictedUpdateEvent(period_sec=self._sample_period, offset_sec=0.0,
+                                                        update=self.SampleTissue)
 
     @property
     def num_arms(self) -> int:
@@ -196,9 +241,30 @@ class ShapeServo(LeafSystem):
                 target = here + jump * (self._max_step / np.linalg.norm(jump))
         return RigidTransform(rotation, target)
 
+    def _tissue_vertices(self, context) -> np.ndarray:
+        return np.asarray(self._tissue_port.Eval(context).value(self._tissue_geometry_id), float).reshape(-1, 3)
+
+    def SampleTissue(self, context, state) -> EventStatus:
+        """Remembers the tissue's vertices (m) for the speed measured at the next period."""
+        state.get_mutable_abstract_state(int(self._previous_vertices_index)).set_value(self._tissue_vertices(context))
+        return EventStatus.Succeeded()
+
+    def _tissue_speed(self, context) -> float:
+        """The tissue's fastest vertex speed over the last sample period (m/s; 0 before the
+        first sample or without settling)."""
+        if self._tissue_port is None:
+            return 0.0
+        vertices = self._tissue_vertices(context)
+        previous = context.get_abstract_state(int(self._previous_vertices_index)).get_value()
+        if previous.shape != vertices.shape:
+            return 0.0
+        return float(np.linalg.norm(vertices - previous, axis=1).max(initial=0.0)) / self._sample_period
+
     def UpdateCommand(self, context, state) -> EventStatus:
         """One replanning step."""
         steps, done, reason, _ = context.get_discrete_state(self._status_index).value()
+        held = context.get_discrete_state(self._held_index).value()[0]
+        tissue_speed = self._tissue_speed(context)
         current = np.array(self.get_input_port(0).Eval(context), np.float32, copy=True)
         goal = np.array(self.get_input_port(1).Eval(context), np.float32, copy=True)
         poses = self._measured(context)
@@ -226,6 +292,13 @@ class ShapeServo(LeafSystem):
                 done, reason = 1.0, DONE_OVERSHOOT
             elif steps >= self._max_steps:
                 done, reason = 1.0, DONE_STEP_BUDGET
+            elif self._settle_speed > 0.0 and tissue_speed > self._settle_speed:
+                # Not settled: hold where the tools are (quasi-static servoing).
+                for arm, (X_WE, command_index) in enumerate(zip(poses, self._command_indices)):
+                    command = self._bounded(X_WE, np.zeros(3), np.eye(3), arm)
+                    state.get_mutable_abstract_state(int(command_index)).set_value(command)
+                steps += 1.0
+                held += 1.0
             else:
                 delta_p, delta_R = self._policy_step(current, goal, poses)
                 delta_p, delta_R = delta_p[: self._num_arms], delta_R[: self._num_arms]
@@ -243,5 +316,6 @@ class ShapeServo(LeafSystem):
                 state.get_mutable_abstract_state(int(command_index)).set_value(
                     RigidTransform(context.get_abstract_state(int(best_index)).get_value()))
         state.get_mutable_discrete_state(int(self._status_index)).set_value([steps, done, reason, error])
+        state.get_mutable_discrete_state(int(self._held_index)).set_value([held])
         state.get_mutable_discrete_state(int(self._progress_index)).set_value([best, best_step, smallest, first])
         return EventStatus.Succeeded()

@@ -9,6 +9,7 @@ that overshoots the goal: the thing under test is the servo's stopping, not a ne
 import numpy as np
 import pytest
 from pydrake.common.value import AbstractValue
+from pydrake.geometry import GeometryConfigurationVector, GeometryId
 from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
@@ -179,7 +180,7 @@ def test_two_arms_have_per_arm_ports_and_bounded_steps():
     servo, context = _run_two_arms(policy)
     assert servo.num_arms == 2 and servo.arm_names == ("left", "right")
     names = [servo.get_output_port(i).get_name() for i in range(servo.num_output_ports())]
-    assert names == ["X_WE_desired_left", "X_WE_desired_right", "status"]
+    assert names == ["X_WE_desired_left", "X_WE_desired_right", "status", "held_steps"]
     assert [servo.get_input_port(i).get_name() for i in range(servo.num_input_ports())] == [
         "object_cloud_W", "goal_cloud_W", "X_WE_measured_left", "X_WE_measured_right"]
     steps = servo.GetOutputPort("status").Eval(context)[0]
@@ -223,3 +224,78 @@ def test_a_refinement_search_is_not_stopped_by_the_small_step_rule():
     x_final, reason = _run(stage, small_step_m=0.006)
     assert reason == REASONS[DONE_SHAPE_REACHED] and stage.refined_steps == 5
     assert x_final == pytest.approx(0.054, abs=1e-9)
+
+
+class ShakingTissue(LeafSystem):
+    """A tissue configuration whose one vertex moves at 1 m/s along z between ``start_s``
+    and ``end_s`` and rests otherwise."""
+
+    def __init__(self, geometry_id, start_s: float, end_s: float) -> None:
+        super().__init__()
+        self._id, self._start, self._end = geometry_id, start_s, end_s
+        self.DeclareAbstractOutputPort("tissue_configuration", lambda: AbstractValue.Make(GeometryConfigurationVector()),
+                                       self.CalcConfiguration)
+
+    def CalcConfiguration(self, context, output) -> None:
+        t = context.get_time()
+        vertices = np.zeros((3, 3))
+        vertices[0, 2] = 1.0 * (min(max(t, self._start), self._end) - self._start)
+        configuration = GeometryConfigurationVector()
+        configuration.set_value(self._id, vertices.reshape(-1))
+        output.set_value(configuration)
+
+
+class CountingPush(ConstantPush):
+    def __init__(self) -> None:
+        self.call_times: list[float] = []
+
+    def predict(self, current_W, goal_W, p_manip_W):
+        self.call_times.append(len(self.call_times))
+        return super().predict(current_W, goal_W, p_manip_W)
+
+
+def _run_settling(settle_speed_m_s: float) -> tuple[list[float], int, CountingPush]:
+    """Steps of 1 cm along +x for 1.2 s; the tissue moves from 0.35 to 0.75 s."""
+    geometry_id = GeometryId.get_new_id()
+    policy = CountingPush()
+    builder = DiagramBuilder()
+    servo = builder.AddSystem(ShapeServo(policy, control_period_s=0.1, max_step_m=0.01, small_step_m=0.001,
+                                         shape_tolerance_m=1e-6, max_steps=30, min_steps=1,
+                                         settle_speed_m_s=settle_speed_m_s, tissue_geometry_id=geometry_id,
+                                         settle_sample_period_s=0.01))
+    world = builder.AddSystem(CarriedCloud())
+    builder.Connect(servo.GetOutputPort("X_WE_desired"), world.get_input_port(0))
+    builder.Connect(world.GetOutputPort("X_WE_measured"), servo.GetInputPort("X_WE_measured"))
+    builder.Connect(world.GetOutputPort("object_cloud_W"), servo.GetInputPort("object_cloud_W"))
+    goal = builder.AddSystem(_Constant((BASE + [1.0, 0.0, 0.0]).astype(np.float32)))  # far: never reached
+    builder.Connect(goal.get_output_port(0), servo.GetInputPort("goal_cloud_W"))
+    if settle_speed_m_s > 0:
+        tissue = builder.AddSystem(ShakingTissue(geometry_id, 0.35, 0.75))
+        builder.Connect(tissue.get_output_port(0), servo.GetInputPort("tissue_configuration"))
+    simulator = Simulator(builder.Build())
+    xs = []
+    for k in range(1, 13):
+        simulator.AdvanceTo(0.1 * k + 0.001)
+        context = servo.GetMyContextFromRoot(simulator.get_context())
+        xs.append(float(servo.GetOutputPort("X_WE_desired").Eval(context).translation()[0]))
+    held = int(servo.GetOutputPort("held_steps").Eval(servo.GetMyContextFromRoot(simulator.get_context()))[0])
+    return xs, held, policy
+
+
+def test_the_tools_hold_while_the_tissue_moves_fast():
+    """Settling on: no step and no policy call while the tissue's vertex moves faster than
+    the bound (the periods at 0.4-0.7 s), steps again once it rests; the held periods are
+    counted."""
+    xs, held, policy = _run_settling(0.25)
+    steps = np.diff([0.0, *xs])
+    np.testing.assert_allclose(steps[:3], 0.01, atol=1e-9)  # 0.1-0.3 s: moving
+    np.testing.assert_allclose(steps[3:7], 0.0, atol=1e-9)  # 0.4-0.7 s: the tissue moves, hold
+    np.testing.assert_allclose(steps[7:], 0.01, atol=1e-9)  # rested: moving again
+    assert held == 4 and len(policy.call_times) == 12 - held
+    free, free_held, _ = _run_settling(0.0)  # off: every period steps, no port needed
+    np.testing.assert_allclose(np.diff([0.0, *free]), 0.01, atol=1e-9)
+    assert free_held == 0
+    with pytest.raises(ValueError, match="tissue_geometry_id"):
+        ShapeServo(ConstantPush(), control_period_s=0.1, settle_speed_m_s=0.2)
+    with pytest.raises(ValueError, match="settle_speed_m_s"):
+        ShapeServo(ConstantPush(), control_period_s=0.1, settle_speed_m_s=-1.0)
