@@ -61,10 +61,10 @@ class ShapeServo(LeafSystem):
     **Settling** (``settle_speed_m_s`` > 0; DeformerNet's servo is quasi-static): each period
     the fastest vertex speed of the tissue is measured from ``tissue_configuration`` (the
     plant's deformable configuration, sampled every ``settle_sample_period_s``, the plant's
-    time step: the vertices' displacement over the last sample period, m/s). While it is above ``settle_speed_m_s`` the tools hold their measured
-    poses (kept out of the keep-out region) and the policy is not asked; the period counts
-    toward ``max_steps`` and the stall rule but never as a small step. ``held_steps`` counts
-    those periods.
+    time step: the vertices' displacement over the last sample period, m/s). While it is
+    above ``settle_speed_m_s`` the tools hold their measured poses (kept out of the keep-out
+    region) and the policy is not asked; the period counts toward ``max_steps`` and the
+    stall rule but never as a small step. ``held_steps`` counts those periods.
 
     **Several arms** (``arm_names``, e.g. ``("left", "right")`` for the wrapping PSMs): the
     ports are per arm, ``X_WE_measured_<arm>`` and ``X_WE_desired_<arm>`` (in arm order,
@@ -167,7 +167,7 @@ class ShapeServo(LeafSystem):
         self._progress_index = self.DeclareDiscreteState(np.array([np.inf, 0.0, np.inf, np.nan]))
         # Measured tool pose(s) at the smallest goal distance.
         self._best_pose_indices = [self.DeclareAbstractState(AbstractValue.Make(RigidTransform())) for _ in suffixes]
-        # Settling: the tissue's vertices at the last period (m; empty before the first) and
+        # Settling: the tissue's vertices at the last sample (m; empty before the first) and
         # the number of periods held.
         self._tissue_port = None
         if self._settle_speed > 0.0:
