@@ -6,7 +6,7 @@
 # middle 70 % of the tube's surface that hit the tissue (defgoal_sys/tasks/coverage.py).
 # Context = the cylinder's partial-view cloud. Loaded by defgoal_sys.scenario.load_scenario;
 # unknown keys are rejected. Units are in the key names (m, deg, s, Pa, kg/m^3).
-time_step_s: 0.01              # 0.02: contact spikes diverged 3 of 96 validation servo episodes (with the floor), 0 at 0.01
+time_step_s: 0.005             # larger steps let contact spikes diverge the learned loop (docs/servo.md)
 discrete_contact_approximation: sap
 gravity_m_s2: [0.0, 0.0, -9.81]
 gravity_enabled: true          # false: simulate without gravity (gravity_m_s2 ignored)

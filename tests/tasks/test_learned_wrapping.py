@@ -263,7 +263,7 @@ def test_axial_band_holds_the_shipped_servo_to_the_wrapping_plane() -> None:
                            for name, path in artifacts.arm_tool_tip_trajectories_W.items())
     shipped = load_scenario(task="wrapping")
     assert shipped.servo.keep_out_axial_band_m == 0.01 and shipped.servo.keep_out_floor_below_grasp_m == 0.002
-    assert shipped.time_step_s == 0.01
+    assert shipped.time_step_s == 0.005
     assert drifts[0.01] < 0.012, drifts  # the fitted axis is within about a degree of the true one
     assert drifts[-1.0] > 0.03, drifts
 
