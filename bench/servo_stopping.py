@@ -238,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
                     "final_to_reference_mean_nn_mm": row.get("final_to_reference_mean_nn_mm"),
                     "steps": row.get("steps"), "reason": row.get("reason"),
                     "max_tissue_vertex_speed_m_s": row.get("max_tissue_vertex_speed_m_s"),
+                    "max_tissue_vertex_speed_any_step_m_s": row.get("max_tissue_vertex_speed_any_step_m_s"),
+                    "plant_steps_over_speed_bound": row.get("plant_steps_over_speed_bound"),
                     "held_steps": row.get("held_steps"),
                     "wall_time_s": row["wall_time_s"]}
             print(json.dumps(line), flush=True)

@@ -23,7 +23,7 @@ import numpy as np
 from pydrake.geometry import Meshcat
 from pydrake.systems.analysis import Simulator
 
-from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from defgoal_sys.control.compass_refinement import CompassSearchRefinedServo
 from defgoal_sys.control.end_pose import EndPoseRegressor, EndPoseStage, load_end_pose_regressor
@@ -172,6 +172,39 @@ def check_tissue_state(task: TaskDiagram, plant_context) -> float:
     return speed
 
 
+class TissueSpeedMonitor:
+    """Simulator monitor: the tissue's fastest vertex after every plant step.
+
+    :func:`check_tissue_state` reads the state at control-period boundaries only; a
+    spike that builds and decays inside one period passes it. This records what it
+    misses and never stops the simulation.
+
+    Attributes:
+        max_speed_m_s: The fastest vertex speed seen at any plant step (m/s).
+        steps_over_bound: Plant steps whose fastest vertex exceeded
+            :data:`MAX_VERTEX_SPEED_M_S`.
+        steps: Plant steps seen.
+    """
+
+    def __init__(self, task: TaskDiagram):
+        self._plant = task.station.plant
+        self._body_id = task.station.tissue.body_id
+        self.max_speed_m_s = 0.0
+        self.steps_over_bound = 0
+        self.steps = 0
+
+    def __call__(self, root_context) -> EventStatus:
+        plant_context = self._plant.GetMyContextFromRoot(root_context)
+        velocities = self._plant.deformable_model().GetVelocities(plant_context, self._body_id)
+        speed = float(np.max(np.linalg.norm(velocities, axis=0)))  # NaN is left to the boundary check
+        self.steps += 1
+        if speed > self.max_speed_m_s:
+            self.max_speed_m_s = speed
+        if speed > MAX_VERTEX_SPEED_M_S:
+            self.steps_over_bound += 1
+        return EventStatus.Succeeded()
+
+
 def tissue_vertices(task: TaskDiagram, context) -> np.ndarray:
     """(V, 3) current tissue mesh vertices in world, metres."""
     station = task.station
@@ -204,6 +237,8 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     """
     start = time.perf_counter()
     simulator = Simulator(task.diagram)
+    speed_monitor = TissueSpeedMonitor(task)
+    simulator.set_monitor(speed_monitor)
     context = simulator.get_mutable_context()
     station = task.station
     InitializeStation(station, context)
@@ -277,6 +312,9 @@ def run_episode(task: TaskDiagram, *, seed: int, policy_name: str, max_steps: in
     result.wall_time_s = time.perf_counter() - start
     # How close the run came to the divergence bound (the speed that tripped it is in ``reason``).
     result.extra["max_tissue_vertex_speed_m_s"] = max_speed
+    # ... and at every plant step, between the checks (recorded, not acted on).
+    result.extra["max_tissue_vertex_speed_any_step_m_s"] = speed_monitor.max_speed_m_s
+    result.extra["plant_steps_over_speed_bound"] = speed_monitor.steps_over_bound
     joint_count = sum(arm.q0.size for arm in arms)
     artifacts = EpisodeArtifacts(
         initial_object_cloud=initial_cloud, context_cloud=context_cloud, final_object_cloud=final_cloud,
@@ -618,7 +656,7 @@ def _run_learned(scenario: Scenario, seed: int, params, start: float, *, goal_pr
 def keep_out_region(config, context_cloud_W: np.ndarray, p_grasp_W: np.ndarray):
     """The keep-out region ``config`` (:class:`~defgoal_sys.scenario.ServoConfig`) asks for:
     the tube fitted to the context cloud ``(M, 3)`` m, with each arm's axial band and floor
-    round its grasp ``p_grasp_W`` ``(A, 3)`` m where switched on
+    round its grasp ``p_grasp_W`` ``(A, 3)`` m and the over-the-top rule where switched on
     (:class:`~defgoal_sys.systems.keep_out.CylinderKeepOut`)."""
     from defgoal_sys.systems.keep_out import CylinderKeepOut
 
@@ -627,6 +665,8 @@ def keep_out_region(config, context_cloud_W: np.ndarray, p_grasp_W: np.ndarray):
         region = region.WithAxialBand(p_grasp_W, half_width_m=config.keep_out_axial_band_m)
     if config.keep_out_floor_below_grasp_m >= 0:
         region = region.WithFloor(p_grasp_W, below_grasp_m=config.keep_out_floor_below_grasp_m)
+    if config.keep_out_over_the_top:
+        region = region.WithOverTheTop()
     return region
 
 
@@ -713,8 +753,11 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
 
     ``result.success_percentage`` (and ``extra["coverage_percentage"]``) is the final
     coverage percentage; ``extra`` also holds ``goal_source``, ``arm_names``,
-    ``p_grasp_W`` (arm name -> (3,) m) and the final cloud's distance to the goal
-    (``final_to_goal_*``), with ``reference_goal_W`` also the distances to it
+    ``p_grasp_W`` (arm name -> (3,) m), ``tool_angle_range_deg`` (arm name -> the
+    least and largest angle of its commanded tool tips round the true tube, 0 over the
+    top, :func:`~defgoal_sys.tasks.wrapping.angle_round_tube_deg`), ``passed_under_tube``
+    (the arms that went beyond ``UNDER_TUBE_ANGLE_DEG``) and the final cloud's distance to
+    the goal (``final_to_goal_*``), with ``reference_goal_W`` also the distances to it
     (``goal_*``, ``final_to_reference_*``, :func:`report_reference`).
 
     Args:
@@ -746,7 +789,7 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
         ValueError: If ``scenario`` is not a wrapping one, or a model's arm count is not
             the scenario's (expected vs got).
     """
-    from defgoal_sys.tasks.wrapping import sample_wrapping_params
+    from defgoal_sys.tasks.wrapping import UNDER_TUBE_ANGLE_DEG, angle_round_tube_deg, sample_wrapping_params
 
     if not isinstance(scenario.task, WrappingTask):
         raise ValueError(f"run_learned_wrapping: expected a wrapping scenario, got task {scenario.task_name!r}")
@@ -761,6 +804,13 @@ def run_learned_wrapping(scenario: Scenario, seed: int, *, goal_predictor, servo
     result.extra["arm_names"] = arm_names
     result.extra["goal_source"] = _goal_source(goal_source, oracle_goal_W)
     result.extra["p_grasp_W"] = {name: [float(v) for v in point] for name, point in zip(arm_names, p_grasp)}
+    # Where the commanded tool tips went round the (true) tube: a diagnostic of the wrap.
+    angles = {name: angle_round_tube_deg(path, task.station.layout)
+              for name, path in artifacts.arm_tool_tip_trajectories_W.items()}
+    result.extra["tool_angle_range_deg"] = {name: [float(a.min()), float(a.max())] if a.size else None
+                                           for name, a in angles.items()}
+    result.extra["passed_under_tube"] = [name for name, a in angles.items()
+                                         if a.size and float(np.abs(a).max()) > UNDER_TUBE_ANGLE_DEG]
     report_final_to_goal(result, artifacts.final_object_cloud, goal)
     if reference_goal_W is not None:
         report_reference(result, goal, artifacts.final_object_cloud, reference_goal_W)

@@ -330,6 +330,10 @@ class ServoConfig:
     # With keep_out: each arm's commanded tool tip also stays at or above its grasp height
     # less keep_out_floor_below_grasp_m (< 0: no floor).
     keep_out_floor_below_grasp_m: float = -1.0
+    # With keep_out: a commanded tool tip inside the region and below the fitted axis goes
+    # to the surface at its mirror image above the axis instead of radially down (the tube
+    # lies on the layer: there is no way under it; systems/keep_out.py).
+    keep_out_over_the_top: bool = False
     # A refinement stage after DeformerNet's large motion. refine_method
     # "centroid_jacobian" (one arm only): steer the cloud centroid onto the goal's with an online Jacobian
     # (defgoal_sys/control/jacobian_refinement.py) once the goal mean-NN distance is below

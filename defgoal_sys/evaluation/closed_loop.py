@@ -197,8 +197,12 @@ def summarise(rows: list[dict], variants: list[str], metric: str = "success") ->
         episode, e.g. ``scripted``), its ``q25_``/``q75_``/``mean_``,
         ``median_final_to_goal_mean_nn_mm``, ``episodes`` (with a percentage),
         ``median_<metric>_pct`` and its quartiles, mean and minimum (where measured),
-        ``diverged`` and, where the rows have them, ``median_goal_mean_nn_mm`` and
-        ``goal_reached_rate`` (hand task).
+        ``diverged`` and, where the rows have them, ``median_goal_mean_nn_mm``,
+        ``goal_reached_rate`` (hand task) and ``spiked_between_checks``: episodes not
+        counted as diverged whose tissue passed the divergence speed bound at some plant
+        step between two control-period checks (``plant_steps_over_speed_bound`` > 0);
+        wrapping: ``passed_under_tube``, episodes in which a commanded tool tip went under
+        the tube.
     """
     summary = {}
     for variant in variants:
@@ -221,6 +225,11 @@ def summarise(rows: list[dict], variants: list[str], metric: str = "success") ->
                 f"q25_{metric}_pct": float(np.percentile(values, 25)),
                 f"q75_{metric}_pct": float(np.percentile(values, 75)), f"min_{metric}_pct": float(values.min())})
         entry["diverged"] = int(sum(1 for r in mine if r.get("diverged")))
+        if any("passed_under_tube" in r for r in mine):  # wrapping
+            entry["passed_under_tube"] = int(sum(1 for r in mine if r.get("passed_under_tube")))
+        if any("plant_steps_over_speed_bound" in r for r in mine):
+            entry["spiked_between_checks"] = int(sum(
+                1 for r in mine if not r.get("diverged") and (r.get("plant_steps_over_speed_bound") or 0) > 0))
         goal_mm = _values(rows, variant, "goal_mean_nn_mm")
         if len(goal_mm):
             entry["median_goal_mean_nn_mm"] = float(np.median(goal_mm))

@@ -10,7 +10,11 @@ round the tube, in the plane across it, and the learned servo's drift of the two
 along the axis in opposite directions shears the layer off the tube's ends. With a floor
 (:meth:`CylinderKeepOut.WithFloor`) each arm's commanded tool tip also stays at or above
 its grasp height less a margin, as the servo's training paths do: a tool driven below it
-drags the grasped edge into the compliant base.
+drags the grasped edge into the compliant base. Over the top
+(:meth:`CylinderKeepOut.WithOverTheTop`), a commanded position inside the region and below
+the axis goes to the mirror point above it rather than radially down: the tube lies on the
+layer, so a tool at the tube's side that slides down its surface ends up pushing its edge
+into the gap beneath the tube, where the layer is held between tube and base.
 
 The tube is estimated from the perceived context cloud (its partial view), not from the
 simulator's ground truth: the axis is the cloud's principal direction, and the circle in
@@ -44,6 +48,9 @@ class CylinderKeepOut:
         band_half_width_m: Half the width of every arm's axial band, metres.
         floor_heights_m: ``(A,)`` per arm, the lowest world height ``z`` its commanded
             tool tip may take, metres; empty: no floor.
+        over_the_top: Whether a position inside the region and below the axis is moved
+            to the surface at its mirror image above the axis (the horizontal plane
+            through the axis) instead of radially.
     """
 
     p_WA: np.ndarray
@@ -52,6 +59,7 @@ class CylinderKeepOut:
     band_centres_m: tuple[float, ...] = ()
     band_half_width_m: float = 0.0
     floor_heights_m: tuple[float, ...] = ()
+    over_the_top: bool = False
 
     @classmethod
     def FromCloud(cls, cloud_W: np.ndarray, *, clearance_m: float) -> CylinderKeepOut:
@@ -124,6 +132,12 @@ class CylinderKeepOut:
         floors = tuple(float(z) - float(below_grasp_m) for z in grasps[:, 2])
         return dataclasses.replace(self, floor_heights_m=floors)
 
+    def WithOverTheTop(self) -> CylinderKeepOut:
+        """This region, with positions inside it and below its axis moved up round it (to
+        the surface at their mirror image across the horizontal plane through the axis),
+        never down towards the gap under the tube."""
+        return dataclasses.replace(self, over_the_top=True)
+
     def distance_to_axis(self, p_W: np.ndarray) -> float:
         """Distance of a point from the axis, metres."""
         offset = np.asarray(p_W, float) - self.p_WA
@@ -133,7 +147,9 @@ class CylinderKeepOut:
         """The point itself if it lies outside the region (in ``arm``'s axial band and above its
         floor), else moved radially onto the region's surface (along the axis into the band,
         and up onto the floor; a point the radial move would take below the floor goes to
-        the region's surface at the floor's height instead).
+        the region's surface at the floor's height instead). With :attr:`over_the_top` a
+        point inside the region and below the axis goes to the surface at its mirror image
+        above the axis.
 
         Args:
             p_W: ``(3,)`` a commanded position, world frame, metres.
@@ -166,6 +182,12 @@ class CylinderKeepOut:
             if distance < 1e-9:
                 radial = self._up_across_axis()
                 distance = float(np.linalg.norm(radial))
+            if self.over_the_top:
+                up = self._up_across_axis()
+                up /= np.linalg.norm(up)
+                height = float(radial @ up)
+                if height < 0.0:  # Below the axis: mirror it above (same distance from the axis).
+                    radial = radial - 2.0 * height * up
             projected = self.p_WA + along + radial * (self.radius_m / distance)
             if floor is not None and projected[2] < floor - 1e-12:
                 projected = self._on_surface_at_height(p_W, floor)

@@ -172,6 +172,34 @@ def wrapping_coverage(vertices_W: np.ndarray, layout: WrappingLayout, scenario: 
                                middle_fraction=w.coverage_middle_fraction)
 
 
+# A tool tip whose angle round the tube (0 = over the top) exceeds this is under the tube:
+# at the lowest height the floor lets it take, only a point within a few mm of the tube's
+# lowest line can be that far round.
+UNDER_TUBE_ANGLE_DEG = 160.0
+
+
+def angle_round_tube_deg(points_W: np.ndarray, layout: WrappingLayout) -> np.ndarray:
+    """Each point's angle round the cylinder's axis in the cross-section through it,
+    degrees: 0 over the top, +-90 level with the axis, +-180 under it; positive on the
+    side of ``axis x z``.
+
+    Args:
+        points_W: (N, 3) points, world frame, metres.
+        layout: The scene layout (cylinder pose).
+
+    Returns:
+        (N,) float64 angles in [-180, 180].
+    """
+    points = np.asarray(points_W, float).reshape(-1, 3)
+    axis = layout.X_WC.rotation().matrix()[:, 2]
+    offset = points - layout.X_WC.translation()
+    radial = offset - np.outer(offset @ axis, axis)
+    up = np.array([0.0, 0.0, 1.0]) - axis * axis[2]
+    up /= np.linalg.norm(up)
+    side = np.cross(axis, up)
+    return np.degrees(np.arctan2(radial @ side, radial @ up))
+
+
 def involute_path(p_start_W: np.ndarray, layout: WrappingLayout, *, wrap_radius_m: float, end_angle_rad: float,
                   end_offset_m: float = 0.0, samples: int = 400) -> np.ndarray:
     """Dense path of a flap's edge wrapped round the cylinder (module docstring).

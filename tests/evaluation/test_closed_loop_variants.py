@@ -26,6 +26,7 @@ from defgoal_sys.evaluation.closed_loop import (
     FIXED_VARIANTS,
     main,
     ordering,
+    summarise,
     wrong_context_seed,
 )
 from defgoal_sys.nets.checkpoint import load_checkpoint
@@ -66,6 +67,9 @@ def test_each_variant_runs_one_episode_with_both_metrics(evaluated: dict) -> Non
         assert 0.0 <= row["success_percentage"] <= 100.0
         assert row["final_to_reference_mean_nn_mm"] > 0.0 and row["final_to_goal_mean_nn_mm"] > 0.0
         assert len(row["models"]["goal" if variant in ("mean_goal", "nearest_demo", "wrong_context") else "grasp"]) == 64
+        # The plant-step peak is at least the control-period checks' peak.
+        assert row["max_tissue_vertex_speed_any_step_m_s"] >= row["max_tissue_vertex_speed_m_s"] > 0.0
+        assert row["plant_steps_over_speed_bound"] == 0
     assert rows["scripted"]["final_to_reference_mean_nn_mm"] is None
     assert [rows[v]["goal_source"] for v in SIMULATED] == ["oracle", "mean_goal", "nearest_demo", "wrong_context",
                                                            "oracle"]
@@ -81,6 +85,7 @@ def test_each_variant_runs_one_episode_with_both_metrics(evaluated: dict) -> Non
         assert summary[variant]["median_final_to_reference_mean_nn_mm"] == rows[variant]["final_to_reference_mean_nn_mm"]
         assert summary[variant]["median_final_to_goal_mean_nn_mm"] == rows[variant]["final_to_goal_mean_nn_mm"]
         assert summary[variant]["median_success_pct"] == rows[variant]["success_percentage"]
+        assert summary[variant]["spiked_between_checks"] == 0
     assert summary["scripted"]["median_final_to_reference_mean_nn_mm"] is None
     for plot in ("success_violin.png", "final_to_reference_violin.png"):
         assert (evaluated["out"] / plot).stat().st_size > 0
@@ -149,6 +154,21 @@ def test_summary_ordering_lists_every_variant(evaluated: dict) -> None:
     result = ordering(summary, list(medians))
     assert result["expected_holds"] is False and result["violations"] == [
         ["oracle", "defgoalnet_100_0"], ["defgoalnet_1000_0", "defgoalnet_100_0"]]
+
+
+def test_summary_counts_speed_spikes_between_checks_apart_from_divergences() -> None:
+    def row(diverged: bool, over: int | None) -> dict:
+        extra = {} if over is None else {"plant_steps_over_speed_bound": over}
+        return {"variant": "oracle", "diverged": diverged, "success_percentage": None if diverged else 90.0,
+                "final_to_reference_mean_nn_mm": None if diverged else 2.0, **extra}
+    rows = [row(False, 0), row(False, 3), row(False, 1), row(True, 5), row(False, None)]
+    entry = summarise(rows, ["oracle"])["oracle"]
+    assert entry["diverged"] == 1 and entry["spiked_between_checks"] == 2
+    # Rows written before the plant-step monitor existed give no count.
+    assert "spiked_between_checks" not in summarise([row(False, None)], ["oracle"])["oracle"]
+    wrapped = [{**row(False, 0), "passed_under_tube": arms} for arms in ([], ["left"], ["left", "right"])]
+    assert summarise(wrapped, ["oracle"])["oracle"]["passed_under_tube"] == 2
+    assert "passed_under_tube" not in entry
 
 
 def test_baselines_default_to_the_largest_goal_models_training_demos(tmp_path: Path) -> None:

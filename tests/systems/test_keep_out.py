@@ -77,19 +77,25 @@ def test_shape_servo_keeps_its_commands_out_of_the_region() -> None:
     and the tool slides over the top and past it."""
     keep_out = CylinderKeepOut(p_WA=np.array([0.03, 0.0, -0.004]), axis_W=np.array([0.0, 1.0, 0.0]),
                                radius_m=0.012)
+    commands = _pushed_commands(keep_out)
+    distances = [keep_out.distance_to_axis(p) for p in commands[1:]]
+    assert min(distances) >= 0.012 - 1e-9 and max(p[0] for p in commands) > 0.04  # went past it
+    commands = _pushed_commands(None)
+    assert min(keep_out.distance_to_axis(p) for p in commands[1:]) < 0.012  # without: through it
+
+
+def _pushed_commands(keep_out: CylinderKeepOut | None) -> list[np.ndarray]:
+    """The commanded tool-tip positions of a ShapeServo whose model pushes 1 cm along +x
+    every period (the measured tip is the last command)."""
     commands: list[np.ndarray] = []
 
     class RecordingPush:
         def predict(self, current_W, goal_W, p_manip_W):
-            commands.append(np.array(p_manip_W[0], float))  # measured = last command
+            commands.append(np.array(p_manip_W[0], float))
             return np.array([[0.01, 0.0, 0.0]]), np.eye(3)[None]
 
     _run(RecordingPush(), keep_out=keep_out)
-    distances = [keep_out.distance_to_axis(p) for p in commands[1:]]
-    assert min(distances) >= 0.012 - 1e-9 and max(p[0] for p in commands) > 0.04  # went past it
-    commands.clear()
-    _run(RecordingPush())
-    assert min(keep_out.distance_to_axis(p) for p in commands[1:]) < 0.012  # without: through it
+    return commands
 
 
 def test_axial_bands_hold_each_arm_near_its_grasp() -> None:
@@ -194,6 +200,39 @@ def test_shape_servo_stops_a_downward_push_at_the_floor() -> None:
 
 
 
+def test_over_the_top_moves_points_below_the_axis_up_round_the_tube() -> None:
+    """Inside and below the axis: to the surface at the mirror point above it, not radially
+    down; inside above the axis, and outside, as without the rule."""
+    tube = CylinderKeepOut(p_WA=np.array([0.0, 0.0, 0.03]), axis_W=np.array([1.0, 0.0, 0.0]), radius_m=0.015)
+    over = tube.WithOverTheTop()
+    assert over.over_the_top and not tube.over_the_top
+    low = np.array([0.002, 0.01, 0.025])  # 5 mm under the axis, 1 cm to its side
+    np.testing.assert_allclose(tube.project(low), [0.002, 0.015 / np.hypot(0.01, 0.005) * 0.01,
+                                                   0.03 - 0.015 / np.hypot(0.01, 0.005) * 0.005], atol=1e-12)
+    up = over.project(low)
+    np.testing.assert_allclose(up, [0.002, tube.project(low)[1], 0.03 + 0.03 - tube.project(low)[2]], atol=1e-12)
+    assert over.distance_to_axis(up) == pytest.approx(0.015)
+    np.testing.assert_allclose(over.project(np.array([0.0, 0.0, 0.02])), [0.0, 0.0, 0.045], atol=1e-12)
+    for point in ([0.0, 0.012, 0.035], [0.0, 0.03, 0.02], [0.0, -0.01, 0.001]):  # above the axis; outside
+        np.testing.assert_array_equal(over.project(np.array(point)), tube.project(np.array(point)))
+    floored = over.WithFloor(np.array([[0.0, 0.0, 0.02]]), below_grasp_m=0.002)  # keeps the rule
+    assert floored.over_the_top and floored.project(np.array([0.0, 0.01, 0.025]))[2] > 0.03
+
+
+def test_shape_servo_goes_over_the_tube_not_under_it() -> None:
+    """A push along +x aimed 1 mm under a tube's axis (axis along y at x = 3 cm): the
+    radial move slides the commands down round the tube's lower half; over the top, they
+    stay above the axis and pass over it."""
+    keep_out = CylinderKeepOut(p_WA=np.array([0.03, 0.0, 0.001]), axis_W=np.array([0.0, 1.0, 0.0]),
+                               radius_m=0.012)
+    commands = _pushed_commands(keep_out)
+    assert min(p[2] for p in commands) < 0.001 - 0.01  # under the axis, round the lower half
+    commands = _pushed_commands(keep_out.WithOverTheTop())
+    assert min(p[2] for p in commands[1:]) >= -1e-9 and max(p[2] for p in commands) > 0.01
+    assert min(keep_out.distance_to_axis(p) for p in commands[1:]) >= 0.012 - 1e-9
+    assert max(p[0] for p in commands) > 0.04  # went past it
+
+
 def test_the_wrapping_scenario_builds_its_region_with_band_and_floor() -> None:
     """``keep_out_region`` from the shipped wrapping servo config: the fitted tube plus a
     1 cm band and a floor 2 mm under each grasp; with both switched off, neither."""
@@ -213,3 +252,5 @@ def test_the_wrapping_scenario_builds_its_region_with_band_and_floor() -> None:
     bare = keep_out_region(dc.replace(config, keep_out_axial_band_m=-1.0, keep_out_floor_below_grasp_m=-1.0),
                            cloud, grasps)
     assert bare.band_centres_m == () and bare.floor_heights_m == ()
+    assert not region.over_the_top  # as shipped
+    assert keep_out_region(dc.replace(config, keep_out_over_the_top=True), cloud, grasps).over_the_top

@@ -237,6 +237,11 @@ def test_shipped_models_wrap_the_tube() -> None:
     assert not result.diverged, result.reason
     assert result.extra["goal_source"] == "predicted"
     assert result.success_percentage > initial + 30.0, (initial, result.to_json())
+    # Each arm starts on its own side of the tube (+-90..160 deg) and moves up round it.
+    ranges = result.extra["tool_angle_range_deg"]
+    assert set(ranges) == {"left", "right"} and result.extra["passed_under_tube"] == []
+    assert ranges["left"][1] > 90.0 and ranges["right"][0] < -90.0
+    assert min(ranges["left"][0], -ranges["right"][1]) < 60.0
     errors = artifacts.policy_status[:, 3]
     errors = errors[np.isfinite(errors) & (errors > 0)]
     assert errors[-1] < 0.6 * errors[0]

@@ -10,6 +10,9 @@ from pydrake.systems.analysis import Simulator
 
 from defgoal_sys.episode import (
     MAX_VERTEX_SPEED_M_S,
+    Divergence,
+    TissueSpeedMonitor,
+    check_tissue_state,
     make_demonstration_diagram,
     run_scripted_retraction,
     tissue_vertices,
@@ -127,10 +130,35 @@ def test_scripted_demonstrator_succeeds_on_coarse_mesh(coarse_scenario):
     assert not result.diverged, result.reason
     # The fastest tissue vertex seen at the control-period checks: moving, and under the bound.
     assert 1e-4 < result.extra["max_tissue_vertex_speed_m_s"] < MAX_VERTEX_SPEED_M_S
+    # ... and at every plant step between them: at least as fast, never past the bound.
+    assert result.extra["max_tissue_vertex_speed_any_step_m_s"] >= result.extra["max_tissue_vertex_speed_m_s"]
+    assert result.extra["plant_steps_over_speed_bound"] == 0
     assert result.success_percentage >= 90.0
     assert result.success_percentage_cloud >= 80.0
     assert success_percentage(artifacts.initial_object_cloud, _layout_of(coarse_scenario, params)) < 60.0
     assert artifacts.tool_tip_trajectory_W.shape[1] == 3
+
+
+def test_speed_monitor_records_a_spike_the_boundary_check_would_stop(built):
+    task, _, _ = built
+    context = task.diagram.CreateDefaultContext()
+    plant_context = task.station.plant.GetMyMutableContextFromRoot(context)
+    model, body = task.station.plant.deformable_model(), task.station.tissue.body_id
+    monitor = TissueSpeedMonitor(task)
+    monitor(context)  # At rest.
+    assert (monitor.steps, monitor.max_speed_m_s, monitor.steps_over_bound) == (1, 0.0, 0)
+    velocities = np.zeros_like(model.GetVelocities(plant_context, body))
+    velocities[:, 7] = [0.0, 0.6, -0.8]  # 1 m/s: under the bound.
+    model.SetVelocities(plant_context, body, velocities)
+    monitor(context)
+    assert monitor.max_speed_m_s == pytest.approx(1.0) and monitor.steps_over_bound == 0
+    velocities[:, 7] *= 2.0 * MAX_VERTEX_SPEED_M_S
+    model.SetVelocities(plant_context, body, velocities)
+    monitor(context)
+    assert monitor.max_speed_m_s == pytest.approx(2.0 * MAX_VERTEX_SPEED_M_S) and monitor.steps_over_bound == 1
+    assert monitor.steps == 3
+    with pytest.raises(Divergence, match="vertex speed"):  # The check at a boundary stops on the same state.
+        check_tissue_state(task, plant_context)
 
 
 def _layout_of(scenario, params):
@@ -144,6 +172,9 @@ def test_divergence_is_reported_not_raised():
     result, _, _ = run_scripted_retraction(scenario, seed=0)
     assert result.diverged
     assert result.reason.startswith("diverged")
+    # The plant-step monitor saw the bound passed (at least at the step the check caught).
+    assert result.extra["plant_steps_over_speed_bound"] >= 1
+    assert result.extra["max_tissue_vertex_speed_any_step_m_s"] > MAX_VERTEX_SPEED_M_S
     assert json.loads(result.to_json())["diverged"] is True
 
 

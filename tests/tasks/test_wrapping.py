@@ -22,6 +22,8 @@ from defgoal_sys.scene.robots import AddTaskRobots
 from defgoal_sys.station import InitializeStation, gravity_vector
 from defgoal_sys.tasks.scenes import make_task_layout, sample_task_params
 from defgoal_sys.tasks.wrapping import (
+    UNDER_TUBE_ANGLE_DEG,
+    angle_round_tube_deg,
     make_wrapping_layout,
     sample_wrapping_params,
     wrapping_coverage,
@@ -87,6 +89,20 @@ def test_layout_puts_the_cylinder_across_the_middle_and_the_grasps_on_the_far_ed
         np.testing.assert_allclose(grasps_S[:, 2], local[:, 2].max(), atol=1e-12)
         # Flat under the tube: the rays pointing down hit it, the upper half is bare.
         assert 35.0 <= wrapping_coverage(layout.tissue_mesh_W.vertices, layout, coarse_scenario) <= 60.0
+
+
+def test_angle_round_the_tube_is_zero_over_the_top_and_180_under_it(coarse_scenario):
+    layout = make_wrapping_layout(coarse_scenario, sample_wrapping_params(coarse_scenario, 3))
+    R, centre = layout.X_WC.rotation().matrix(), layout.X_WC.translation()
+    axis, up = R[:, 2], np.array([0.0, 0.0, 1.0])
+    side = np.cross(axis, up)
+    r = layout.cylinder_radius_m
+    points = centre + 0.02 * axis + np.array([r * up, r * side, -r * side, -r * up + 1e-9 * side,
+                                              r * (up + side) / np.sqrt(2.0)])
+    np.testing.assert_allclose(angle_round_tube_deg(points, layout), [0.0, 90.0, -90.0, 180.0, 45.0], atol=1e-3)
+    # The grasped edges lie on opposite sides, a little below the axis: beyond 90, short of under.
+    grasps = angle_round_tube_deg(layout.edge_grasp_points_W, layout)
+    assert grasps[0] * grasps[1] < 0 and np.all((np.abs(grasps) > 90.0) & (np.abs(grasps) < UNDER_TUBE_ANGLE_DEG))
 
 
 def test_both_rcms_reach_the_edges_and_the_top_with_margin_on_joint_limits(coarse_scenario):
