@@ -188,6 +188,7 @@ class TissueSpeedMonitor:
 
     def __init__(self, task: TaskDiagram):
         self._plant = task.station.plant
+        self._model = task.station.plant.deformable_model()
         self._body_id = task.station.tissue.body_id
         self.max_speed_m_s = 0.0
         self.steps_over_bound = 0
@@ -195,7 +196,7 @@ class TissueSpeedMonitor:
 
     def __call__(self, root_context) -> EventStatus:
         plant_context = self._plant.GetMyContextFromRoot(root_context)
-        velocities = self._plant.deformable_model().GetVelocities(plant_context, self._body_id)
+        velocities = self._model.GetVelocities(plant_context, self._body_id)
         speed = float(np.max(np.linalg.norm(velocities, axis=0)))  # NaN is left to the boundary check
         self.steps += 1
         if speed > self.max_speed_m_s:

@@ -183,8 +183,7 @@ class CylinderKeepOut:
                 radial = self._up_across_axis()
                 distance = float(np.linalg.norm(radial))
             if self.over_the_top:
-                up = self._up_across_axis()
-                up /= np.linalg.norm(up)
+                up = self._unit_up_across_axis()
                 height = float(radial @ up)
                 if height < 0.0:  # Below the axis: mirror it above (same distance from the axis).
                     radial = radial - 2.0 * height * up
@@ -198,14 +197,18 @@ class CylinderKeepOut:
         z = np.array([0.0, 0.0, 1.0])
         return z - (z @ self.axis_W) * self.axis_W
 
+    def _unit_up_across_axis(self) -> np.ndarray:
+        """:meth:`_up_across_axis`, normalised."""
+        up = self._up_across_axis()
+        return up / np.linalg.norm(up)
+
     def _on_surface_at_height(self, p_W: np.ndarray, height_m: float) -> np.ndarray:
         """The point of the region's surface at world height ``height_m`` in ``p_W``'s
         cross-section, on ``p_W``'s side of the axis (``p_W`` itself where the height lies
         outside the region's vertical extent)."""
         offset = p_W - self.p_WA
         along = (offset @ self.axis_W) * self.axis_W
-        up = self._up_across_axis()
-        up /= np.linalg.norm(up)
+        up = self._unit_up_across_axis()
         side = np.cross(self.axis_W, up)
         vertical = (height_m - self.p_WA[2] - along[2]) / up[2]
         across = float((offset - along) @ side)
